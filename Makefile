@@ -1,0 +1,35 @@
+# The README's two commands: `make demo` (install + main job) and `make test` (install + tests).
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+PIP := $(PY) -m pip
+STAMP := $(VENV)/.installed
+
+.PHONY: setup demo test lint bench clean
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PIP) install -q --upgrade pip
+	# CPU wheel of torch (lies on this machine's disk; elsewhere a normal PyPI install)
+	$(PIP) install -q torch==2.13.0
+	$(PIP) install -q -e ".[test]"
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+lint: setup
+	$(VENV)/bin/ruff check hmarl_cbf tests
+
+test: setup lint
+	$(VENV)/bin/hmarl verify-install
+	$(PY) -m pytest -q
+
+demo: setup
+	$(VENV)/bin/hmarl demo
+
+bench: setup
+	$(PIP) install -q -e ".[test,bench]"
+	$(VENV)/bin/hmarl bench qp --json results/bench_qp.json
+
+clean:
+	rm -rf $(VENV) results runs

@@ -1,0 +1,3 @@
+"""hmarl-cbf: safe hierarchical multi-agent RL with differentiable CBF-QP skills."""
+
+__version__ = "0.1.0"

@@ -1,0 +1,201 @@
+"""``solve_qp``: the public batched, differentiable QP solve.
+
+The forward pass finds each problem's optimal active set (exhaustive enumeration for
+small problems, interior point + exact polish otherwise) and solves its KKT system in
+float64; the backward pass differentiates the KKT conditions of that active set
+(OptNet; paper eqs. ``diff``, ``par_deriv``, ``par_deriv_2``). Problems never interact:
+each has its own active set, status and gradient.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+
+from .enumeration import n_candidates, solve_enumeration
+from .interior_point import polish, solve_interior_point
+from .kkt import kkt_backward, solve_active_set
+from .problem import QPLayout, prepare
+from .status import QPStatus
+
+Method = Literal["auto", "enumerate", "interior_point"]
+
+#: ``method="auto"`` enumerates active sets when there are at most this many candidates
+#: (measured crossover, see docs/benchmarks.md), else runs the interior-point method.
+ENUMERATION_MAX_CANDIDATES = 1000
+
+
+@dataclass
+class QPSolution:
+    """Result of :func:`solve_qp` (batch shape ``[...]`` of the inputs).
+
+    Attributes:
+        x: ``[..., n]`` solution (differentiable w.r.t. H, F, G, h, lb, ub).
+        lam: ``[..., m]`` multipliers of the rows of ``G`` (≥ 0; zero off the active set).
+        lam_lb, lam_ub: ``[..., n]`` multipliers of the bounds (zeros if no bound given).
+        active: ``[..., m]`` rows of ``G`` in the optimal active set.
+        status: ``[...]`` int8 :class:`QPStatus` per problem.
+    """
+
+    x: torch.Tensor
+    lam: torch.Tensor
+    lam_lb: torch.Tensor
+    lam_ub: torch.Tensor
+    active: torch.Tensor
+    status: torch.Tensor
+
+    @property
+    def optimal(self) -> torch.Tensor:
+        """``[...]`` bool: the problem was solved."""
+        return self.status == QPStatus.OPTIMAL
+
+
+def choose_method(n_rows: int, n: int, method: Method) -> str:
+    """Resolve ``"auto"`` to ``"enumerate"`` or ``"interior_point"``."""
+    if method == "auto":
+        return "enumerate" if n_candidates(n_rows, n) <= ENUMERATION_MAX_CANDIDATES else (
+            "interior_point"
+        )
+    if method not in ("enumerate", "interior_point"):
+        raise ValueError(f"unknown QP method {method!r}; use 'auto', 'enumerate' or 'interior_point'")
+    return method
+
+
+def _sanitize(H, F, G, h):
+    """float64 copies with never-binding rows neutralised and broken problems replaced.
+
+    Returns ``H, F, G, h, broken [B]`` where broken problems (non-finite data, non-PD H)
+    are replaced by the trivial problem ``H = I, F = 0, G = 0, h = 1``.
+    """
+    H = 0.5 * (H + H.transpose(1, 2)).double()
+    F, G, h = F.double(), G.double(), h.double()
+    free_row = h == torch.inf
+    G = torch.where(free_row.unsqueeze(-1), torch.zeros_like(G), G)
+    h = torch.where(free_row, torch.ones_like(h), h)
+    broken = ~(torch.isfinite(H).flatten(1).all(-1) & torch.isfinite(F).all(-1))
+    broken |= ~(torch.isfinite(G).flatten(1).all(-1) & torch.isfinite(h).all(-1))
+    eye = torch.eye(H.shape[-1], dtype=H.dtype, device=H.device).expand_as(H)
+    _, info = torch.linalg.cholesky_ex(torch.where(broken[:, None, None], eye, H))
+    broken |= info > 0
+    b3, b2 = broken[:, None, None], broken[:, None]
+    H = torch.where(b3, eye, H)
+    F = torch.where(b2, torch.zeros_like(F), F)
+    G = torch.where(b3, torch.zeros_like(G), G)
+    h = torch.where(b2, torch.ones_like(h), h)
+    return H, F, G, h, broken
+
+
+class _QPFunction(torch.autograd.Function):
+    """Autograd node over a flat batch: ``(H, F, Ḡ, h̄) -> (x, λ, status, active)``."""
+
+    @staticmethod
+    def forward(ctx, H, F, G, h, method: str, tol: float, max_iter: int):
+        dtype = H.dtype
+        H64, F64, G64, h64, broken = _sanitize(H, F, G, h)
+        B, M, n = G64.shape
+        if method == "enumerate":
+            idx, status = solve_enumeration(H64, F64, G64, h64, tol)
+            mask = idx >= 0
+            x, lam, ok = solve_active_set(H64, F64, G64, h64, idx, mask)
+            status = torch.where(
+                (status == QPStatus.OPTIMAL) & ~ok, torch.full_like(status, QPStatus.NUMERICAL),
+                status,
+            )
+        else:
+            x_ip, z, s, status = solve_interior_point(H64, F64, G64, h64, tol * 0.1, max_iter)
+            x, lam, idx, mask, status = polish(H64, F64, G64, h64, x_ip, z, s, status, tol)
+        status = torch.where(broken, torch.full_like(status, QPStatus.NUMERICAL), status)
+        optimal = status == QPStatus.OPTIMAL
+        L, _ = torch.linalg.cholesky_ex(H64)
+        x_free = torch.cholesky_solve(-F64.unsqueeze(-1), L).squeeze(-1)
+        x = torch.where(optimal.unsqueeze(-1), x, x_free)
+        lam = torch.where(optimal.unsqueeze(-1), lam.clamp(min=0.0), torch.zeros_like(lam))
+        active = torch.zeros(B, M, dtype=torch.bool, device=G.device)
+        active.scatter_(1, idx.clamp(min=0), mask & optimal.unsqueeze(-1))
+        ctx.save_for_backward(H64, G64, x, lam, idx, mask, optimal)
+        ctx.dtype = dtype
+        ctx.mark_non_differentiable(status, active)
+        return x.to(dtype), lam.to(dtype), status, active
+
+    @staticmethod
+    def backward(ctx, grad_x, grad_lam, grad_status, grad_active):
+        H, G, x, lam, idx, mask, optimal = ctx.saved_tensors
+        if grad_x is None:
+            return None, None, None, None, None, None, None
+        gH, gF, gG, gh = kkt_backward(H, G, x, lam, idx, mask, grad_x.double(), optimal)
+        dt = ctx.dtype
+        return gH.to(dt), gF.to(dt), gG.to(dt), gh.to(dt), None, None, None
+
+
+def solve_qp(
+    H: torch.Tensor,
+    F: torch.Tensor,
+    G: torch.Tensor | None = None,
+    h: torch.Tensor | None = None,
+    lb: torch.Tensor | float | None = None,
+    ub: torch.Tensor | float | None = None,
+    *,
+    method: Method = "auto",
+    tol: float = 1e-9,
+    max_iter: int = 60,
+    validate: bool = True,
+) -> QPSolution:
+    """Solve a batch of ``min ½ aᵀHa + Fᵀa  s.t.  G a ≤ h,  lb ≤ a ≤ ub``.
+
+    Args:
+        H: ``[..., n, n]`` positive-definite cost (its symmetric part is used).
+        F: ``[..., n]`` linear cost.
+        G: ``[..., m, n]`` inequality rows (``None``: bounds only). h: ``[..., m]``; a ``+inf``
+            entry disables its row.
+        lb, ub: ``[..., n]`` (or scalar) bounds, ``None`` for unbounded.
+        method: ``"auto"`` (enumeration for small problems, else interior point),
+            ``"enumerate"`` or ``"interior_point"``.
+        tol: relative feasibility / optimality tolerance of the float64 computation.
+        max_iter: interior-point iteration cap.
+        validate: raise :class:`~hmarl_cbf.qp.problem.QPInputError` on bad data
+            (NaN, ``-inf`` in ``h``, non-PD ``H``). With ``False`` (inside rollouts) such
+            problems get status ``NUMERICAL`` and a finite ``x`` instead.
+
+    Batch dimensions broadcast (a parameter shared by all problems gets the *sum* of the
+    per-problem gradients). Inputs may be float32 or float64; the computation runs in
+    float64 on the inputs' device and results come back in the input dtype.
+    """
+    Hb, Fb, Gbar, hbar, layout = prepare(H, F, G, h, lb, ub, validate)
+    method = choose_method(layout.n_rows, layout.n, method)
+    x, lam, status, active = _QPFunction.apply(Hb, Fb, Gbar, hbar, method, tol, max_iter)
+    x = _clip_unsolved(x, status, hbar, layout)
+    return _unflatten(x, lam, status, active, layout)
+
+
+def _clip_unsolved(x, status, hbar, layout: QPLayout):
+    """Clip the returned point of unsolved problems into the bounds (solved ones untouched)."""
+    m, n_ub = layout.m, len(layout.ub_cols)
+    unsolved = (status != QPStatus.OPTIMAL).unsqueeze(-1)
+    clipped = x.detach().clone()
+    if n_ub:
+        cols = list(layout.ub_cols)
+        clipped[:, cols] = torch.minimum(clipped[:, cols], hbar[:, m : m + n_ub].detach())
+    if layout.lb_cols:
+        cols = list(layout.lb_cols)
+        clipped[:, cols] = torch.maximum(clipped[:, cols], -hbar[:, m + n_ub :].detach())
+    return torch.where(unsolved, clipped, x)
+
+
+def _unflatten(x, lam, status, active, layout: QPLayout) -> QPSolution:
+    bs, n, m = layout.batch_shape, layout.n, layout.m
+    n_ub = len(layout.ub_cols)
+    lam_ub, lam_lb = lam.new_zeros(lam.shape[0], n), lam.new_zeros(lam.shape[0], n)
+    if n_ub:
+        lam_ub[:, list(layout.ub_cols)] = lam[:, m : m + n_ub]
+    if layout.lb_cols:
+        lam_lb[:, list(layout.lb_cols)] = lam[:, m + n_ub :]
+    return QPSolution(
+        x=x.reshape(*bs, n),
+        lam=lam[:, :m].reshape(*bs, m),
+        lam_lb=lam_lb.reshape(*bs, n),
+        lam_ub=lam_ub.reshape(*bs, n),
+        active=active[:, :m].reshape(*bs, m),
+        status=status.reshape(bs),
+    )

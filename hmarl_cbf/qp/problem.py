@@ -1,0 +1,167 @@
+"""Input checking, broadcasting and the augmented constraint form of a batch of QPs.
+
+A batch of problems ``min ½ aᵀHa + Fᵀa  s.t.  G a ≤ h,  lb ≤ a ≤ ub`` is brought to
+one flat batch dimension ``B`` and one stacked inequality form ``Ḡ a ≤ h̄`` with
+``Ḡ = [G; I; −I]`` and ``h̄ = [h; ub; −lb]`` (bound rows only where a bound is given).
+The stacking uses differentiable torch ops, so gradients w.r.t. ``lb``/``ub`` and the
+summing of gradients of parameters shared across the batch come from autograd.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+
+class QPInputError(ValueError):
+    """A QP batch has wrong shapes, dtypes, non-finite data or a non-PD ``H``."""
+
+
+@dataclass(frozen=True)
+class QPLayout:
+    """Where the rows of the stacked constraint matrix come from.
+
+    Attributes:
+        batch_shape: leading batch shape of the caller's tensors.
+        n: number of decision variables.
+        m: number of general inequality rows (rows of ``G``).
+        ub_cols / lb_cols: variables that got a bound row (``ub`` rows first, then ``lb``);
+            a variable whose bound is infinite in every problem gets none.
+    """
+
+    batch_shape: torch.Size
+    n: int
+    m: int
+    ub_cols: tuple[int, ...]
+    lb_cols: tuple[int, ...]
+
+    @property
+    def n_rows(self) -> int:
+        """Number of rows of the stacked ``Ḡ``."""
+        return self.m + len(self.ub_cols) + len(self.lb_cols)
+
+
+def _as_batched(name: str, t: torch.Tensor, batch_shape: torch.Size, tail: tuple[int, ...]):
+    if t.shape[len(t.shape) - len(tail):] != torch.Size(tail) or t.dim() < len(tail):
+        raise QPInputError(
+            f"{name} has shape {tuple(t.shape)}, expected [..., {', '.join(map(str, tail))}]"
+        )
+    try:
+        return t.expand(*batch_shape, *tail)
+    except RuntimeError as err:
+        raise QPInputError(
+            f"{name} with batch shape {tuple(t.shape[: t.dim() - len(tail)])} does not "
+            f"broadcast to the batch shape {tuple(batch_shape)}"
+        ) from err
+
+
+def prepare(
+    H: torch.Tensor,
+    F: torch.Tensor,
+    G: torch.Tensor | None,
+    h: torch.Tensor | None,
+    lb: torch.Tensor | float | None,
+    ub: torch.Tensor | float | None,
+    validate: bool,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, QPLayout]:
+    """Broadcast, flatten and stack a QP batch.
+
+    Args:
+        H: ``[..., n, n]`` cost Hessian (its symmetric part is used; must be PD).
+        F: ``[..., n]`` linear cost.
+        G: ``[..., m, n]`` inequality rows, or ``None`` for none.
+        h: ``[..., m]`` right-hand sides; ``+inf`` marks a row that is never binding.
+        lb, ub: ``[..., n]`` bounds (or scalars), ``±inf`` entries mean unbounded, or ``None``.
+        validate: raise :class:`QPInputError` on NaN / ``-inf`` data (``True`` outside rollouts).
+
+    Returns:
+        ``(H [B,n,n], F [B,n], Gbar [B,M,n], hbar [B,M], layout)`` with ``M = layout.n_rows``.
+    """
+    if not isinstance(H, torch.Tensor) or not isinstance(F, torch.Tensor):
+        raise QPInputError("H and F must be torch tensors")
+    if H.dim() < 2 or H.shape[-1] != H.shape[-2]:
+        raise QPInputError(f"H must be [..., n, n], got shape {tuple(H.shape)}")
+    n = H.shape[-1]
+    if not H.is_floating_point() or H.dtype not in (torch.float32, torch.float64):
+        raise QPInputError(f"H must be float32 or float64, got {H.dtype}")
+    dtype, device = H.dtype, H.device
+    if G is None:
+        G = H.new_zeros(0, n)
+        h = H.new_zeros(0)
+    if h is None:
+        raise QPInputError("G was given without h")
+    tensors = {"F": F, "G": G, "h": h}
+
+    def to_tensor(v):
+        if v is None:
+            return None
+        v = torch.as_tensor(v, dtype=dtype, device=device)
+        return v.expand(n) if v.dim() == 0 else v
+
+    lb_t, ub_t = to_tensor(lb), to_tensor(ub)
+    for name, t in (*tensors.items(), ("lb", lb_t), ("ub", ub_t)):
+        if t is None:
+            continue
+        if t.dtype != dtype:
+            raise QPInputError(f"{name} has dtype {t.dtype} but H has {dtype}; use one dtype")
+        if t.device != device:
+            raise QPInputError(f"{name} is on {t.device} but H is on {device}")
+    if G.dim() < 2 or G.shape[-1] != n:
+        raise QPInputError(f"G must be [..., m, {n}], got shape {tuple(G.shape)}")
+    m = G.shape[-2]
+    shapes = [H.shape[:-2], F.shape[:-1], G.shape[:-2], h.shape[:-1]]
+    shapes += [t.shape[:-1] for t in (lb_t, ub_t) if t is not None]
+    try:
+        batch_shape = torch.broadcast_shapes(*shapes)
+    except RuntimeError as err:
+        raise QPInputError(
+            f"batch shapes do not broadcast: H{tuple(H.shape)} F{tuple(F.shape)} "
+            f"G{tuple(G.shape)} h{tuple(h.shape)}"
+        ) from err
+    Hb = _as_batched("H", H, batch_shape, (n, n)).reshape(-1, n, n)
+    Fb = _as_batched("F", F, batch_shape, (n,)).reshape(-1, n)
+    Gb = _as_batched("G", G, batch_shape, (m, n)).reshape(-1, m, n)
+    hb = _as_batched("h", h, batch_shape, (m,)).reshape(-1, m)
+    B = Hb.shape[0]
+    eye = torch.eye(n, dtype=dtype, device=device)
+    rows, rhs, cols = [Gb], [hb], {}
+    for name, t, sign in (("ub", ub_t, 1.0), ("lb", lb_t, -1.0)):
+        cols[name] = ()
+        if t is None:
+            continue
+        tb = _as_batched(name, t, batch_shape, (n,)).reshape(-1, n)
+        finite = torch.isfinite(tb).any(0) if tb.shape[0] else torch.zeros(n, dtype=torch.bool)
+        keep = tuple(int(i) for i in finite.nonzero().flatten().tolist())
+        if keep:
+            sel = torch.tensor(keep, device=device)
+            rows.append((sign * eye[sel]).expand(B, len(keep), n))
+            rhs.append(sign * tb.index_select(1, sel))
+        cols[name] = keep
+    Gbar, hbar = torch.cat(rows, dim=1), torch.cat(rhs, dim=1)
+    layout = QPLayout(batch_shape, n, m, cols["ub"], cols["lb"])
+    if validate:
+        _check_values(Hb, Fb, Gbar, hbar, lb_t, ub_t)
+    return Hb, Fb, Gbar, hbar, layout
+
+
+def _check_values(H, F, Gbar, hbar, lb, ub) -> None:
+    with torch.no_grad():
+        for name, t in (("H", H), ("F", F), ("G", Gbar)):
+            if not torch.isfinite(t).all():
+                raise QPInputError(f"{name} contains NaN or inf; QP data must be finite")
+        if torch.isnan(hbar).any() or (hbar == -torch.inf).any():
+            raise QPInputError(
+                "h, lb or ub contains NaN, or h/ub is -inf / lb is +inf; only +inf "
+                "(no constraint) is allowed in h and ub, -inf in lb"
+            )
+        if lb is not None and ub is not None and (lb > ub).any():
+            raise QPInputError("lb > ub for some variable; the bounds must satisfy lb <= ub")
+        Hs = 0.5 * (H + H.transpose(-1, -2))
+        _, info = torch.linalg.cholesky_ex(Hs.double())
+        if (info > 0).any():
+            bad = int((info > 0).nonzero()[0, 0])
+            raise QPInputError(
+                f"H is not positive definite (problem {bad} of the flattened batch); "
+                "HMARL-CBF QPs need a strictly convex cost"
+            )

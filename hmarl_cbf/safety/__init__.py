@@ -1,0 +1,22 @@
+"""Safety layer: control-affine dynamics, barriers (HOCBF), CLFs and the CBF-QP controller."""
+
+from .barriers import (
+    Barrier,
+    agent_distance,
+    circle_obstacle,
+    corridor,
+    frenet_agent_distance,
+    halfspace,
+)
+from .class_k import CLASS_K, get_class_k
+from .clf import CLF, state_tracking, velocity_vector_tracking_bicycle
+from .dynamics import ControlAffineDynamics, DoubleIntegrator, FrenetBicycle, UnicycleBicycle
+from .layer import SafetyInfo, SafetyInputs, SafetyLayer
+from .params import QPParameterSpec
+
+__all__ = [
+    "CLASS_K", "CLF", "Barrier", "ControlAffineDynamics", "DoubleIntegrator", "FrenetBicycle",
+    "QPParameterSpec", "SafetyInfo", "SafetyInputs", "SafetyLayer", "UnicycleBicycle",
+    "agent_distance", "circle_obstacle", "corridor", "frenet_agent_distance", "get_class_k",
+    "halfspace", "state_tracking", "velocity_vector_tracking_bicycle",
+]

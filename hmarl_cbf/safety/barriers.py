@@ -1,0 +1,162 @@
+"""Barrier-function families: what must stay ``≥ 0`` for an agent to be safe.
+
+A :class:`Barrier` is one family of constraints of the same form — e.g. "distance to every
+neighbour", "distance to every obstacle", "inside both road edges". Families over other
+objects (``needs_other=True``) are evaluated for every (agent, object) pair of a padded
+``[B, N, K, ny]`` tensor with a mask; state families return their ``n_values`` barriers
+directly from the ego state. Each family has learnable shape parameters (e.g. a safety
+margin or the speed-dependent radius ``r(v)`` of paper eq. ``road_boundary``) and one
+class-K gain per relative-degree order; the safety layer owns their values.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import torch
+
+from .class_k import ClassKName, get_class_k
+from .lie import DriftFn
+
+#: ``fn(x [..., nx], y [..., ny] | None, shape [..., n_shape]) -> b [...]`` (or ``[..., K]``).
+ShapedBarrierFn = Callable[[torch.Tensor, torch.Tensor | None, torch.Tensor], torch.Tensor]
+
+
+@dataclass
+class Barrier:
+    """One family of barrier constraints.
+
+    Attributes:
+        name: unique name (used for parameter names, e.g. ``cbf/agents/alpha``).
+        fn: the barrier, see :data:`ShapedBarrierFn`; ``b ≥ 0`` is safe.
+        relative_degree: 1 (control appears in ``ḃ``) or 2 (HOCBF, paper eq. ``HOCBF``).
+        needs_other: evaluated per (agent, other object) pair; else per agent.
+        n_values: barriers per agent of a state family (ignored when ``needs_other``).
+        drift: ``ẏ = drift(y)`` of the other object (``None``: static).
+        class_k: class-K function name of every order.
+        n_shape_params: number of learnable shape parameters.
+        alpha_default, shape_default: default parameter values (in ``(0, φ_max]``).
+    """
+
+    name: str
+    fn: ShapedBarrierFn
+    relative_degree: int = 1
+    needs_other: bool = True
+    n_values: int = 1
+    drift: DriftFn | None = None
+    class_k: ClassKName = "linear"
+    n_shape_params: int = 0
+    alpha_default: float = 1.0
+    shape_default: list[float] = field(default_factory=list)
+
+    def __post_init__(self):
+        if self.relative_degree not in (1, 2):
+            raise ValueError(f"barrier {self.name!r}: relative_degree must be 1 or 2")
+        if len(self.shape_default) != self.n_shape_params:
+            raise ValueError(f"barrier {self.name!r}: need {self.n_shape_params} shape defaults")
+        get_class_k(self.class_k)
+
+
+def _constant_velocity(pos: tuple[int, int], vel: tuple[int, int]) -> DriftFn:
+    def drift(y):
+        d = torch.zeros_like(y)
+        d[..., list(pos)] = y[..., list(vel)]
+        return d
+
+    return drift
+
+
+def agent_distance(
+    name: str,
+    min_distance: float,
+    position: tuple[int, int] = (0, 1),
+    velocity: tuple[int, int] | None = (2, 3),
+    relative_degree: int = 2,
+    margin_scale: float = 0.1,
+    drift: DriftFn | None = None,
+    **kw,
+) -> Barrier:
+    """``b = ‖p_i − p_j‖² − (D (1 + margin_scale·φ))²`` to every neighbour ``j``.
+
+    ``y`` is the neighbour's state in the ego's layout (positions at ``position``). Without an
+    explicit ``drift`` the neighbour moves at its own constant velocity (entries ``velocity``).
+    ``D = min_distance`` is the physical minimum (e.g. ``2r``); the learned ``φ`` only inflates it.
+    """
+    i, j = position
+
+    def fn(x, y, shape):
+        radius = min_distance * (1.0 + margin_scale * shape[..., 0])
+        dx, dy = x[..., i] - y[..., i], x[..., j] - y[..., j]
+        return dx * dx + dy * dy - radius * radius
+
+    if drift is None and velocity is not None:
+        drift = _constant_velocity(position, velocity)
+    return Barrier(name, fn, relative_degree, True, 1, drift, n_shape_params=1,
+                   shape_default=[kw.pop("margin_default", 0.5)], **kw)
+
+
+def circle_obstacle(name: str, agent_radius: float, position=(0, 1), relative_degree=2,
+                    margin_scale: float = 0.1, **kw) -> Barrier:
+    """``b = ‖p − c‖² − (ρ + r (1 + margin_scale·φ))²`` to static discs ``y = [cx, cy, ρ]``."""
+    i, j = position
+
+    def fn(x, y, shape):
+        radius = y[..., 2] + agent_radius * (1.0 + margin_scale * shape[..., 0])
+        dx, dy = x[..., i] - y[..., 0], x[..., j] - y[..., 1]
+        return dx * dx + dy * dy - radius * radius
+
+    return Barrier(name, fn, relative_degree, True, 1, None, n_shape_params=1,
+                   shape_default=[kw.pop("margin_default", 0.5)], **kw)
+
+
+def halfspace(name: str, agent_radius: float, position=(0, 1), relative_degree=2,
+              margin_scale: float = 0.1, **kw) -> Barrier:
+    """``b = n·p − o − r (1 + margin_scale·φ)`` for static half-planes ``y = [nx, ny, o]``.
+
+    With ``n`` the outward unit normal at the point of a convex obstacle closest to the agent,
+    ``b ≥ 0`` implies the exact distance to the obstacle is at least the agent radius.
+    """
+    i, j = position
+
+    def fn(x, y, shape):
+        margin = agent_radius * (1.0 + margin_scale * shape[..., 0])
+        return y[..., 0] * x[..., i] + y[..., 1] * x[..., j] - y[..., 2] - margin
+
+    return Barrier(name, fn, relative_degree, True, 1, None, n_shape_params=1,
+                   shape_default=[kw.pop("margin_default", 0.5)], **kw)
+
+
+def frenet_agent_distance(name: str, base_radius: float, **kw) -> Barrier:
+    """Paper eq. ``CBF_Constraint``: ``b = Δ² − r(v)²`` with ``r(v) = r₀ + φ_r·v``.
+
+    Ego ``x = [p, d, ψ, v, κ]``; neighbour ``y = [p_j, d_j, ṗ_j, ḋ_j]`` in the ego's Frenet
+    frame, moving at constant ``(ṗ_j, ḋ_j)``. Because ``r`` grows with the ego speed the
+    control ``a`` appears in ``ḃ``: relative degree 1.
+    """
+
+    def fn(x, y, shape):
+        r = base_radius + shape[..., 0] * x[..., 3]
+        dp, dd = x[..., 0] - y[..., 0], x[..., 1] - y[..., 1]
+        return dp * dp + dd * dd - r * r
+
+    return Barrier(name, fn, 1, True, 1, _constant_velocity((0, 1), (2, 3)), n_shape_params=1,
+                   shape_default=[kw.pop("radius_growth_default", 0.5)], **kw)
+
+
+def corridor(name: str, index: int = 1, lower: float | None = None, upper: float | None = None,
+             relative_degree: int = 2, **kw) -> Barrier:
+    """Keep one state coordinate inside ``[lower, upper]``: ``b = [upper − x_k, x_k − lower]``.
+
+    Bounds given as numbers are fixed; a bound given as ``None`` is read per agent from the
+    family's context ``y = [lower, upper]`` (e.g. the distances to the drivable road edges).
+    For the Frenet bicycle with ``index = 1`` this is the road boundary ``|d| ≤ c`` of paper
+    eq. ``road_boundary``; for the double integrator it keeps an agent inside the arena.
+    """
+
+    def fn(x, y, shape):
+        lo = y[..., 0] if lower is None else lower
+        hi = y[..., 1] if upper is None else upper
+        return torch.stack([hi - x[..., index], x[..., index] - lo], dim=-1)
+
+    return Barrier(name, fn, relative_degree, False, 2, None, **kw)

@@ -1,0 +1,55 @@
+"""Control Lyapunov functions for reference tracking (soft constraints with slack).
+
+A :class:`CLF` is ``V(x, target) ≥ 0`` with ``V = 0`` on the target; the safety QP asks
+``L_f V + L_g V u + φ_v V ≤ e`` with a slack ``e`` penalised by ``½ φ_e e²``.
+Shapes: ``x [..., nx]``, ``target [..., target_dim]``, ``V [...]``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import torch
+
+
+@dataclass
+class CLF:
+    """One CLF of the safety QP.
+
+    Attributes:
+        name: unique name (parameter names ``clf/<name>/rate`` and ``clf/<name>/slack``).
+        fn: ``V(x, target) -> [...]``.
+        target_dim: size of the target vector the skill provides.
+        rate_default, slack_weight_default: defaults of ``φ_v`` and ``φ_e`` in ``(0, φ_max]``.
+    """
+
+    name: str
+    fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+    target_dim: int
+    rate_default: float = 1.0
+    slack_weight_default: float = 1.0
+
+
+def state_tracking(name: str, indices: Sequence[int], **kw) -> CLF:
+    """``V = ½ ‖x[indices] − target‖²``: velocity-vector tracking for the double integrator
+    (``indices = (2, 3)``), speed tracking (``(4,)`` for DGPPO's bicycle, ``(3,)`` for the Frenet
+    bicycle, paper eq. ``vclf``) or heading tracking (``(2,)``, paper eq. ``vpsi``)."""
+    idx = list(indices)
+
+    def fn(x, target):
+        e = x[..., idx] - target
+        return 0.5 * (e * e).sum(-1)
+
+    return CLF(name, fn, len(idx), **kw)
+
+
+def velocity_vector_tracking_bicycle(name: str, **kw) -> CLF:
+    """``V = ½ ‖v [cosθ, sinθ] − v_des‖²`` for DGPPO's bicycle ``[px, py, cosθ, sinθ, v]``:
+    tracks speed and heading with one CLF (the paper's LiDAR-suite choice)."""
+
+    def fn(x, target):
+        vx, vy = x[..., 4] * x[..., 2], x[..., 4] * x[..., 3]
+        return 0.5 * ((vx - target[..., 0]) ** 2 + (vy - target[..., 1]) ** 2)
+
+    return CLF(name, fn, 2, **kw)

@@ -1,0 +1,287 @@
+"""The safety layer: learned QP parameters ``φ`` + safety features -> certified controls.
+
+For every agent it builds and solves the QP of paper eq. ``QP_CBF`` over ``[u, e]``
+(controls and one slack per CLF):
+
+    min  ½ uᵀ diag(φ_H) u + (φ_F − φ_max/2)ᵀ u + ½ Σ_j φ_e,j e_j²
+    s.t. CBF / HOCBF rows of every barrier family        (hard)
+         L_f V_j + L_g V_j u + φ_v,j V_j ≤ e_j            (soft, one per CLF)
+         u_lb ≤ u ≤ u_ub                                 (hard)
+
+``F`` is centred (``φ_F − φ_max/2``) so that, with every parameter in ``(0, φ_max]``, the linear
+cost can still point either way; the slack penalty is quadratic (the paper writes it linear)
+to keep the QP strictly convex, which its KKT gradient needs.
+
+**Infeasibility policy** (measured, never NaN): when the hard rows conflict, the agent's QP is
+solved again with every CBF row relaxed by one shared slack ``σ ≥ 0`` costing
+``½ relax_weight σ²`` (the smallest violation the controls allow); if even that fails
+(non-finite features), the dynamics model's emergency ``fallback_control`` is applied. Both
+are flagged per agent in :class:`SafetyInfo`.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import torch
+
+from ..qp import QPStatus, solve_qp
+from .barriers import Barrier
+from .class_k import get_class_k
+from .clf import CLF
+from .dynamics import ControlAffineDynamics
+from .lie import cbf_rows, clf_rows
+from .params import QPParameterSpec
+
+
+@dataclass
+class SafetyInputs:
+    """Safety features of a batch of agents (``B`` envs × ``N`` agents).
+
+    Attributes:
+        x: ``[B, N, nx]`` ego states in the dynamics model's layout.
+        others: per pairwise barrier family, the other objects ``[B, N, K, ny]``.
+        masks: per pairwise family, which of the ``K`` slots are real ``[B, N, K]`` (bool).
+        context: per state family that needs it, per-agent data ``[B, N, ny]``.
+        targets: per CLF, its target ``[B, N, target_dim]`` (set by the active skill).
+        u_lb, u_ub: control bounds ``[B, N, nu]`` or ``[nu]``; default: the dynamics model's.
+    """
+
+    x: torch.Tensor
+    others: dict[str, torch.Tensor] = field(default_factory=dict)
+    masks: dict[str, torch.Tensor] = field(default_factory=dict)
+    context: dict[str, torch.Tensor] = field(default_factory=dict)
+    targets: dict[str, torch.Tensor] = field(default_factory=dict)
+    u_lb: torch.Tensor | None = None
+    u_ub: torch.Tensor | None = None
+
+
+@dataclass
+class SafetyInfo:
+    """Per-agent diagnostics of one safety-layer call (shapes ``[B, N]`` unless noted).
+
+    Attributes:
+        barrier_values: per family, ``b`` at the current state ``[B, N, K]`` (``+inf`` = padding).
+        min_barrier: minimum barrier value over all families.
+        status: :class:`~hmarl_cbf.qp.QPStatus` of the hard QP.
+        infeasible: the hard QP had no solution within the control bounds.
+        relaxed: the controls come from the CBF-relaxed QP; ``relaxation`` is its ``σ``.
+        fallback: the emergency fallback control was used.
+        clf_slack: ``[B, N, n_clf]`` CLF slacks ``e``.
+        solve_ms: wall time of the QP solves [ms].
+    """
+
+    barrier_values: dict[str, torch.Tensor]
+    min_barrier: torch.Tensor
+    status: torch.Tensor
+    infeasible: torch.Tensor
+    relaxed: torch.Tensor
+    relaxation: torch.Tensor
+    fallback: torch.Tensor
+    clf_slack: torch.Tensor
+    solve_ms: float
+
+    def summary(self) -> dict[str, float]:
+        """Scalar diagnostics (METRICS.md names) over all agents of the batch."""
+        finite = self.min_barrier[torch.isfinite(self.min_barrier)]
+        return {
+            "min_barrier": float(finite.min()) if finite.numel() else float("nan"),
+            "violations": int((finite < 0).sum()),
+            "qp_infeasible_rate": float(self.infeasible.float().mean()),
+            "qp_fallback_rate": float(self.fallback.float().mean()),
+            "qp_relaxed_rate": float(self.relaxed.float().mean()),
+            "mean_slack": float(self.clf_slack.abs().mean()) if self.clf_slack.numel() else 0.0,
+            "qp_solve_ms": self.solve_ms,
+        }
+
+
+class SafetyLayer(torch.nn.Module):
+    """Maps QP parameters ``φ`` and :class:`SafetyInputs` to controls that satisfy every CBF.
+
+    Args:
+        dynamics: control-affine model of one agent.
+        barriers: barrier families (hard constraints).
+        clfs: CLFs (soft constraints), tracked targets set by the skills.
+        phi_max: upper bound of every QP parameter.
+        relax_weight: weight ``ρ`` of the CBF relaxation used only for infeasible QPs.
+        method: QP method passed to :func:`~hmarl_cbf.qp.solve_qp`.
+    """
+
+    def __init__(
+        self,
+        dynamics: ControlAffineDynamics,
+        barriers: list[Barrier],
+        clfs: list[CLF] | None = None,
+        phi_max: float = 10.0,
+        relax_weight: float = 1e4,
+        method: str = "auto",
+        h_default: float = 1.0,
+    ):
+        super().__init__()
+        names = [b.name for b in barriers] + [c.name for c in clfs or []]
+        if len(set(names)) != len(names):
+            raise ValueError(f"barrier / CLF names must be unique, got {names}")
+        self.dynamics, self.barriers, self.clfs = dynamics, list(barriers), list(clfs or [])
+        self.phi_max, self.relax_weight, self.method = phi_max, relax_weight, method
+        nu = dynamics.control_dim
+        spec = QPParameterSpec(phi_max)
+        spec.add("H", [h_default] * nu)
+        spec.add("F", [phi_max / 2] * nu)
+        for b in self.barriers:
+            spec.add(f"cbf/{b.name}/alpha", [b.alpha_default] * b.relative_degree)
+            if b.n_shape_params:
+                spec.add(f"cbf/{b.name}/shape", b.shape_default)
+        for c in self.clfs:
+            spec.add(f"clf/{c.name}/rate", [c.rate_default])
+            spec.add(f"clf/{c.name}/slack", [c.slack_weight_default])
+        self.spec = spec
+
+    # ------------------------------------------------------------------ rows
+    def constraint_rows(self, inputs: SafetyInputs, phi: dict[str, torch.Tensor]):
+        """CBF rows of all families: ``G [B,N,Mc,nu]``, ``h [B,N,Mc]`` and barrier values."""
+        x, dyn = inputs.x, self.dynamics
+        B, N, nx = x.shape
+        Gs, hs, values = [], [], {}
+        for bar in self.barriers:
+            ck = get_class_k(bar.class_k)
+            gains = phi[f"cbf/{bar.name}/alpha"]
+            shape = phi.get(f"cbf/{bar.name}/shape", x.new_zeros(B, N, 0))
+            if bar.needs_other:
+                if bar.name not in inputs.others:
+                    raise KeyError(f"SafetyInputs.others lacks {bar.name!r} (barrier family)")
+                y, mask = inputs.others[bar.name], inputs.masks[bar.name]
+                K = y.shape[2]
+                xe = x.unsqueeze(2).expand(B, N, K, nx)
+                gains, shape = gains.unsqueeze(2), shape.unsqueeze(2).expand(B, N, K, -1)
+            else:
+                y, xe = inputs.context.get(bar.name), x
+                mask = torch.ones(B, N, bar.n_values, dtype=torch.bool, device=x.device)
+                gains = gains.unsqueeze(2)  # broadcast over the family's values
+
+            alphas = [(lambda v, k=k, g=gains, c=ck: c(v, g[..., k])) for k in range(bar.relative_degree)]
+            G, h, b = cbf_rows(
+                lambda a, o, s=shape, f=bar.fn: f(a, o, s), xe, y, dyn, bar.drift,
+                bar.relative_degree, alphas,
+            )
+            Gs.append(torch.where(mask.unsqueeze(-1), G, torch.zeros_like(G)))
+            hs.append(torch.where(mask, h, torch.full_like(h, torch.inf)))
+            values[bar.name] = torch.where(mask, b.detach(), torch.full_like(b, torch.inf))
+        if not Gs:
+            return x.new_zeros(B, N, 0, dyn.control_dim), x.new_zeros(B, N, 0), values
+        return torch.cat(Gs, dim=2), torch.cat(hs, dim=2), values
+
+    # --------------------------------------------------------------- forward
+    def forward(self, inputs: SafetyInputs, phi: torch.Tensor):
+        """Controls ``u [B, N, nu]`` and :class:`SafetyInfo` for parameters ``φ [B, N, dim]``.
+
+        ``φ`` must already lie in ``(0, φ_max]`` (use ``self.spec.squash`` on network outputs).
+        """
+        p = self.spec.split(phi.to(inputs.x.dtype).expand(*inputs.x.shape[:2], -1))
+        H_u = torch.diag_embed(p["H"])
+        F_u = p["F"] - self.phi_max / 2
+        return self._solve(inputs, p, H_u, F_u, use_clfs=True)
+
+    def certify(self, inputs: SafetyInputs, u_nominal: torch.Tensor, phi: torch.Tensor | None = None):
+        """Stand-alone safety filter: ``argmin ½‖u − u_nominal‖²`` subject to every CBF.
+
+        Args:
+            u_nominal: ``[B, N, nu]`` controls of any controller.
+            phi: QP parameters (CBF gains and shapes are used); default: ``spec.default()``.
+        Returns ``(u_safe [B, N, nu], SafetyInfo)``.
+        """
+        x = inputs.x
+        if phi is None:
+            phi = self.spec.default(x.dtype).to(x.device)
+        p = self.spec.split(phi.to(x.dtype).expand(*x.shape[:2], -1))
+        eye = torch.eye(self.dynamics.control_dim, dtype=x.dtype, device=x.device)
+        return self._solve(inputs, p, eye.expand(*x.shape[:2], -1, -1), -u_nominal, use_clfs=False)
+
+    def _solve(self, inputs, p, H_u, F_u, use_clfs: bool):
+        x, dyn = inputs.x, self.dynamics
+        B, N, _ = x.shape
+        nu = dyn.control_dim
+        Gc, hc, values = self.constraint_rows(inputs, p)
+        clfs = self.clfs if use_clfs else []
+        nc, Mc = len(clfs), Gc.shape[2]
+        n = nu + nc
+        G = torch.cat([Gc, x.new_zeros(B, N, Mc, nc)], dim=-1)
+        h = hc
+        if nc:
+            rows, rhs = [], []
+            for j, clf in enumerate(clfs):
+                if clf.name not in inputs.targets:
+                    raise KeyError(f"SafetyInputs.targets lacks {clf.name!r} (CLF target)")
+                rate = p[f"clf/{clf.name}/rate"]
+                lg, r, _ = clf_rows(clf.fn, x, inputs.targets[clf.name], dyn, lambda v, a=rate: a[..., 0] * v)
+                e_col = x.new_zeros(B, N, nc)
+                e_col[..., j] = -1.0
+                rows.append(torch.cat([lg, e_col], -1))
+                rhs.append(r)
+            G = torch.cat([G, torch.stack(rows, 2)], dim=2)
+            h = torch.cat([h, torch.stack(rhs, 2)], dim=2)
+            slack_w = torch.cat([p[f"clf/{c.name}/slack"] for c in clfs], -1)
+            H = torch.diag_embed(torch.cat([H_u.diagonal(dim1=-2, dim2=-1), slack_w], -1))
+            if not torch.equal(H_u, torch.diag_embed(H_u.diagonal(dim1=-2, dim2=-1))):
+                H = H.clone()
+                H[..., :nu, :nu] = H_u
+            F = torch.cat([F_u, x.new_zeros(B, N, nc)], -1)
+        else:
+            H, F = H_u, F_u
+        lb, ub = self._bounds(inputs, x, nc)
+
+        start = time.perf_counter()
+        flat = lambda t: t.reshape(B * N, *t.shape[2:])  # noqa: E731
+        sol = solve_qp(flat(H), flat(F), flat(G), flat(h), flat(lb), flat(ub),
+                       method=self.method, validate=False)
+        z, status = sol.x, sol.status
+        unsolved = status != QPStatus.OPTIMAL
+        relaxed = torch.zeros_like(unsolved)
+        fallback = torch.zeros_like(unsolved)
+        relaxation = x.new_zeros(B * N)
+        if unsolved.any():
+            idx = unsolved.nonzero().squeeze(-1)
+            col = torch.cat([x.new_full((Mc,), -1.0), x.new_zeros(nc)]).expand(idx.numel(), -1)
+            Gr = torch.cat([flat(G)[idx], col.unsqueeze(-1)], -1)
+            Hr = torch.nn.functional.pad(flat(H)[idx], (0, 1, 0, 1))
+            Hr[:, -1, -1] = self.relax_weight
+            sol_r = solve_qp(Hr, torch.nn.functional.pad(flat(F)[idx], (0, 1)), Gr, flat(h)[idx],
+                             torch.nn.functional.pad(flat(lb)[idx], (0, 1)),
+                             torch.nn.functional.pad(flat(ub)[idx], (0, 1), value=torch.inf),
+                             method=self.method, validate=False)
+            ok = sol_r.status == QPStatus.OPTIMAL
+            u_fb = torch.maximum(torch.minimum(dyn.fallback_control(flat(x)[idx]), flat(ub)[idx, :nu]),
+                                 flat(lb)[idx, :nu])
+            u_fix = torch.where(ok.unsqueeze(-1), sol_r.x[:, :nu], u_fb)
+            z_fix = torch.cat([u_fix, torch.where(ok.unsqueeze(-1), sol_r.x[:, nu:n],
+                                                  torch.zeros_like(sol_r.x[:, nu:n]))], -1)
+            z = z.index_put((idx,), z_fix)
+            relaxed = relaxed.index_put((idx,), ok)
+            fallback = fallback.index_put((idx,), ~ok)
+            relaxation = relaxation.index_put((idx,), torch.where(ok, sol_r.x[:, -1].detach(),
+                                                                  torch.zeros_like(ok, dtype=x.dtype)))
+        solve_ms = (time.perf_counter() - start) * 1000.0
+
+        u = z[:, :nu].reshape(B, N, nu)
+        mins = [v.amin(-1) for v in values.values() if v.shape[-1]]
+        min_b = torch.stack(mins, -1).amin(-1) if mins else x.new_full((B, N), torch.inf)
+        info = SafetyInfo(
+            barrier_values=values,
+            min_barrier=min_b,
+            status=status.reshape(B, N),
+            infeasible=(status == QPStatus.INFEASIBLE).reshape(B, N),
+            relaxed=relaxed.reshape(B, N),
+            relaxation=relaxation.reshape(B, N),
+            fallback=fallback.reshape(B, N),
+            clf_slack=z[:, nu:n].detach().reshape(B, N, nc),
+            solve_ms=solve_ms,
+        )
+        return u, info
+
+    def _bounds(self, inputs: SafetyInputs, x: torch.Tensor, nc: int):
+        B, N, _ = x.shape
+        lo, hi = self.dynamics.control_bounds()
+        lb = (inputs.u_lb if inputs.u_lb is not None else lo).to(x).expand(B, N, -1)
+        ub = (inputs.u_ub if inputs.u_ub is not None else hi).to(x).expand(B, N, -1)
+        inf = x.new_full((B, N, nc), torch.inf)
+        return torch.cat([lb, -inf], -1), torch.cat([ub, inf], -1)

@@ -1,0 +1,85 @@
+"""``hmarl verify-install``: what is installed, and does the core work on this machine."""
+
+from __future__ import annotations
+
+import importlib
+import platform
+from importlib import metadata
+
+from rich.console import Console
+from rich.table import Table
+
+OPTIONAL = {
+    "cvxpy": "test extra: reference QP solver",
+    "clarabel": "test extra: reference QP solver",
+    "qpth": "bench extra: compared in `hmarl bench qp`",
+    "cvxpylayers": "bench extra: compared in `hmarl bench qp`",
+    "proxsuite": "bench extra: compared in `hmarl bench qp`",
+    "matplotlib": "plots and trajectory pictures",
+    "metadrive": "metadrive extra: driving suite",
+    "ray": "ray extra: distributed rollouts",
+}
+
+
+def _version(dist: str) -> str | None:
+    try:
+        return metadata.version(dist)
+    except metadata.PackageNotFoundError:
+        return None
+
+
+def _check_qp() -> str:
+    import torch
+
+    from .qp import solve_qp
+
+    # min ½‖a‖² − a₀ − a₁  s.t. a₀ + a₁ ≤ 1  ->  a = (½, ½), λ = ½
+    H = torch.eye(2, dtype=torch.float64)
+    F = -torch.ones(2, dtype=torch.float64)
+    sol = solve_qp(H, F, torch.ones(1, 2, dtype=torch.float64), torch.ones(1, dtype=torch.float64))
+    err = float((sol.x - 0.5).abs().max() + (sol.lam - 0.5).abs().max())
+    if err > 1e-12:
+        raise RuntimeError(f"QP solve off by {err:.1e}")
+    return "exact on a known problem"
+
+
+def _check_safety() -> str:
+    import torch
+
+    from .examples.safety_filter import two_agent_head_on
+
+    layer, inputs, u_nom = two_agent_head_on()
+    u, info = layer.certify(inputs, u_nom)
+    if not torch.isfinite(u).all() or bool(info.infeasible.any()):
+        raise RuntimeError("safety filter returned an unusable control")
+    return "certify() filters a head-on approach"
+
+
+def verify_install() -> bool:
+    """Print a table of versions and self-checks; return True when the core works."""
+    console = Console()
+    table = Table(title="hmarl-cbf installation")
+    table.add_column("component")
+    table.add_column("status")
+    table.add_column("detail")
+    ok = True
+    table.add_row("python", "ok", platform.python_version())
+    for dist in ("hmarl-cbf", "torch", "numpy", "pyyaml", "rich"):
+        v = _version(dist)
+        ok &= v is not None
+        table.add_row(dist, "ok" if v else "MISSING", v or "pip install -e .")
+    for name, check in (("qp solver", _check_qp), ("safety layer", _check_safety)):
+        try:
+            table.add_row(name, "ok", check())
+        except Exception as err:  # noqa: BLE001 - reported, not raised
+            ok = False
+            table.add_row(name, "FAILED", str(err))
+    for mod, purpose in OPTIONAL.items():
+        try:
+            importlib.import_module(mod)
+            table.add_row(mod, "ok", f"{_version(mod) or '?'} ({purpose})")
+        except Exception:  # noqa: BLE001 - optional
+            table.add_row(mod, "not installed", purpose)
+    console.print(table)
+    console.print("[green]core OK[/green]" if ok else "[red]core BROKEN[/red]")
+    return ok

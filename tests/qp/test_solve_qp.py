@@ -1,0 +1,202 @@
+"""Accuracy, gradients, infeasibility and input checking of ``hmarl_cbf.qp.solve_qp``."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from hmarl_cbf.qp import QPInputError, QPStatus, solve_qp
+from hmarl_cbf.qp.reference import solve_reference
+
+METHODS = ["enumerate", "interior_point"]
+
+
+def random_qps(B, n, m, seed, dtype=torch.float64, degenerate=False):
+    """Random strictly convex QPs with box bounds; ``degenerate`` adds hard cases."""
+    g = torch.Generator().manual_seed(seed)
+    A = torch.randn(B, n, n, generator=g, dtype=dtype)
+    H = A @ A.transpose(1, 2) + 0.1 * torch.eye(n, dtype=dtype)
+    F = 2.0 * torch.randn(B, n, generator=g, dtype=dtype)
+    G = torch.randn(B, m, n, generator=g, dtype=dtype)
+    h = 0.5 * torch.randn(B, m, generator=g, dtype=dtype) + 0.6
+    if degenerate:
+        third = B // 3
+        G[:third, 1] = G[:third, 0]  # duplicate constraints
+        h[:third, 1] = h[:third, 0]
+        G[third : 2 * third, 1] = G[third : 2 * third, 0] + 1e-7 * torch.randn(
+            third, n, generator=g, dtype=dtype
+        )  # nearly parallel rows
+        F[2 * third :] = 50.0 * F[2 * third :]  # optimum pushed onto the bounds
+    return H, F, G, h
+
+
+def assert_matches_reference(H, F, G, h, lb, ub, sol, rtol=1e-6):
+    n_checked = 0
+    for i in range(H.shape[0]):
+        status, x_ref = solve_reference(H[i], F[i], G[i], h[i], lb, ub)
+        if status == "infeasible":
+            assert sol.status[i] == QPStatus.INFEASIBLE, f"problem {i}: missed infeasibility"
+            continue
+        assert status == "optimal"
+        assert sol.status[i] == QPStatus.OPTIMAL, f"problem {i}: status {int(sol.status[i])}"
+        err = np.abs(sol.x[i].detach().numpy() - x_ref).max()
+        assert err <= rtol * (1.0 + np.abs(x_ref).max()), f"problem {i}: error {err:.2e}"
+        n_checked += 1
+    return n_checked
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("n,m", [(2, 8), (3, 6), (4, 8)])
+def test_matches_reference_solver(method, n, m):
+    H, F, G, h = random_qps(400, n, m, seed=n * 100 + m)
+    sol = solve_qp(H, F, G, h, lb=-1.0, ub=1.0, method=method)
+    assert assert_matches_reference(H, F, G, h, -1.0, 1.0, sol) > 100
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_degenerate_instances(method):
+    H, F, G, h = random_qps(600, 2, 8, seed=7, degenerate=True)
+    sol = solve_qp(H, F, G, h, lb=-1.0, ub=1.0, method=method)
+    assert assert_matches_reference(H, F, G, h, -1.0, 1.0, sol) > 200
+    assert torch.isfinite(sol.x).all()
+
+
+def test_methods_agree_to_machine_precision():
+    H, F, G, h = random_qps(2000, 2, 12, seed=3)
+    a = solve_qp(H, F, G, h, lb=-1.0, ub=1.0, method="enumerate")
+    b = solve_qp(H, F, G, h, lb=-1.0, ub=1.0, method="interior_point")
+    both = (a.status == 0) & (b.status == 0)
+    assert both.sum() > 1000
+    assert (a.status == b.status).all()
+    assert (a.x[both] - b.x[both]).abs().max() < 1e-10
+    assert (a.active[both] == b.active[both]).float().mean() > 0.999
+
+
+def test_kkt_conditions_hold():
+    H, F, G, h = random_qps(500, 2, 8, seed=11)
+    sol = solve_qp(H, F, G, h, lb=-1.0, ub=1.0)
+    ok = sol.optimal
+    x, lam = sol.x[ok], sol.lam[ok]
+    stat = (H[ok] @ x.unsqueeze(-1)).squeeze(-1) + F[ok]
+    stat = stat + (G[ok].transpose(1, 2) @ lam.unsqueeze(-1)).squeeze(-1)
+    stat = stat + sol.lam_ub[ok] - sol.lam_lb[ok]
+    assert stat.abs().max() < 1e-9
+    slack = h[ok] - (G[ok] @ x.unsqueeze(-1)).squeeze(-1)
+    assert slack.min() > -1e-9 and (lam * slack).abs().max() < 1e-9 and lam.min() >= 0
+
+
+@pytest.mark.parametrize("method,n", [("enumerate", 2), ("enumerate", 3), ("interior_point", 3)])
+def test_gradcheck_all_inputs(method, n):
+    H, F, G, h = random_qps(4, n, 4, seed=5)
+    lb = -torch.ones(4, n, dtype=torch.float64)
+    ub = torch.ones(4, n, dtype=torch.float64)
+    sol = solve_qp(H, F, G, h, lb=lb, ub=ub, method=method)
+    keep = sol.optimal
+    args = [t[keep].clone().requires_grad_(True) for t in (H, F, G, h, lb, ub)]
+
+    def fn(H, F, G, h, lb, ub):
+        return solve_qp(H, F, G, h, lb=lb, ub=ub, method=method).x
+
+    assert torch.autograd.gradcheck(fn, args, eps=1e-6, atol=1e-5, rtol=1e-4)
+
+
+def test_shared_parameter_gets_summed_gradient():
+    H, F, G, h = random_qps(32, 2, 4, seed=9)
+    h_shared = torch.full((4,), 0.3, dtype=torch.float64, requires_grad=True)
+    sol = solve_qp(H, F, G, h_shared, lb=-1.0, ub=1.0)
+    sol.x.sum().backward()
+    h_batch = h_shared.detach().expand(32, 4).clone().requires_grad_(True)
+    solve_qp(H, F, G, h_batch, lb=-1.0, ub=1.0).x.sum().backward()
+    assert torch.allclose(h_shared.grad, h_batch.grad.sum(0))
+
+
+def test_float32_inputs_are_solved_exactly_and_returned_as_float32():
+    H, F, G, h = random_qps(300, 2, 8, seed=13, dtype=torch.float32)
+    sol = solve_qp(H, F, G, h, lb=-1.0, ub=1.0)
+    assert sol.x.dtype == torch.float32
+    ref = solve_qp(H.double(), F.double(), G.double(), h.double(), lb=-1.0, ub=1.0)
+    assert (sol.status == ref.status).all()
+    assert (sol.x.double() - ref.x)[ref.optimal].abs().max() < 1e-6
+
+
+def test_infeasible_problems_are_reported_and_isolated():
+    H, F, G, h = random_qps(64, 2, 6, seed=17)
+    G[::2, 0] = torch.tensor([1.0, 0.0], dtype=torch.float64)
+    G[::2, 1] = torch.tensor([-1.0, 0.0], dtype=torch.float64)
+    h[::2, 0], h[::2, 1] = -0.5, -0.5  # x0 <= -0.5 and x0 >= 0.5
+    for method in METHODS:
+        Hr, Fr, Gr, hr = (t.clone().requires_grad_(True) for t in (H, F, G, h))
+        sol = solve_qp(Hr, Fr, Gr, hr, lb=-1.0, ub=1.0, method=method)
+        assert (sol.status[::2] == QPStatus.INFEASIBLE).all()
+        assert torch.isfinite(sol.x).all() and (sol.x.abs() <= 1.0).all()
+        sol.x.sum().backward()
+        for t in (Hr, Fr, Gr, hr):
+            assert torch.isfinite(t.grad).all()
+            assert (t.grad[::2] == 0).all()
+        # the feasible half is solved exactly as if alone in its batch
+        alone = solve_qp(H[1::2], F[1::2], G[1::2], h[1::2], lb=-1.0, ub=1.0, method=method)
+        assert (alone.status == sol.status[1::2]).all()
+        assert torch.equal(alone.x, sol.x[1::2].detach()) or (
+            (alone.x - sol.x[1::2]).abs().max() < 1e-12
+        )
+
+
+def test_bounds_conflicting_with_rows_are_infeasible():
+    H = torch.eye(2, dtype=torch.float64).expand(3, 2, 2)
+    F = torch.zeros(3, 2, dtype=torch.float64)
+    G = torch.tensor([[[1.0, 0.0]]], dtype=torch.float64).expand(3, 1, 2)
+    h = torch.tensor([[-2.0], [-0.5], [0.5]], dtype=torch.float64)
+    sol = solve_qp(H, F, G, h, lb=-1.0, ub=1.0)
+    assert sol.status.tolist() == [QPStatus.INFEASIBLE, QPStatus.OPTIMAL, QPStatus.OPTIMAL]
+    assert torch.allclose(sol.x[1], torch.tensor([-0.5, 0.0], dtype=torch.float64))
+    assert torch.allclose(sol.lam[1], torch.tensor([0.5], dtype=torch.float64))
+
+
+def test_inf_rows_and_unbounded_variables():
+    H = torch.eye(2, dtype=torch.float64)
+    F = torch.tensor([-5.0, -5.0], dtype=torch.float64)
+    G = torch.tensor([[1.0, 0.0], [0.0, 1.0]], dtype=torch.float64)
+    h = torch.tensor([torch.inf, 2.0], dtype=torch.float64)
+    sol = solve_qp(H, F, G, h, lb=torch.tensor([-torch.inf, -1.0], dtype=torch.float64))
+    assert sol.status == QPStatus.OPTIMAL
+    assert torch.allclose(sol.x, torch.tensor([5.0, 2.0], dtype=torch.float64))
+
+
+@pytest.mark.parametrize(
+    "mutate, message",
+    [
+        (lambda a: a.update(H=-a["H"]), "positive definite"),
+        (lambda a: a.update(F=a["F"] * torch.nan), "NaN"),
+        (lambda a: a.update(G=a["G"][..., :1]), "G must be"),
+        (lambda a: a.update(h=a["h"][:, :2]), "expected"),
+        (lambda a: a.update(F=a["F"][:3]), "broadcast"),
+        (lambda a: a.update(h=a["h"].float()), "dtype"),
+        (lambda a: a.update(H=a["H"][:, :, :1]), "H must be"),
+    ],
+)
+def test_bad_inputs_raise_clear_errors(mutate, message):
+    H, F, G, h = random_qps(4, 2, 3, seed=1)
+    args = dict(H=H, F=F, G=G, h=h)
+    mutate(args)
+    with pytest.raises(QPInputError, match=message):
+        solve_qp(args["H"], args["F"], args["G"], args["h"], lb=-1.0, ub=1.0)
+
+
+def test_bad_data_inside_rollouts_gives_numerical_status_not_nan():
+    H, F, G, h = random_qps(8, 2, 3, seed=2)
+    F[0] = torch.nan
+    H[1] = -H[1]
+    sol = solve_qp(H, F, G, h, lb=-1.0, ub=1.0, validate=False)
+    assert sol.status[:2].tolist() == [QPStatus.NUMERICAL, QPStatus.NUMERICAL]
+    assert torch.isfinite(sol.x).all()
+    good = solve_qp(H[2:], F[2:], G[2:], h[2:], lb=-1.0, ub=1.0)
+    assert (good.x - sol.x[2:]).abs().max() < 1e-12
+
+
+def test_leading_batch_dims_and_device_dtype_preserved():
+    H, F, G, h = random_qps(12, 2, 4, seed=4)
+    sol = solve_qp(H.view(3, 4, 2, 2), F.view(3, 4, 2), G.view(3, 4, 4, 2), h.view(3, 4, 4))
+    assert sol.x.shape == (3, 4, 2) and sol.status.shape == (3, 4) and sol.lam.shape == (3, 4, 4)
+    flat = solve_qp(H, F, G, h)
+    assert torch.allclose(sol.x.reshape(12, 2), flat.x)
