@@ -3,7 +3,8 @@
 Layout (paper eq. ``QP_CBF``): ``H`` diagonal (``nu``), ``F`` (``nu``), then per barrier family
 its class-K gains (one per relative-degree order) and shape parameters, then per CLF its rate
 ``φ_v`` and slack weight ``φ_e``. A policy outputs unconstrained values ``raw``; the layer uses
-``φ = φ_max · sigmoid(raw)``, so every parameter lies in ``(0, φ_max)`` whatever the network says.
+``φ = φ_min + (φ_max − φ_min) · sigmoid(raw)`` with ``φ_min = 1e-4 φ_max``, so every parameter
+lies in ``[φ_min, φ_max] ⊂ (0, φ_max]`` whatever the network says (even for saturated outputs).
 """
 
 from __future__ import annotations
@@ -55,11 +56,16 @@ class QPParameterSpec:
         """Default ``φ [dim]``."""
         return torch.tensor([v for _, _, d in self.entries for v in d], dtype=dtype)
 
+    @property
+    def phi_min(self) -> float:
+        """Smallest value :meth:`squash` returns (strictly positive)."""
+        return 1e-4 * self.phi_max
+
     def squash(self, raw: torch.Tensor) -> torch.Tensor:
-        """Unconstrained ``raw [..., dim]`` -> ``φ ∈ (0, φ_max)``."""
-        return self.phi_max * torch.sigmoid(raw)
+        """Unconstrained ``raw [..., dim]`` -> ``φ ∈ [φ_min, φ_max]``."""
+        return self.phi_min + (self.phi_max - self.phi_min) * torch.sigmoid(raw)
 
     def unsquash(self, phi: torch.Tensor) -> torch.Tensor:
         """Inverse of :meth:`squash` (e.g. to initialise a policy at the defaults)."""
-        p = (phi / self.phi_max).clamp(1e-6, 1 - 1e-6)
+        p = ((phi - self.phi_min) / (self.phi_max - self.phi_min)).clamp(1e-9, 1 - 1e-9)
         return torch.log(p) - torch.log1p(-p)

@@ -1,0 +1,240 @@
+"""Dynamics, (HO)CBF rows, CLFs and the SafetyLayer's guarantees and infeasibility policy."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from hmarl_cbf.examples.safety_filter import others_of, simulate
+from hmarl_cbf.qp import QPStatus
+from hmarl_cbf.safety import (
+    DoubleIntegrator,
+    FrenetBicycle,
+    SafetyInputs,
+    SafetyLayer,
+    UnicycleBicycle,
+    agent_distance,
+    circle_obstacle,
+    corridor,
+    frenet_agent_distance,
+    state_tracking,
+)
+from hmarl_cbf.safety.class_k import linear
+from hmarl_cbf.safety.lie import cbf_rows
+
+D64 = torch.float64
+
+
+def test_double_integrator_matches_dgppo_update():
+    dyn = DoubleIntegrator()
+    x = torch.tensor([[0.3, 0.4, 0.1, -0.2]], dtype=D64)
+    u = torch.tensor([[0.5, -1.0]], dtype=D64)
+    dt = 0.03
+    expected = x + dt * torch.tensor([[0.1, -0.2, 10 * 0.5, 10 * -1.0]], dtype=D64)
+    assert torch.allclose(x + dt * dyn.xdot(x, u), expected)
+
+
+def test_unicycle_bicycle_matches_dgppo_update():
+    dyn = UnicycleBicycle()
+    th, v = 0.7, 0.3
+    x = torch.tensor([[0.2, 0.5, math.cos(th), math.sin(th), v]], dtype=D64)
+    u = torch.tensor([[0.4, -0.5]], dtype=D64)
+    xdot = dyn.xdot(x, u)[0]
+    th_dot = 10 * v * 0.4
+    expected = [v * math.cos(th), v * math.sin(th), -math.sin(th) * th_dot, math.cos(th) * th_dot, -5.0]
+    assert torch.allclose(xdot, torch.tensor(expected, dtype=D64))
+
+
+def test_frenet_bicycle_matches_paper_equation():
+    dyn = FrenetBicycle(wheelbase=2.5)
+    p, d, psi, v, kappa = 3.0, 0.4, 0.1, 8.0, 0.02
+    x = torch.tensor([[p, d, psi, v, kappa]], dtype=D64)
+    delta, a = 0.05, 1.5
+    u = torch.tensor([[math.tan(delta), a]], dtype=D64)
+    p_dot = v * math.cos(psi) / (1 - d * kappa)
+    expected = [p_dot, v * math.sin(psi), v / 2.5 * math.tan(delta) - kappa * p_dot, a, 0.0]
+    assert torch.allclose(dyn.xdot(x, u)[0], torch.tensor(expected, dtype=D64))
+    assert torch.allclose(FrenetBicycle.steering_angle(u), torch.tensor([delta], dtype=D64))
+
+
+def test_hocbf_rows_match_hand_derivation_for_double_integrator():
+    dyn = DoubleIntegrator(accel_gain=10.0)
+    bar = agent_distance("agents", min_distance=0.1, margin_scale=0.0)
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(50, 4, generator=g, dtype=D64)
+    y = torch.randn(50, 4, generator=g, dtype=D64)
+    a1, a2 = 2.0, 3.0
+    G, h, b = cbf_rows(lambda a, o: bar.fn(a, o, torch.zeros(50, 1, dtype=D64)), x, y, dyn, bar.drift, 2,
+                       [lambda v: linear(v, a1), lambda v: linear(v, a2)])
+    dp, dv = x[:, :2] - y[:, :2], x[:, 2:] - y[:, 2:]
+    b_ref = (dp * dp).sum(-1) - 0.01
+    bdot = 2 * (dp * dv).sum(-1)
+    psi1 = bdot + a1 * b_ref
+    lf_psi1 = 2 * (dv * dv).sum(-1) + a1 * bdot
+    assert torch.allclose(b, b_ref)
+    assert torch.allclose(G, -2 * 10.0 * dp)
+    assert torch.allclose(h, lf_psi1 + a2 * psi1)
+
+
+def test_frenet_agent_barrier_matches_paper_cbf_constraint():
+    dyn = FrenetBicycle()
+    bar = frenet_agent_distance("vehicles", base_radius=5.0)
+    x = torch.tensor([[0.0, 0.3, 0.05, 10.0, 0.01]], dtype=D64)
+    y = torch.tensor([[12.0, 3.5, 8.0, 0.2]], dtype=D64)  # neighbour p, d, ṗ, ḋ
+    phi_r, alpha = 0.4, 1.5
+    shape = torch.tensor([[phi_r]], dtype=D64)
+    G, h, b = cbf_rows(lambda a, o: bar.fn(a, o, shape), x, y, dyn, bar.drift, 1,
+                       [lambda v: linear(v, alpha)])
+    p, d, psi, v, kappa = x[0].tolist()
+    pj, dj, pj_dot, dj_dot = y[0].tolist()
+    r = 5.0 + phi_r * v
+    lf = 2 * (p - pj) * (v * math.cos(psi) / (1 - d * kappa) - pj_dot) + 2 * (d - dj) * (
+        v * math.sin(psi) - dj_dot)
+    lg_a = -2 * r * phi_r  # d/dt of −r(v)² through v̇ = a
+    bval = (p - pj) ** 2 + (d - dj) ** 2 - r**2
+    assert math.isclose(b.item(), bval, rel_tol=1e-12)
+    assert torch.allclose(G, torch.tensor([[0.0, -lg_a]], dtype=D64))
+    assert math.isclose(h.item(), lf + alpha * bval, rel_tol=1e-12)
+
+
+def _lidar_like_layer():
+    dyn = DoubleIntegrator()
+    barriers = [
+        agent_distance("agents", min_distance=0.1, alpha_default=3.0),
+        circle_obstacle("obstacles", agent_radius=0.05, alpha_default=3.0),
+        corridor("arena_x", index=0, lower=0.0, upper=1.5),
+        corridor("arena_y", index=1, lower=0.0, upper=1.5),
+    ]
+    return SafetyLayer(dyn, barriers, [state_tracking("velocity", (2, 3))], phi_max=10.0)
+
+
+def _random_inputs(B, N, seed, dtype=D64):
+    g = torch.Generator().manual_seed(seed)
+    pos = 0.2 + 1.1 * torch.rand(B, N, 2, generator=g, dtype=dtype)
+    vel = 0.3 * torch.randn(B, N, 2, generator=g, dtype=dtype)
+    x = torch.cat([pos, vel], -1)
+    others, mask = others_of(x)
+    obst = torch.cat([0.2 + 1.1 * torch.rand(B, N, 2, 2, generator=g, dtype=dtype),
+                      torch.full((B, N, 2, 1), 0.05, dtype=dtype)], -1)
+    target = 0.5 * torch.randn(B, N, 2, generator=g, dtype=dtype)
+    return SafetyInputs(x=x, others={"agents": others, "obstacles": obst},
+                        masks={"agents": mask, "obstacles": torch.ones(B, N, 2, dtype=torch.bool)},
+                        targets={"velocity": target})
+
+
+def test_controls_satisfy_every_cbf_row_when_feasible():
+    layer = _lidar_like_layer()
+    inputs = _random_inputs(32, 5, seed=1)
+    raw = 3.0 * torch.randn(32, 5, layer.spec.dim, generator=torch.Generator().manual_seed(2), dtype=D64)
+    phi = layer.spec.squash(raw)
+    u, info = layer(inputs, phi)
+    assert torch.isfinite(u).all() and u.shape == (32, 5, 2)
+    assert (u.abs() <= 1.0 + 1e-9).all()
+    G, h, _ = layer.constraint_rows(inputs, layer.spec.split(phi))
+    resid = (G @ u.unsqueeze(-1)).squeeze(-1) - h  # must be ≤ 0
+    ok = info.status == QPStatus.OPTIMAL
+    assert ok.float().mean() > 0.5
+    assert resid[ok].max() < 1e-7
+    # infeasible agents were relaxed: violation bounded by the relaxation σ
+    bad = ~ok
+    if bad.any():
+        assert info.relaxed[bad].all()
+        assert (resid[bad] <= info.relaxation[bad].unsqueeze(-1) + 1e-6).all()
+
+
+def test_parameters_stay_in_range_and_gradients_reach_them():
+    layer = _lidar_like_layer()
+    inputs = _random_inputs(8, 4, seed=3)
+    raw = torch.tensor([-1e4, 1e4, 0.0], dtype=D64).repeat(layer.spec.dim)[: layer.spec.dim]
+    phi_extreme = layer.spec.squash(raw)
+    assert (phi_extreme > 0).all() and (phi_extreme <= layer.spec.phi_max).all()
+    raw = torch.zeros(8, 4, layer.spec.dim, dtype=D64, requires_grad=True)
+    u, info = layer(inputs, layer.spec.squash(raw))
+    (u * torch.randn_like(u)).sum().backward()
+    assert torch.isfinite(raw.grad).all()
+    assert raw.grad.abs().sum() > 0
+    names = layer.spec.slices()
+    assert raw.grad[..., names["H"]].abs().sum() > 0
+
+
+def test_default_parameters_round_trip_through_squash():
+    layer = _lidar_like_layer()
+    phi = layer.spec.default(D64)
+    assert torch.allclose(layer.spec.squash(layer.spec.unsquash(phi)), phi, atol=1e-9)
+    with pytest.raises(ValueError, match="expected"):
+        layer.spec.split(torch.zeros(3))
+
+
+def test_certify_keeps_safe_nominal_controls_and_filters_unsafe_ones():
+    layer = SafetyLayer(DoubleIntegrator(), [agent_distance("agents", min_distance=0.1)])
+    # far apart: the nominal control is already safe and must come back unchanged
+    x = torch.tensor([[[0.0, 0.0, 0.0, 0.0], [1.0, 1.0, 0.0, 0.0]]], dtype=D64)
+    others, mask = others_of(x)
+    inputs = SafetyInputs(x=x, others={"agents": others}, masks={"agents": mask})
+    u_nom = torch.tensor([[[-0.3, 0.2], [0.1, 0.5]]], dtype=D64)  # moving apart
+    u, info = layer.certify(inputs, u_nom)
+    assert torch.allclose(u, u_nom, atol=1e-12)
+    # closing head-on (inside the HOCBF's safe set ψ₁ ≥ 0): the filter must brake both
+    layer = SafetyLayer(DoubleIntegrator(), [agent_distance("agents", 0.1, alpha_default=10.0)])
+    x = torch.tensor([[[0.0, 0.0, 0.4, 0.0], [0.3, 0.0, -0.4, 0.0]]], dtype=D64)
+    others, mask = others_of(x)
+    inputs = SafetyInputs(x=x, others={"agents": others}, masks={"agents": mask})
+    u, info = layer.certify(inputs, torch.zeros(1, 2, 2, dtype=D64))
+    assert u[0, 0, 0] < -0.05 and u[0, 1, 0] > 0.05 and not info.infeasible.any()
+
+
+def test_infeasible_qp_is_relaxed_and_nan_features_fall_back():
+    layer = SafetyLayer(DoubleIntegrator(u_max=0.01), [agent_distance("agents", min_distance=0.1)])
+    # two agents closing too fast for the tiny control bound: no control satisfies the HOCBF
+    # (2s² − 4ds + b < −|L_g ψ₁| u_max with distance d = 1, closing speed s = 1)
+    x = torch.tensor([[[0.0, 0.0, 0.5, 0.0], [1.0, 0.0, -0.5, 0.0], [3.0, 3.0, 0.0, 0.0]]], dtype=D64)
+    x = x.repeat(2, 1, 1)
+    x[1, 2, 0] = torch.nan  # a broken sensor reading for one agent
+    others, mask = others_of(x)
+    others[1] = others[0]  # the others see the clean data
+    inputs = SafetyInputs(x=x, others={"agents": others}, masks={"agents": mask})
+    u, info = layer.certify(inputs, torch.zeros(2, 3, 2, dtype=D64))
+    assert torch.isfinite(u).all() and (u.abs() <= 0.01 + 1e-12).all()
+    assert info.infeasible[0, :2].all() and info.relaxed[0, :2].all()
+    assert (info.relaxation[0, :2] > 0).all()
+    assert info.fallback[1, 2] and not info.fallback[0].any()
+    assert info.status[1, 2] == QPStatus.NUMERICAL
+    # the relaxed control still brakes as hard as allowed
+    assert torch.allclose(u[0, 0, 0], torch.tensor(-0.01, dtype=D64))
+    s = info.summary()
+    assert s["qp_infeasible_rate"] > 0 and s["qp_fallback_rate"] > 0 and math.isfinite(s["min_barrier"])
+
+
+def test_clf_drives_the_state_towards_the_target():
+    layer = SafetyLayer(DoubleIntegrator(), [], [state_tracking("velocity", (2, 3), rate_default=5.0,
+                                                                 slack_weight_default=10.0)])
+    x = torch.tensor([[[0.5, 0.5, 0.0, 0.0]]], dtype=D64)
+    target = torch.tensor([[[0.3, -0.2]]], dtype=D64)
+    inputs = SafetyInputs(x=x, targets={"velocity": target})
+    for _ in range(60):
+        u, info = layer(inputs, layer.spec.default(D64))
+        x = x + 0.03 * layer.dynamics.xdot(x, u)
+        inputs = SafetyInputs(x=x, targets={"velocity": target})
+    assert (x[0, 0, 2:] - target[0, 0]).norm() < 0.02
+
+
+def test_missing_features_raise_clear_errors():
+    layer = _lidar_like_layer()
+    inputs = _random_inputs(2, 3, seed=0)
+    del inputs.others["obstacles"]
+    with pytest.raises(KeyError, match="obstacles"):
+        layer(inputs, layer.spec.default(D64))
+    with pytest.raises(ValueError, match="unique"):
+        SafetyLayer(DoubleIntegrator(), [agent_distance("a", 0.1), agent_distance("a", 0.1)])
+
+
+def test_float32_and_closed_loop_safety_of_the_filter_example():
+    result = simulate(n_agents=4, steps=80, filtered=True)
+    assert not result["collided"] and result["qp_fallback_count"] == 0
+    assert simulate(n_agents=4, steps=80, filtered=False)["collided"]
+    layer = _lidar_like_layer()
+    inputs = _random_inputs(4, 3, seed=5, dtype=torch.float32)
+    u, _ = layer(inputs, layer.spec.default(torch.float32))
+    assert u.dtype == torch.float32 and torch.isfinite(u).all()
