@@ -31,6 +31,7 @@ import os
 import platform
 import statistics
 import time
+import warnings
 from collections.abc import Callable, Iterable, Sequence
 from importlib import metadata
 from typing import Any
@@ -46,8 +47,8 @@ DEFAULT_MS: tuple[int, ...] = (8, 16)
 DEFAULT_DTYPES: tuple[str, ...] = ("float64", "float32")
 QUICK_CONFIG: dict[str, tuple[int, ...]] = {"batches": (1024,), "ns": (2,), "ms": (8,)}
 
-#: A configuration is skipped when one call is predicted (from the per-instance time measured
-#: at a smaller batch of the same configuration) to take longer than this.
+#: A competitor's configuration is skipped when one call is predicted (from the per-instance
+#: time measured at a smaller batch of the same configuration) to take longer than this.
 CALL_BUDGET_S = 8.0
 #: Wall time allowed for the timed repeats of one (configuration, solver, mode); the number of
 #: repeats is reduced (down to 1) to fit it.
@@ -329,7 +330,9 @@ def _solve_cvxpylayers(H: Tensor, F: Tensor, G: Tensor, h: Tensor, lb: Tensor, u
     Gf, hf = stack_box(G, h, lb, ub)
     layer = _cvxpy_layer(H.shape[-1], Gf.shape[1])
     L = torch.linalg.cholesky(H)
-    (x,) = layer(L, F, Gf, hf, solver_args={"solve_method": "Clarabel"})
+    with warnings.catch_warnings():  # numpy-2 "__array__ ... copy keyword" noise from diffcp
+        warnings.simplefilter("ignore", DeprecationWarning)
+        (x,) = layer(L, F, Gf, hf, solver_args={"solve_method": "Clarabel"})
     return x.to(H.dtype), None, ""
 
 
@@ -421,7 +424,8 @@ def _measure(solver: str, mode: str, wl: dict, ref: dict, repeats: int,
                            "raised": False, "error": None, "feasible_only": False,
                            "skipped": None}
     key = (solver, mode, wl["n"], wl["m"], wl["dtype"])
-    if key in per_instance_s:
+    rec["load1"] = os.getloadavg()[0]  # a busy machine (other processes) skews the timings
+    if key in per_instance_s and solver != "hmarl":  # hmarl is the baseline: never skipped
         predicted = per_instance_s[key] * wl["batch"]
         if predicted > CALL_BUDGET_S:
             rec["skipped"] = (f"one call predicted to take {predicted:.0f} s "

@@ -18,6 +18,7 @@ from math import comb
 
 import torch
 
+from .kkt import solve_active_set
 from .status import QPStatus
 
 #: Candidates whose reduced system has (normalised) pivots below this are singular.
@@ -73,14 +74,14 @@ def _reduced_solve(P_SS: torch.Tensor, r_S: torch.Tensor):
     return y * scale, ok
 
 
-def _candidates(k, M, P, r, a0, W, device):
-    """Multipliers, validity and points of all ``k``-row active sets.
+def _candidates(k, M, P, r, a0, W, device, points: bool = True):
+    """Multipliers, validity and (if ``points``) points of all ``k``-row active sets.
 
-    Returns ``lam [b,C,k]``, ``ok [b,C]`` (nonsingular), ``a [b,C,n]`` and ``r_S [b,C,k]``.
+    Returns ``lam [b,C,k]``, ``ok [b,C]`` (nonsingular), ``a [b,C,n]`` (or None) and ``r_S [b,C,k]``.
     """
     if k == 1:
         lam, ok = _reduced_solve(P.diagonal(dim1=1, dim2=2).unsqueeze(-1).unsqueeze(-1), r.unsqueeze(-1))
-        return lam, ok, a0.unsqueeze(1) - lam * W, r.unsqueeze(-1)
+        return lam, ok, (a0.unsqueeze(1) - lam * W) if points else None, r.unsqueeze(-1)
     S = subsets(M, k, device)
     if k == 2:
         i, j = S[:, 0], S[:, 1]
@@ -93,24 +94,107 @@ def _candidates(k, M, P, r, a0, W, device):
         inv_det = 1.0 / torch.where(ok, det, torch.ones_like(det))
         r1, r2 = r.index_select(1, i), r.index_select(1, j)
         l1, l2 = (pd * r1 - pb * r2) * inv_det, (pa * r2 - pb * r1) * inv_det
+        if not points:
+            return torch.stack([l1, l2], -1), ok, None, torch.stack([r1, r2], -1)
         a = a0.unsqueeze(1) - l1.unsqueeze(-1) * W.index_select(1, i)
         a = a - l2.unsqueeze(-1) * W.index_select(1, j)
         return torch.stack([l1, l2], -1), ok, a, torch.stack([r1, r2], -1)
     r_S = r[:, S]
     lam, ok = _reduced_solve(P[:, S.unsqueeze(-1), S.unsqueeze(-2)], r_S)
-    a = a0.unsqueeze(1) - (lam.unsqueeze(-1) * W[:, S]).sum(-2)
+    a = a0.unsqueeze(1) - (lam.unsqueeze(-1) * W[:, S]).sum(-2) if points else None
     return lam, ok, a, r_S
 
 
-def _solve_chunk(H, F, G, h, tol):
-    b, M, n = G.shape
+def _factor(H, F, G, h):
+    """``a₀ = −H⁻¹F``, ``W = ḠH⁻¹``, ``P = ḠH⁻¹Ḡᵀ``, ``r = Ḡa₀ − h̄`` and the free cost ``½Fᵀa₀``."""
     L, _ = torch.linalg.cholesky_ex(H)
     Hinv = torch.cholesky_inverse(L)
     a0 = -(Hinv @ F.unsqueeze(-1)).squeeze(-1)
     W = G @ Hinv
     P = W @ G.transpose(1, 2)
     r = (G @ a0.unsqueeze(-1)).squeeze(-1) - h
-    obj0 = 0.5 * (F * a0).sum(-1)
+    return a0, W, P, r, 0.5 * (F * a0).sum(-1)
+
+
+def _select(best_obj, best, k, obj, sel, maximize: bool):
+    """Fold the candidates of size ``k`` into the running best ``(k, index)`` (in place)."""
+    if maximize:
+        c, cidx = torch.where(sel, obj, -torch.inf).max(-1)
+        better = c > best_obj
+    else:
+        c, cidx = torch.where(sel, obj, torch.inf).min(-1)
+        better = c < best_obj
+    best_obj.copy_(torch.where(better, c, best_obj))
+    best[:, 0] = torch.where(better, k, best[:, 0])
+    best[:, 1] = torch.where(better, cidx, best[:, 1])
+
+
+def _pair_gain(P, r, M: int, device, tol: float):
+    """Cost increase ``½ λᵀr_S`` of every dual-feasible 2-row set, ``-inf`` elsewhere ``[b, C]``.
+
+    Written without forming ``λ``: with ``det = p_ii p_jj − p_ij²`` and numerators
+    ``n_i = p_jj r_i − p_ij r_j``, ``n_j = p_ii r_j − p_ij r_i``, the set is dual feasible iff
+    ``n ≥ −tol·det`` and its gain is ``½ (r_i n_i + r_j n_j) / det``.
+    """
+    S = subsets(M, 2, device)
+    i, j = S[:, 0], S[:, 1]
+    diag = P.diagonal(dim1=1, dim2=2)
+    pa, pd = diag.index_select(1, i), diag.index_select(1, j)
+    pb = P.flatten(1).index_select(1, i * M + j)
+    r1, r2 = r.index_select(1, i), r.index_select(1, j)
+    det = pa * pd - pb * pb
+    n1 = pd * r1 - pb * r2
+    n2 = pa * r2 - pb * r1
+    tdet = -tol * det
+    ok = (det > SINGULAR_PIVOT * pa * pd) & (n1 >= tdet) & (n2 >= tdet)
+    gain = 0.5 * (r1 * n1 + r2 * n2) / det
+    return torch.where(ok, gain, -torch.inf)
+
+
+def _dual_chunk(H, F, G, h, tol):
+    """Active set of the dual-feasible candidate of largest cost, ``[b, 2]`` as ``(k, index)``.
+
+    By weak duality every dual-feasible candidate (``λ_S ≥ 0``) costs at most the optimum, and
+    the optimal active set is among them, so the largest cost marks it, without checking any
+    candidate against all rows. Computed in float32 (a screen: the caller verifies the KKT
+    conditions of the winner in float64 and enumerates exhaustively where they fail).
+    """
+    H, F, G, h = H.float(), F.float(), G.float(), h.float()
+    tol = max(tol, 1e-6)
+    b, M, n = G.shape
+    a0, W, P, r, obj0 = _factor(H, F, G, h)
+    gain_best = torch.zeros_like(obj0)
+    best = torch.zeros(b, 2, dtype=torch.long, device=G.device)
+    for k in range(1, min(n, M) + 1):
+        if k == 2:
+            gain = _pair_gain(P, r, M, G.device, tol)
+        else:
+            lam, ok, _, r_S = _candidates(k, M, P, r, a0, W, G.device, points=False)
+            dual = ok & (lam >= -tol).all(-1)
+            gain = torch.where(dual, 0.5 * (lam * r_S).sum(-1), -torch.inf)
+        c, cidx = gain.max(-1)
+        better = c > gain_best
+        gain_best = torch.where(better, c, gain_best)
+        best[:, 0] = torch.where(better, k, best[:, 0])
+        best[:, 1] = torch.where(better, cidx, best[:, 1])
+    return best
+
+
+def _to_rows(choice, M: int, n: int, device):
+    """``(k, candidate index) [b, 2]`` -> active rows ``[b, n]`` (``-1`` padded)."""
+    idx = torch.full((choice.shape[0], n), -1, dtype=torch.long, device=device)
+    for k in range(1, min(n, M) + 1):
+        sel = choice[:, 0] == k
+        if sel.any():
+            rows = subsets(M, k, device)[choice[sel, 1]]
+            idx[sel] = torch.cat([rows, rows.new_full((rows.shape[0], n - k), -1)], 1)
+    return idx
+
+
+def _solve_chunk(H, F, G, h, tol):
+    """Exhaustive primal + dual check of every candidate (exact fallback; detects infeasibility)."""
+    b, M, n = G.shape
+    a0, W, P, r, obj0 = _factor(H, F, G, h)
     # rows scaled so that "feasible" reads (g·a - h) / scale <= tol for every row
     row_scale = 1.0 + h.abs() + G.abs().sum(-1) * (1.0 + a0.abs().amax(-1, keepdim=True))
     Gt_scaled = (G / row_scale.unsqueeze(-1)).transpose(1, 2)
@@ -128,22 +212,13 @@ def _solve_chunk(H, F, G, h, tol):
         primal = ok & (viol <= tol)
         dual = (lam >= -tol * (1.0 + lam.abs().amax(-1, keepdim=True))).all(-1)
         obj = obj0.unsqueeze(1) + 0.5 * (lam * r_S).sum(-1)
-        for sel, cur_obj, cur_best in ((primal & dual, best_obj, best), (primal, best_primal, best_p)):
-            cmin, cidx = torch.where(sel, obj, torch.inf).min(-1)
-            better = cmin < cur_obj
-            cur_obj.copy_(torch.where(better, cmin, cur_obj))
-            cur_best[:, 0] = torch.where(better, k, cur_best[:, 0])
-            cur_best[:, 1] = torch.where(better, cidx, cur_best[:, 1])
+        _select(best_obj, best, k, obj, primal & dual, False)
+        _select(best_primal, best_p, k, obj, primal, False)
     use_primal = torch.isinf(best_obj) & torch.isfinite(best_primal)
     choice = torch.where(use_primal.unsqueeze(-1), best_p, best)
     feasible = torch.isfinite(best_obj) | torch.isfinite(best_primal)
 
-    idx = torch.full((b, n), -1, dtype=torch.long, device=G.device)
-    for k in range(1, min(n, M) + 1):
-        sel = choice[:, 0] == k
-        if sel.any():
-            rows = subsets(M, k, G.device)[choice[sel, 1]]
-            idx[sel] = torch.cat([rows, rows.new_full((rows.shape[0], n - k), -1)], 1)
+    idx = _to_rows(choice, M, n, G.device)
     status = torch.where(
         feasible,
         torch.full_like(choice[:, 0], QPStatus.OPTIMAL),
@@ -152,21 +227,42 @@ def _solve_chunk(H, F, G, h, tol):
     return idx, status
 
 
+def _chunked(fn, H, F, G, h, tol, per_problem: int):
+    B = G.shape[0]
+    chunk = max(1, MAX_WORK_ELEMENTS // max(1, per_problem))
+    return [fn(H[i : i + chunk], F[i : i + chunk], G[i : i + chunk], h[i : i + chunk], tol)
+            for i in range(0, B, chunk)]
+
+
 def solve_enumeration(H, F, G, h, tol: float = 1e-9):
-    """Find the optimal active set of every problem by enumeration.
+    """Optimal active set of every problem by enumeration, with its KKT point.
+
+    First pass: the dual-feasible candidate of largest cost (:func:`_dual_chunk`), whose KKT
+    point is then checked for primal feasibility. Problems failing the check (infeasible ones,
+    degenerate ties) get the exhaustive primal + dual enumeration (:func:`_solve_chunk`).
 
     Args:
         H ``[B,n,n]`` (PD, symmetric), F ``[B,n]``, G ``[B,M,n]``, h ``[B,M]``, all float64.
         tol: relative primal / dual feasibility tolerance.
 
     Returns:
-        ``idx [B,n]`` (active rows, ``-1`` padded) and ``status [B]`` (int8 :class:`QPStatus`).
+        ``idx [B,n]`` (active rows, ``-1`` padded), ``status [B]`` (int8 :class:`QPStatus`),
+        ``x [B,n]``, ``lam [B,M]`` and ``ok [B]`` (nonsingular KKT system).
     """
     B, M, n = G.shape
     C = n_candidates(M, n)
-    chunk = max(1, MAX_WORK_ELEMENTS // max(1, C * max(M, n)))
-    outs = [
-        _solve_chunk(H[i : i + chunk], F[i : i + chunk], G[i : i + chunk], h[i : i + chunk], tol)
-        for i in range(0, B, chunk)
-    ]
-    return torch.cat([o[0] for o in outs]), torch.cat([o[1] for o in outs])
+    choice = torch.cat(_chunked(_dual_chunk, H, F, G, h, tol, C * n * n))
+    idx = _to_rows(choice, M, n, G.device)
+    x, lam, ok = solve_active_set(H, F, G, h, idx, idx >= 0)
+    viol = (G @ x.unsqueeze(-1)).squeeze(-1) - h
+    row_scale = 1.0 + h.abs() + G.abs().sum(-1) * (1.0 + x.abs().amax(-1, keepdim=True))
+    good = ok & (viol <= tol * row_scale).all(-1) & (lam >= -tol * (1.0 + lam.abs().amax(-1, True))).all(-1)
+    status = torch.full((B,), QPStatus.OPTIMAL, dtype=torch.int8, device=G.device)
+    if not good.all():
+        rest = (~good).nonzero().squeeze(-1)
+        outs = _chunked(_solve_chunk, H[rest], F[rest], G[rest], h[rest], tol, C * max(M, n))
+        idx_r, status_r = torch.cat([o[0] for o in outs]), torch.cat([o[1] for o in outs])
+        x_r, lam_r, ok_r = solve_active_set(H[rest], F[rest], G[rest], h[rest], idx_r, idx_r >= 0)
+        idx, status = idx.index_put((rest,), idx_r), status.index_put((rest,), status_r)
+        x, lam, ok = x.index_put((rest,), x_r), lam.index_put((rest,), lam_r), ok.index_put((rest,), ok_r)
+    return idx, status, x, lam, ok

@@ -32,13 +32,15 @@ def _newton(G, Gt, Lk, D, rd, rp, s, z, rc):
     return dx, ds, dz
 
 
-def solve_interior_point(H, F, G, h, tol: float = 1e-10, max_iter: int = 60):
+def solve_interior_point(H, F, G, h, tol: float = 1e-10, max_iter: int = 60, leftover: int = 0):
     """Interior-point solve of a float64 batch.
 
     Args:
         H ``[B,n,n]`` PD symmetric, F ``[B,n]``, G ``[B,M,n]``, h ``[B,M]`` (finite).
         tol: tolerance on the scaled residuals and the duality measure.
         max_iter: iteration cap; problems not converged by then get ``MAX_ITER``.
+        leftover: stop as soon as at most this many problems are still iterating (they keep
+            ``MAX_ITER``; the caller settles them another way).
 
     Returns:
         ``x [B,n]``, ``z [B,M]`` (multipliers), ``s [B,M]`` (slacks), ``status [B]`` int8.
@@ -70,7 +72,7 @@ def solve_interior_point(H, F, G, h, tol: float = 1e-10, max_iter: int = 60):
             active & infeasible, torch.full_like(status, QPStatus.INFEASIBLE), status
         )
         active = active & ~converged & ~infeasible
-        if not active.any():
+        if int(active.sum()) <= leftover:
             break
         D = z / s
         K = H + Gt @ (D.unsqueeze(-1) * G)
@@ -129,23 +131,44 @@ def active_set_from_ip(G: torch.Tensor, z: torch.Tensor, s: torch.Tensor):
     return idx, idx >= 0
 
 
-def polish(H, F, G, h, x, z, s, status, tol: float = 1e-9):
-    """Replace converged interior-point solutions by the exact KKT point of their active set.
+def polish(H, F, G, h, x, z, s, status, tol: float = 1e-9, rounds: int = 4):
+    """Replace interior-point solutions by the exact KKT point of their active set.
 
-    The polished point is kept where it is primal and dual feasible (to ``tol``), which
-    certifies optimality (also for problems that hit the iteration cap); elsewhere the
-    interior-point iterate is kept. Returns ``x, lam, idx, mask, status``.
+    The active set read off the iterate (:func:`active_set_from_ip`) is refined by a few
+    primal active-set rounds — drop the row of most negative multiplier, else add the most
+    violated row — until its KKT point is primal and dual feasible (to ``tol``), which
+    certifies optimality (also for problems that hit the iteration cap). Elsewhere the
+    interior-point iterate is kept. Returns ``x, lam, idx, mask, status, verified``.
     """
+    B, M, n = G.shape
     idx, mask = active_set_from_ip(G, z, s)
-    xp, lam, ok = solve_active_set(H, F, G, h, idx, mask)
-    viol = (G @ xp.unsqueeze(-1)).squeeze(-1) - h
-    row_scale = tol * (1.0 + h.abs() + G.abs().sum(-1) * (1.0 + xp.abs().amax(-1, keepdim=True)))
-    good = ok & (viol <= row_scale).all(-1) & (lam >= -tol * (1 + lam.abs().amax(-1, True))).all(-1)
-    # A verified KKT point is optimal whatever the iteration count said (not if infeasible).
-    good = good & (status != QPStatus.INFEASIBLE)
+    slots = torch.arange(n, device=G.device)
+    scale = 1.0 + h.abs() + G.abs().sum(-1) * (1.0 + x.abs().amax(-1, keepdim=True))
+    for r in range(rounds + 1):
+        xp, lam, ok = solve_active_set(H, F, G, h, idx, mask)
+        viol = ((G @ xp.unsqueeze(-1)).squeeze(-1) - h) / scale
+        lam_S = torch.where(mask, torch.gather(lam, 1, idx.clamp(min=0)), torch.zeros_like(xp))
+        neg_tol = -tol * (1 + lam.abs().amax(-1, keepdim=True))
+        primal, dual = (viol <= tol).all(-1), (lam_S >= neg_tol).all(-1)
+        good = ok & primal & dual & (status != QPStatus.INFEASIBLE)
+        if r == rounds or good.all():
+            break
+        # drop the most negative multiplier where dual infeasible
+        drop_slot = lam_S.argmin(-1)
+        drop = ~good & ~dual
+        mask = mask & ~(drop.unsqueeze(-1) & (slots == drop_slot.unsqueeze(-1)))
+        # else add the most violated row into the first free slot
+        q = viol.argmax(-1)
+        free = ~mask
+        add = ~good & dual & ~primal & free.any(-1) & ok
+        first_free = free.to(torch.int8).argmax(-1)
+        put = add.unsqueeze(-1) & (slots == first_free.unsqueeze(-1))
+        idx = torch.where(put, q.unsqueeze(-1), idx)
+        mask = mask | put
+        idx = torch.where(mask, idx, torch.full_like(idx, -1))
     status = torch.where(good, torch.full_like(status, QPStatus.OPTIMAL), status)
     x_out = torch.where(good.unsqueeze(-1), xp, x)
     z_act = torch.where(mask, torch.gather(z, 1, idx.clamp(min=0)), torch.zeros_like(mask, dtype=z.dtype))
     lam_ip = z.new_zeros(z.shape).scatter_add_(1, idx.clamp(min=0), z_act)
     lam_out = torch.where(good.unsqueeze(-1), lam, lam_ip)
-    return x_out, lam_out, idx, mask, status
+    return x_out, lam_out, idx, mask, status, good

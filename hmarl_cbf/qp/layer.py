@@ -14,17 +14,18 @@ from typing import Literal
 
 import torch
 
+from .dual_active_set import solve_dual_active_set_2d
 from .enumeration import n_candidates, solve_enumeration
 from .interior_point import polish, solve_interior_point
 from .kkt import kkt_backward, solve_active_set
 from .problem import QPLayout, prepare
 from .status import QPStatus
 
-Method = Literal["auto", "enumerate", "interior_point"]
+Method = Literal["auto", "dual_active_set", "enumerate", "interior_point"]
 
 #: ``method="auto"`` enumerates active sets when there are at most this many candidates
 #: (measured crossover, see docs/benchmarks.md), else runs the interior-point method.
-ENUMERATION_MAX_CANDIDATES = 1000
+ENUMERATION_MAX_CANDIDATES = 300
 
 
 @dataclass
@@ -53,37 +54,88 @@ class QPSolution:
 
 
 def choose_method(n_rows: int, n: int, method: Method) -> str:
-    """Resolve ``"auto"`` to ``"enumerate"`` or ``"interior_point"``."""
+    """Resolve ``"auto"``: enumeration for small problems, else the dual active-set method for
+    two variables and interior point otherwise (crossovers measured, see docs/benchmarks.md)."""
     if method == "auto":
-        return "enumerate" if n_candidates(n_rows, n) <= ENUMERATION_MAX_CANDIDATES else (
-            "interior_point"
+        if n_candidates(n_rows, n) <= ENUMERATION_MAX_CANDIDATES:
+            return "enumerate"
+        return "dual_active_set" if n == 2 else "interior_point"
+    if method not in ("dual_active_set", "enumerate", "interior_point"):
+        raise ValueError(
+            f"unknown QP method {method!r}; use 'auto', 'dual_active_set', 'enumerate' or "
+            "'interior_point'"
         )
-    if method not in ("enumerate", "interior_point"):
-        raise ValueError(f"unknown QP method {method!r}; use 'auto', 'enumerate' or 'interior_point'")
+    if method == "dual_active_set" and n != 2:
+        raise ValueError(f"method 'dual_active_set' needs n = 2 variables, got n = {n}")
     return method
 
 
-def _sanitize(H, F, G, h):
+def _find_active_sets(H, F, G, h, method: str, tol: float):
+    """Optimal active sets ``idx [B,n]`` and status by enumeration, with the dual active-set
+    method as a fast first pass for two variables (unresolved problems are enumerated)."""
+    if method == "enumerate":
+        return solve_enumeration(H, F, G, h, tol)
+    idx, resolved = solve_dual_active_set_2d(H, F, G, h, tol)
+    status = torch.full_like(resolved, QPStatus.OPTIMAL, dtype=torch.int8)
+    if not resolved.all():
+        rest = (~resolved).nonzero().squeeze(-1)
+        idx_r, status_r, *_ = solve_enumeration(H[rest], F[rest], G[rest], h[rest], tol)
+        idx, status = idx.index_put((rest,), idx_r), status.index_put((rest,), status_r)
+    return idx, status
+
+
+#: Problems the interior-point method leaves unsettled are enumerated when a problem has at
+#: most ``4 × ENUMERATION_MAX_CANDIDATES`` candidates, or while (their number × candidates
+#: per problem) stays within this budget.
+ENUMERATION_FALLBACK_BUDGET = 50_000
+
+
+def _interior_point_exact(H, F, G, h, tol: float, max_iter: int):
+    """Interior point + polish; problems it does not settle with a verified KKT point
+    (infeasible, degenerate, stragglers) are enumerated exactly when that is affordable."""
+    B, M, n = G.shape
+    x_ip, z, s, status = solve_interior_point(H, F, G, h, tol * 0.1, max_iter, leftover=B // 64)
+    x, lam, idx, mask, status, verified = polish(H, F, G, h, x_ip, z, s, status, tol)
+    rest = (~verified).nonzero().squeeze(-1)
+    C = n_candidates(M, n)
+    affordable = C <= 4 * ENUMERATION_MAX_CANDIDATES or rest.numel() * C <= ENUMERATION_FALLBACK_BUDGET
+    if rest.numel() and affordable:
+        idx_r, status_r, x_r, lam_r, ok_r = solve_enumeration(H[rest], F[rest], G[rest], h[rest], tol)
+        status_r = torch.where(ok_r | (status_r != QPStatus.OPTIMAL), status_r,
+                               torch.full_like(status_r, QPStatus.NUMERICAL))
+        x, lam = x.index_put((rest,), x_r), lam.index_put((rest,), lam_r)
+        idx, mask = idx.index_put((rest,), idx_r), mask.index_put((rest,), idx_r >= 0)
+        status = status.index_put((rest,), status_r)
+    return x, lam, idx, mask, status
+
+
+def _sanitize(H, F, G, h, checked: bool):
     """float64 copies with never-binding rows neutralised and broken problems replaced.
 
     Returns ``H, F, G, h, broken [B]`` where broken problems (non-finite data, non-PD H)
-    are replaced by the trivial problem ``H = I, F = 0, G = 0, h = 1``.
+    are replaced by the trivial problem ``H = I, F = 0, G = 0, h = 1``. ``checked``: the data
+    were validated already (finite, PD), so only the ``+inf`` rows need handling.
     """
     H = 0.5 * (H + H.transpose(1, 2)).double()
     F, G, h = F.double(), G.double(), h.double()
     free_row = h == torch.inf
-    G = torch.where(free_row.unsqueeze(-1), torch.zeros_like(G), G)
-    h = torch.where(free_row, torch.ones_like(h), h)
+    if free_row.any():
+        G = torch.where(free_row.unsqueeze(-1), torch.zeros_like(G), G)
+        h = torch.where(free_row, torch.ones_like(h), h)
+    broken = torch.zeros(H.shape[0], dtype=torch.bool, device=H.device)
+    if checked:
+        return H, F, G, h, broken
     broken = ~(torch.isfinite(H).flatten(1).all(-1) & torch.isfinite(F).all(-1))
     broken |= ~(torch.isfinite(G).flatten(1).all(-1) & torch.isfinite(h).all(-1))
     eye = torch.eye(H.shape[-1], dtype=H.dtype, device=H.device).expand_as(H)
     _, info = torch.linalg.cholesky_ex(torch.where(broken[:, None, None], eye, H))
     broken |= info > 0
-    b3, b2 = broken[:, None, None], broken[:, None]
-    H = torch.where(b3, eye, H)
-    F = torch.where(b2, torch.zeros_like(F), F)
-    G = torch.where(b3, torch.zeros_like(G), G)
-    h = torch.where(b2, torch.ones_like(h), h)
+    if broken.any():
+        b3, b2 = broken[:, None, None], broken[:, None]
+        H = torch.where(b3, eye, H)
+        F = torch.where(b2, torch.zeros_like(F), F)
+        G = torch.where(b3, torch.zeros_like(G), G)
+        h = torch.where(b2, torch.ones_like(h), h)
     return H, F, G, h, broken
 
 
@@ -91,27 +143,31 @@ class _QPFunction(torch.autograd.Function):
     """Autograd node over a flat batch: ``(H, F, Ḡ, h̄) -> (x, λ, status, active)``."""
 
     @staticmethod
-    def forward(ctx, H, F, G, h, method: str, tol: float, max_iter: int):
+    def forward(ctx, H, F, G, h, method: str, tol: float, max_iter: int, checked: bool):
         dtype = H.dtype
-        H64, F64, G64, h64, broken = _sanitize(H, F, G, h)
+        H64, F64, G64, h64, broken = _sanitize(H, F, G, h, checked)
         B, M, n = G64.shape
-        if method == "enumerate":
-            idx, status = solve_enumeration(H64, F64, G64, h64, tol)
+        if method in ("enumerate", "dual_active_set"):
+            if method == "enumerate":
+                idx, status, x, lam, ok = solve_enumeration(H64, F64, G64, h64, tol)
+            else:
+                idx, status = _find_active_sets(H64, F64, G64, h64, method, tol)
+                x, lam, ok = solve_active_set(H64, F64, G64, h64, idx, idx >= 0)
             mask = idx >= 0
-            x, lam, ok = solve_active_set(H64, F64, G64, h64, idx, mask)
             status = torch.where(
                 (status == QPStatus.OPTIMAL) & ~ok, torch.full_like(status, QPStatus.NUMERICAL),
                 status,
             )
         else:
-            x_ip, z, s, status = solve_interior_point(H64, F64, G64, h64, tol * 0.1, max_iter)
-            x, lam, idx, mask, status = polish(H64, F64, G64, h64, x_ip, z, s, status, tol)
+            x, lam, idx, mask, status = _interior_point_exact(H64, F64, G64, h64, tol, max_iter)
         status = torch.where(broken, torch.full_like(status, QPStatus.NUMERICAL), status)
         optimal = status == QPStatus.OPTIMAL
-        L, _ = torch.linalg.cholesky_ex(H64)
-        x_free = torch.cholesky_solve(-F64.unsqueeze(-1), L).squeeze(-1)
-        x = torch.where(optimal.unsqueeze(-1), x, x_free)
-        lam = torch.where(optimal.unsqueeze(-1), lam.clamp(min=0.0), torch.zeros_like(lam))
+        if not optimal.all():
+            L, _ = torch.linalg.cholesky_ex(H64)
+            x_free = torch.cholesky_solve(-F64.unsqueeze(-1), L).squeeze(-1)
+            x = torch.where(optimal.unsqueeze(-1), x, x_free)
+            lam = torch.where(optimal.unsqueeze(-1), lam, torch.zeros_like(lam))
+        lam = lam.clamp(min=0.0)
         active = torch.zeros(B, M, dtype=torch.bool, device=G.device)
         active.scatter_(1, idx.clamp(min=0), mask & optimal.unsqueeze(-1))
         ctx.save_for_backward(H64, G64, x, lam, idx, mask, optimal)
@@ -123,10 +179,10 @@ class _QPFunction(torch.autograd.Function):
     def backward(ctx, grad_x, grad_lam, grad_status, grad_active):
         H, G, x, lam, idx, mask, optimal = ctx.saved_tensors
         if grad_x is None:
-            return None, None, None, None, None, None, None
+            return None, None, None, None, None, None, None, None
         gH, gF, gG, gh = kkt_backward(H, G, x, lam, idx, mask, grad_x.double(), optimal)
         dt = ctx.dtype
-        return gH.to(dt), gF.to(dt), gG.to(dt), gh.to(dt), None, None, None
+        return gH.to(dt), gF.to(dt), gG.to(dt), gh.to(dt), None, None, None, None
 
 
 def solve_qp(
@@ -150,8 +206,9 @@ def solve_qp(
         G: ``[..., m, n]`` inequality rows (``None``: bounds only). h: ``[..., m]``; a ``+inf``
             entry disables its row.
         lb, ub: ``[..., n]`` (or scalar) bounds, ``None`` for unbounded.
-        method: ``"auto"`` (enumeration for small problems, else interior point),
-            ``"enumerate"`` or ``"interior_point"``.
+        method: ``"auto"`` (enumeration for small problems, else dual active set for ``n = 2``
+            and interior point otherwise), ``"dual_active_set"``, ``"enumerate"`` or
+            ``"interior_point"``. All are exact in float64 (see docs/architecture.md).
         tol: relative feasibility / optimality tolerance of the float64 computation.
         max_iter: interior-point iteration cap.
         validate: raise :class:`~hmarl_cbf.qp.problem.QPInputError` on bad data
@@ -164,7 +221,7 @@ def solve_qp(
     """
     Hb, Fb, Gbar, hbar, layout = prepare(H, F, G, h, lb, ub, validate)
     method = choose_method(layout.n_rows, layout.n, method)
-    x, lam, status, active = _QPFunction.apply(Hb, Fb, Gbar, hbar, method, tol, max_iter)
+    x, lam, status, active = _QPFunction.apply(Hb, Fb, Gbar, hbar, method, tol, max_iter, validate)
     x = _clip_unsolved(x, status, hbar, layout)
     return _unflatten(x, lam, status, active, layout)
 

@@ -9,7 +9,7 @@ import torch
 from hmarl_cbf.qp import QPInputError, QPStatus, solve_qp
 from hmarl_cbf.qp.reference import solve_reference
 
-METHODS = ["enumerate", "interior_point"]
+METHODS = ["enumerate", "interior_point", "auto"]
 
 
 def random_qps(B, n, m, seed, dtype=torch.float64, degenerate=False):
