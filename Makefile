@@ -29,6 +29,7 @@ demo: setup
 
 bench: setup
 	$(PIP) install -q -e ".[test,bench]"
+	$(PIP) install -q --no-deps qpth==0.0.18
 	$(VENV)/bin/hmarl bench qp --json results/bench_qp.json
 
 clean:

@@ -119,18 +119,18 @@ def prepare(
             f"batch shapes do not broadcast: H{tuple(H.shape)} F{tuple(F.shape)} "
             f"G{tuple(G.shape)} h{tuple(h.shape)}"
         ) from err
-    Hb = _as_batched("H", H, batch_shape, (n, n)).reshape(-1, n, n)
-    Fb = _as_batched("F", F, batch_shape, (n,)).reshape(-1, n)
-    Gb = _as_batched("G", G, batch_shape, (m, n)).reshape(-1, m, n)
-    hb = _as_batched("h", h, batch_shape, (m,)).reshape(-1, m)
-    B = Hb.shape[0]
+    B = batch_shape.numel()
+    Hb = _as_batched("H", H, batch_shape, (n, n)).reshape(B, n, n)
+    Fb = _as_batched("F", F, batch_shape, (n,)).reshape(B, n)
+    Gb = _as_batched("G", G, batch_shape, (m, n)).reshape(B, m, n)
+    hb = _as_batched("h", h, batch_shape, (m,)).reshape(B, m)
     eye = torch.eye(n, dtype=dtype, device=device)
     rows, rhs, cols = [Gb], [hb], {}
     for name, t, sign in (("ub", ub_t, 1.0), ("lb", lb_t, -1.0)):
         cols[name] = ()
         if t is None:
             continue
-        tb = _as_batched(name, t, batch_shape, (n,)).reshape(-1, n)
+        tb = _as_batched(name, t, batch_shape, (n,)).reshape(B, n)
         finite = torch.isfinite(tb).any(0) if tb.shape[0] else torch.zeros(n, dtype=torch.bool)
         keep = tuple(int(i) for i in finite.nonzero().flatten().tolist())
         if keep:

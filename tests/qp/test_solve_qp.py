@@ -200,3 +200,19 @@ def test_leading_batch_dims_and_device_dtype_preserved():
     assert sol.x.shape == (3, 4, 2) and sol.status.shape == (3, 4) and sol.lam.shape == (3, 4, 4)
     flat = solve_qp(H, F, G, h)
     assert torch.allclose(sol.x.reshape(12, 2), flat.x)
+
+
+@pytest.mark.parametrize("m", [12, 30])
+def test_dual_active_set_method_matches_reference(m):
+    H, F, G, h = random_qps(300, 2, m, seed=m)
+    sol = solve_qp(H, F, G, h, lb=-1.0, ub=1.0, method="dual_active_set")
+    assert assert_matches_reference(H, F, G, h, -1.0, 1.0, sol) > 20
+    with pytest.raises(ValueError, match="n = 2"):
+        solve_qp(H.new_ones(1, 3, 3) * torch.eye(3, dtype=H.dtype), F.new_zeros(1, 3),
+                 method="dual_active_set")
+
+
+def test_unknown_method_is_rejected():
+    H, F, G, h = random_qps(2, 2, 3, seed=0)
+    with pytest.raises(ValueError, match="unknown QP method"):
+        solve_qp(H, F, G, h, method="simplex")
