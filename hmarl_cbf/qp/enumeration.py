@@ -107,12 +107,21 @@ def _candidates(k, M, P, r, a0, W, device, points: bool = True):
 
 def _factor(H, F, G, h):
     """``a₀ = −H⁻¹F``, ``W = ḠH⁻¹``, ``P = ḠH⁻¹Ḡᵀ``, ``r = Ḡa₀ − h̄`` and the free cost ``½Fᵀa₀``."""
-    L, _ = torch.linalg.cholesky_ex(H)
-    Hinv = torch.cholesky_inverse(L)
-    a0 = -(Hinv @ F.unsqueeze(-1)).squeeze(-1)
-    W = G @ Hinv
+    if H.shape[-1] == 2:  # closed form: cheaper than batched LAPACK calls on 2 × 2 blocks
+        a, b, d = H[:, 0, 0], H[:, 0, 1], H[:, 1, 1]
+        inv_det = (1.0 / (a * d - b * b)).unsqueeze(-1)
+        a0 = -torch.stack([d * F[:, 0] - b * F[:, 1], a * F[:, 1] - b * F[:, 0]], -1) * inv_det
+        G0, G1 = G[..., 0], G[..., 1]
+        W = torch.stack([(d.unsqueeze(-1) * G0 - b.unsqueeze(-1) * G1) * inv_det,
+                         (a.unsqueeze(-1) * G1 - b.unsqueeze(-1) * G0) * inv_det], -1)
+        r = G0 * a0[:, :1] + G1 * a0[:, 1:] - h
+    else:
+        L, _ = torch.linalg.cholesky_ex(H)
+        Hinv = torch.cholesky_inverse(L)
+        a0 = -(Hinv @ F.unsqueeze(-1)).squeeze(-1)
+        W = G @ Hinv
+        r = (G @ a0.unsqueeze(-1)).squeeze(-1) - h
     P = W @ G.transpose(1, 2)
-    r = (G @ a0.unsqueeze(-1)).squeeze(-1) - h
     return a0, W, P, r, 0.5 * (F * a0).sum(-1)
 
 
