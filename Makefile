@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test lint bench clean
+.PHONY: setup demo test lint bench bench-deps clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -24,12 +24,15 @@ test: setup lint
 	$(VENV)/bin/hmarl verify-install
 	$(PY) -m pytest -q
 
-demo: setup
+demo: setup bench-deps
 	$(VENV)/bin/hmarl demo
 
-bench: setup
+# The other QP layers compared by `hmarl bench qp` (qpth declares numpy<2 but runs on numpy 2).
+bench-deps: setup
 	$(PIP) install -q -e ".[test,bench]"
 	$(PIP) install -q --no-deps qpth==0.0.18
+
+bench: bench-deps
 	$(VENV)/bin/hmarl bench qp --json results/bench_qp.json
 
 clean:
