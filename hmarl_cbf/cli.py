@@ -23,9 +23,16 @@ def _cmd_bench_qp(args) -> int:
     kw = {}
     if args.batches:
         kw["batches"] = args.batches
-    run_qp_benchmark(json_path=args.json, quick=args.quick, repeats=args.repeats, **kw)
+    result = run_qp_benchmark(json_path=args.json, quick=args.quick, repeats=args.repeats, **kw)
     if args.json:
         print(f"wrote {args.json}")
+    if args.markdown:
+        from pathlib import Path
+
+        from .benchmarks.qp import markdown_table
+
+        Path(args.markdown).write_text(markdown_table(result) + "\n")
+        print(f"wrote {args.markdown}")
     return 0
 
 
@@ -55,6 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench_sub = bench.add_subparsers(dest="target", required=True)
     p = bench_sub.add_parser("qp", help="QP solver vs qpth, cvxpylayers, proxsuite")
     p.add_argument("--json", help="write the records to this JSON file")
+    p.add_argument("--markdown", help="also write the forward+backward table as Markdown")
     p.add_argument("--quick", action="store_true", help="only B=1024, n=2, m=8")
     p.add_argument("--repeats", type=int, default=5, help="timed repeats per configuration")
     p.add_argument("--batches", type=int, nargs="+", help="batch sizes (default 64 1024 8192)")

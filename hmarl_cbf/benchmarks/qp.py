@@ -590,6 +590,30 @@ def print_table(result: dict) -> None:
     Console(width=200).print(table)
 
 
+def markdown_table(result: dict, mode: str = "fwd_bwd") -> str:
+    """One Markdown row per configuration: each solver's median ms, its ratio to hmarl
+    (``x/hmarl``: how many times slower) and its max solution error."""
+    by_cfg: dict[tuple, dict[str, dict]] = {}
+    for r in result["records"]:
+        if r["mode"] == mode:
+            by_cfg.setdefault((r["batch"], r["n"], r["m"], r["dtype"]), {})[r["solver"]] = r
+    solvers = [s for s in SOLVERS if any(s in v for v in by_cfg.values())]
+    head = "| B | n | m | dtype | " + " | ".join(f"{s} ms (x/hmarl, max err)" for s in solvers) + " |"
+    lines = [head, "|" + "---|" * (4 + len(solvers))]
+    for (b, n, m, dt), recs in sorted(by_cfg.items()):
+        base = recs.get("hmarl", {}).get("median_ms")
+        cells = []
+        for s in solvers:
+            r = recs.get(s)
+            if r is None or r.get("median_ms") is None:
+                cells.append("skipped" if r else "-")
+                continue
+            ratio = f"{r['median_ms'] / base:.1f}x, " if base and s != "hmarl" else ""
+            cells.append(f"{r['median_ms']:.1f} ({ratio}{_fmt(r.get('max_err'))})")
+        lines.append(f"| {b} | {n} | {m} | {dt} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def _clean(obj: Any) -> Any:
     """Replace non-finite floats by ``None`` so the output is strict JSON."""
     if isinstance(obj, dict):

@@ -91,12 +91,13 @@ ENUMERATION_FALLBACK_BUDGET = 50_000
 
 
 def _interior_point_exact(H, F, G, h, tol: float, max_iter: int):
-    """Interior point + polish; problems it does not settle with a verified KKT point
-    (infeasible, degenerate, stragglers) are enumerated exactly when that is affordable."""
+    """Interior point + polish; problems it does not settle (no verified KKT point and no
+    infeasibility certificate: degenerate ones, stragglers) are enumerated when affordable."""
     B, M, n = G.shape
     x_ip, z, s, status = solve_interior_point(H, F, G, h, tol * 0.1, max_iter, leftover=B // 64)
     x, lam, idx, mask, status, verified = polish(H, F, G, h, x_ip, z, s, status, tol)
-    rest = (~verified).nonzero().squeeze(-1)
+    # certified infeasible (Farkas) problems are settled; the others go to enumeration
+    rest = (~verified & (status != QPStatus.INFEASIBLE)).nonzero().squeeze(-1)
     C = n_candidates(M, n)
     affordable = C <= 4 * ENUMERATION_MAX_CANDIDATES or rest.numel() * C <= ENUMERATION_FALLBACK_BUDGET
     if rest.numel() and affordable:
