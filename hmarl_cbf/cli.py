@@ -23,6 +23,8 @@ def _cmd_bench_qp(args) -> int:
     kw = {}
     if args.batches:
         kw["batches"] = args.batches
+    if args.solvers:
+        kw["solvers"] = args.solvers
     result = run_qp_benchmark(json_path=args.json, quick=args.quick, repeats=args.repeats, **kw)
     if args.json:
         print(f"wrote {args.json}")
@@ -66,6 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="only B=1024, n=2, m=8")
     p.add_argument("--repeats", type=int, default=5, help="timed repeats per configuration")
     p.add_argument("--batches", type=int, nargs="+", help="batch sizes (default 64 1024 8192)")
+    p.add_argument("--solvers", nargs="+", help="subset of: hmarl qpth cvxpylayers proxsuite")
     p.set_defaults(fn=_cmd_bench_qp)
 
     p = sub.add_parser("demo", help="the main job on the embedded default")

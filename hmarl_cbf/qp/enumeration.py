@@ -236,6 +236,22 @@ def _solve_chunk(H, F, G, h, tol):
     return idx, status
 
 
+def _any_feasible_chunk(H, F, G, h, tol):
+    """``[b]`` bool: some candidate KKT point is primal feasible. False proves infeasibility:
+    a feasible strictly convex QP has its optimum at one of the candidates."""
+    b, M, n = G.shape
+    a0, W, P, r, _ = _factor(H, F, G, h)
+    row_scale = 1.0 + h.abs() + G.abs().sum(-1) * (1.0 + a0.abs().amax(-1, keepdim=True))
+    Gt_scaled = (G / row_scale.unsqueeze(-1)).transpose(1, 2)
+    h_scaled = (h / row_scale).unsqueeze(1)
+    found = (r / row_scale <= tol).all(-1)
+    for k in range(1, min(n, M) + 1):
+        _, ok, a, _ = _candidates(k, M, P, r, a0, W, G.device)
+        viol = torch.baddbmm(-h_scaled, a, Gt_scaled).amax(-1)
+        found = found | (ok & (viol <= tol)).any(-1)
+    return found
+
+
 def _chunked(fn, H, F, G, h, tol, per_problem: int):
     B = G.shape[0]
     chunk = max(1, MAX_WORK_ELEMENTS // max(1, per_problem))
@@ -267,8 +283,14 @@ def solve_enumeration(H, F, G, h, tol: float = 1e-9):
     row_scale = 1.0 + h.abs() + G.abs().sum(-1) * (1.0 + x.abs().amax(-1, keepdim=True))
     good = ok & (viol <= tol * row_scale).all(-1) & (lam >= -tol * (1.0 + lam.abs().amax(-1, True))).all(-1)
     status = torch.full((B,), QPStatus.OPTIMAL, dtype=torch.int8, device=G.device)
-    if not good.all():
-        rest = (~good).nonzero().squeeze(-1)
+    if good.all():
+        return idx, status, x, lam, ok
+    rest = (~good).nonzero().squeeze(-1)
+    # most failures are infeasible problems: prove it cheaply, enumerate only the others
+    feas = torch.cat(_chunked(_any_feasible_chunk, H[rest], F[rest], G[rest], h[rest], tol, C * max(M, n)))
+    status[rest[~feas]] = QPStatus.INFEASIBLE
+    rest = rest[feas]
+    if rest.numel():
         outs = _chunked(_solve_chunk, H[rest], F[rest], G[rest], h[rest], tol, C * max(M, n))
         idx_r, status_r = torch.cat([o[0] for o in outs]), torch.cat([o[1] for o in outs])
         x_r, lam_r, ok_r = solve_active_set(H[rest], F[rest], G[rest], h[rest], idx_r, idx_r >= 0)
