@@ -20,6 +20,11 @@ def _cmd_verify_install(args) -> int:
 def _cmd_bench_qp(args) -> int:
     from .benchmarks.qp import run_qp_benchmark
 
+    if args.methods:
+        from .benchmarks.qp import run_method_crossover
+
+        run_method_crossover(json_path=args.json, repeats=args.repeats)
+        return 0
     kw = {}
     if args.batches:
         kw["batches"] = args.batches
@@ -66,6 +71,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", help="write the records to this JSON file")
     p.add_argument("--markdown", help="also write the forward+backward table as Markdown")
     p.add_argument("--quick", action="store_true", help="only B=1024, n=2, m=8")
+    p.add_argument("--methods", action="store_true",
+                   help="instead: time each solve_qp method (the crossovers behind method='auto')")
     p.add_argument("--repeats", type=int, default=5, help="timed repeats per configuration")
     p.add_argument("--batches", type=int, nargs="+", help="batch sizes (default 64 1024 8192)")
     p.add_argument("--solvers", nargs="+", help="subset of: hmarl qpth cvxpylayers proxsuite")

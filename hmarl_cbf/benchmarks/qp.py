@@ -697,3 +697,33 @@ def run_qp_benchmark(
         with open(json_path, "w") as f:
             json.dump(result, f, indent=1)
     return result
+
+
+def run_method_crossover(json_path: str | None = None, batch: int = 1024, repeats: int = 5,
+                         seed: int = 0) -> list[dict]:
+    """Forward + backward median ms of each ``solve_qp`` method on the CBF workload, per
+    ``(n, m)``: the measurements behind ``method="auto"``. Returns (and writes) records
+    ``{"batch", "n", "m", "method", "candidates", "median_ms"}``."""
+    from ..qp import solve_qp
+    from ..qp.enumeration import n_candidates
+
+    configs = [(2, 8), (2, 16), (2, 64), (3, 8), (4, 8)]
+    records = []
+    for n, m in configs:
+        wl = make_cbf_workload(batch, n, m, "float64", seed)
+        cand = n_candidates(m + 2 * n, n)
+        for method in ("enumerate", "interior_point"):
+            times = []
+            for _ in range(repeats + 1):
+                H, F, G, h = (wl[k].clone().requires_grad_(True) for k in ("H", "F", "G", "h"))
+                t0 = time.perf_counter()
+                sol = solve_qp(H, F, G, h, wl["lb"], wl["ub"], method=method)
+                (sol.x * wl["w"]).sum().backward()
+                times.append(time.perf_counter() - t0)
+            records.append({"batch": batch, "n": n, "m": m, "method": method, "candidates": cand,
+                            "median_ms": 1000 * float(np.median(times[1:]))})
+            print(records[-1])
+    if json_path:
+        with open(json_path, "w") as f:
+            json.dump({"machine": machine_info(), "records": records}, f, indent=1)
+    return records

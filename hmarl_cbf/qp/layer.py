@@ -14,14 +14,13 @@ from typing import Literal
 
 import torch
 
-from .dual_active_set import solve_dual_active_set_2d
 from .enumeration import n_candidates, solve_enumeration
 from .interior_point import polish, solve_interior_point
-from .kkt import kkt_backward, solve_active_set
+from .kkt import kkt_backward
 from .problem import QPLayout, prepare
 from .status import QPStatus
 
-Method = Literal["auto", "dual_active_set", "enumerate", "interior_point"]
+Method = Literal["auto", "enumerate", "interior_point"]
 
 #: ``method="auto"`` enumerates active sets when there are at most this many candidates
 #: (measured crossover, see docs/benchmarks.md), else runs the interior-point method.
@@ -54,34 +53,13 @@ class QPSolution:
 
 
 def choose_method(n_rows: int, n: int, method: Method) -> str:
-    """Resolve ``"auto"``: enumeration for small problems, else the dual active-set method for
-    two variables and interior point otherwise (crossovers measured, see docs/benchmarks.md)."""
+    """Resolve ``"auto"``: enumeration for small problems, interior point otherwise
+    (crossover measured by ``hmarl bench qp --methods``, see docs/benchmarks.md)."""
     if method == "auto":
-        if n_candidates(n_rows, n) <= ENUMERATION_MAX_CANDIDATES:
-            return "enumerate"
-        return "dual_active_set" if n == 2 else "interior_point"
-    if method not in ("dual_active_set", "enumerate", "interior_point"):
-        raise ValueError(
-            f"unknown QP method {method!r}; use 'auto', 'dual_active_set', 'enumerate' or "
-            "'interior_point'"
-        )
-    if method == "dual_active_set" and n != 2:
-        raise ValueError(f"method 'dual_active_set' needs n = 2 variables, got n = {n}")
+        return "enumerate" if n_candidates(n_rows, n) <= ENUMERATION_MAX_CANDIDATES else "interior_point"
+    if method not in ("enumerate", "interior_point"):
+        raise ValueError(f"unknown QP method {method!r}; use 'auto', 'enumerate' or 'interior_point'")
     return method
-
-
-def _find_active_sets(H, F, G, h, method: str, tol: float):
-    """Optimal active sets ``idx [B,n]`` and status by enumeration, with the dual active-set
-    method as a fast first pass for two variables (unresolved problems are enumerated)."""
-    if method == "enumerate":
-        return solve_enumeration(H, F, G, h, tol)
-    idx, resolved = solve_dual_active_set_2d(H, F, G, h, tol)
-    status = torch.full_like(resolved, QPStatus.OPTIMAL, dtype=torch.int8)
-    if not resolved.all():
-        rest = (~resolved).nonzero().squeeze(-1)
-        idx_r, status_r, *_ = solve_enumeration(H[rest], F[rest], G[rest], h[rest], tol)
-        idx, status = idx.index_put((rest,), idx_r), status.index_put((rest,), status_r)
-    return idx, status
 
 
 #: Problems the interior-point method leaves unsettled are enumerated when a problem has at
@@ -148,12 +126,8 @@ class _QPFunction(torch.autograd.Function):
         dtype = H.dtype
         H64, F64, G64, h64, broken = _sanitize(H, F, G, h, checked)
         B, M, n = G64.shape
-        if method in ("enumerate", "dual_active_set"):
-            if method == "enumerate":
-                idx, status, x, lam, ok = solve_enumeration(H64, F64, G64, h64, tol)
-            else:
-                idx, status = _find_active_sets(H64, F64, G64, h64, method, tol)
-                x, lam, ok = solve_active_set(H64, F64, G64, h64, idx, idx >= 0)
+        if method == "enumerate":
+            idx, status, x, lam, ok = solve_enumeration(H64, F64, G64, h64, tol)
             mask = idx >= 0
             status = torch.where(
                 (status == QPStatus.OPTIMAL) & ~ok, torch.full_like(status, QPStatus.NUMERICAL),
@@ -207,9 +181,9 @@ def solve_qp(
         G: ``[..., m, n]`` inequality rows (``None``: bounds only). h: ``[..., m]``; a ``+inf``
             entry disables its row.
         lb, ub: ``[..., n]`` (or scalar) bounds, ``None`` for unbounded.
-        method: ``"auto"`` (enumeration for small problems, else dual active set for ``n = 2``
-            and interior point otherwise), ``"dual_active_set"``, ``"enumerate"`` or
-            ``"interior_point"``. All are exact in float64 (see docs/architecture.md).
+        method: ``"auto"`` (enumeration for small problems, else interior point),
+            ``"enumerate"`` or ``"interior_point"``. Both are exact in float64
+            (see docs/architecture.md).
         tol: relative feasibility / optimality tolerance of the float64 computation.
         max_iter: interior-point iteration cap.
         validate: raise :class:`~hmarl_cbf.qp.problem.QPInputError` on bad data

@@ -203,13 +203,10 @@ def test_leading_batch_dims_and_device_dtype_preserved():
 
 
 @pytest.mark.parametrize("m", [12, 30])
-def test_dual_active_set_method_matches_reference(m):
+def test_many_rows_two_variables_match_reference(m):
     H, F, G, h = random_qps(300, 2, m, seed=m)
-    sol = solve_qp(H, F, G, h, lb=-1.0, ub=1.0, method="dual_active_set")
+    sol = solve_qp(H, F, G, h, lb=-1.0, ub=1.0)
     assert assert_matches_reference(H, F, G, h, -1.0, 1.0, sol) > 20
-    with pytest.raises(ValueError, match="n = 2"):
-        solve_qp(H.new_ones(1, 3, 3) * torch.eye(3, dtype=H.dtype), F.new_zeros(1, 3),
-                 method="dual_active_set")
 
 
 def test_unknown_method_is_rejected():

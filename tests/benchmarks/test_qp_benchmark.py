@@ -2,12 +2,7 @@
 
 import json
 
-import pytest
-
-pytest.importorskip("clarabel")
-pytest.importorskip("scipy")
-
-from hmarl_cbf.benchmarks.qp import make_cbf_workload, run_qp_benchmark  # noqa: E402
+from hmarl_cbf.benchmarks.qp import make_cbf_workload, run_qp_benchmark
 
 REQUIRED = {"batch", "n", "m", "dtype", "solver", "mode", "median_ms", "max_err"}
 
