@@ -250,8 +250,9 @@ class SafetyLayer(torch.nn.Module):
                              torch.nn.functional.pad(flat(ub)[idx], (0, 1), value=torch.inf),
                              method=self.method, validate=False)
             ok = sol_r.status == QPStatus.OPTIMAL
-            u_fb = torch.maximum(torch.minimum(dyn.fallback_control(flat(x)[idx]), flat(ub)[idx, :nu]),
-                                 flat(lb)[idx, :nu])
+            # a fallback computed from a broken (NaN) state is replaced by zero control
+            u_fb = torch.nan_to_num(dyn.fallback_control(flat(x)[idx]), nan=0.0, posinf=0.0, neginf=0.0)
+            u_fb = torch.maximum(torch.minimum(u_fb, flat(ub)[idx, :nu]), flat(lb)[idx, :nu])
             u_fix = torch.where(ok.unsqueeze(-1), sol_r.x[:, :nu], u_fb)
             z_fix = torch.cat([u_fix, torch.where(ok.unsqueeze(-1), sol_r.x[:, nu:n],
                                                   torch.zeros_like(sol_r.x[:, nu:n]))], -1)

@@ -192,6 +192,7 @@ def test_infeasible_qp_is_relaxed_and_nan_features_fall_back():
     x = torch.tensor([[[0.0, 0.0, 0.5, 0.0], [1.0, 0.0, -0.5, 0.0], [3.0, 3.0, 0.0, 0.0]]], dtype=D64)
     x = x.repeat(2, 1, 1)
     x[1, 2, 0] = torch.nan  # a broken sensor reading for one agent
+    x[1, 2, 3] = torch.nan  # (its velocity too: the braking fallback itself is undefined)
     others, mask = others_of(x)
     others[1] = others[0]  # the others see the clean data
     inputs = SafetyInputs(x=x, others={"agents": others}, masks={"agents": mask})
