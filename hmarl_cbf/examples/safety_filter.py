@@ -14,18 +14,15 @@ from pathlib import Path
 
 import torch
 
-from ..safety import DoubleIntegrator, SafetyInputs, SafetyLayer, agent_distance
+from ..safety import DoubleIntegrator, SafetyInputs, SafetyLayer, agent_distance, nearest_neighbors
 
 AGENT_RADIUS = 0.05
 DT = 0.03
 
 
 def others_of(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Every other agent's state: ``x [B,N,nx]`` -> ``[B,N,N-1,nx]`` and an all-true mask."""
-    B, N, nx = x.shape
-    idx = torch.arange(N)
-    other = torch.stack([torch.cat([idx[:i], idx[i + 1 :]]) for i in range(N)])  # [N, N-1]
-    return x[:, other], torch.ones(B, N, N - 1, dtype=torch.bool)
+    """Every other agent's state: ``x [B,N,nx]`` -> ``[B,N,N-1,nx]`` and its mask."""
+    return nearest_neighbors(x, k=x.shape[1] - 1)
 
 
 def make_layer() -> SafetyLayer:

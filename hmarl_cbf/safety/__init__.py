@@ -12,11 +12,12 @@ from .class_k import CLASS_K, get_class_k
 from .clf import CLF, state_tracking, velocity_vector_tracking_bicycle
 from .dynamics import ControlAffineDynamics, DoubleIntegrator, FrenetBicycle, UnicycleBicycle
 from .layer import SafetyInfo, SafetyInputs, SafetyLayer
+from .neighbors import nearest_neighbors
 from .params import QPParameterSpec
 
 __all__ = [
     "CLASS_K", "CLF", "Barrier", "ControlAffineDynamics", "DoubleIntegrator", "FrenetBicycle",
     "QPParameterSpec", "SafetyInfo", "SafetyInputs", "SafetyLayer", "UnicycleBicycle",
     "agent_distance", "circle_obstacle", "corridor", "frenet_agent_distance", "get_class_k",
-    "halfspace", "state_tracking", "velocity_vector_tracking_bicycle",
+    "halfspace", "nearest_neighbors", "state_tracking", "velocity_vector_tracking_bicycle",
 ]

@@ -194,7 +194,7 @@ def test_infeasible_qp_is_relaxed_and_nan_features_fall_back():
     x[1, 2, 0] = torch.nan  # a broken sensor reading for one agent
     x[1, 2, 3] = torch.nan  # (its velocity too: the braking fallback itself is undefined)
     others, mask = others_of(x)
-    others[1] = others[0]  # the others see the clean data
+    others[1], mask[1] = others[0], mask[0]  # the others see the clean data
     inputs = SafetyInputs(x=x, others={"agents": others}, masks={"agents": mask})
     u, info = layer.certify(inputs, torch.zeros(2, 3, 2, dtype=D64))
     assert torch.isfinite(u).all() and (u.abs() <= 0.01 + 1e-12).all()
