@@ -254,6 +254,8 @@ def _any_feasible_chunk(H, F, G, h, tol):
 
 def _chunked(fn, H, F, G, h, tol, per_problem: int):
     B = G.shape[0]
+    if B == 0:
+        return [fn(H, F, G, h, tol)]
     chunk = max(1, MAX_WORK_ELEMENTS // max(1, per_problem))
     return [fn(H[i : i + chunk], F[i : i + chunk], G[i : i + chunk], h[i : i + chunk], tol)
             for i in range(0, B, chunk)]

@@ -213,3 +213,13 @@ def test_unknown_method_is_rejected():
     H, F, G, h = random_qps(2, 2, 3, seed=0)
     with pytest.raises(ValueError, match="unknown QP method"):
         solve_qp(H, F, G, h, method="simplex")
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_empty_batch(method):
+    H = torch.eye(2, dtype=torch.float64).expand(0, 2, 2)
+    F = torch.zeros(0, 2, dtype=torch.float64, requires_grad=True)
+    G, h = torch.zeros(0, 3, 2, dtype=torch.float64), torch.zeros(0, 3, dtype=torch.float64)
+    sol = solve_qp(H, F, G, h, lb=-1.0, ub=1.0, method=method)
+    sol.x.sum().backward()
+    assert sol.x.shape == (0, 2) and sol.status.shape == (0,) and F.grad.shape == (0, 2)
