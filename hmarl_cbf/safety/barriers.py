@@ -37,6 +37,9 @@ class Barrier:
         class_k: class-K function name of every order.
         n_shape_params: number of learnable shape parameters.
         alpha_default, shape_default: default parameter values (in ``(0, φ_max]``).
+        analytic: optional closed-form rows ``(x, y, shape, dyn, gains) -> (G, h, b)`` or
+            ``None`` when it does not apply to ``dyn``; a speed-up only, tested against
+            the autodiff rows, which are used whenever it returns ``None``.
     """
 
     name: str
@@ -49,6 +52,7 @@ class Barrier:
     n_shape_params: int = 0
     alpha_default: float = 1.0
     shape_default: list[float] = field(default_factory=list)
+    analytic: Callable | None = None
 
     def __post_init__(self):
         if self.relative_degree not in (1, 2):
@@ -65,6 +69,23 @@ def _constant_velocity(pos: tuple[int, int], vel: tuple[int, int]) -> DriftFn:
         return d
 
     return drift
+
+
+def _double_integrator_distance_rows(x, y, radius, other_velocity, dyn, gains, class_k, degree):
+    """Closed-form HOCBF rows of ``b = ‖p − q‖² − R²`` for the double integrator (linear
+    class-K only): ``ψ₁ = ḃ + k₁b``, ``L_f ψ₁ = 2‖Δv‖² + k₁ḃ``, ``L_g ψ₁ = 2 g_a Δp``."""
+    from .dynamics import DoubleIntegrator
+
+    if not isinstance(dyn, DoubleIntegrator) or class_k != "linear" or degree != 2:
+        return None
+    dp = x[..., :2] - y[..., :2]
+    dv = x[..., 2:4] - other_velocity
+    b = (dp * dp).sum(-1) - radius * radius
+    bdot = 2.0 * (dp * dv).sum(-1)
+    k1, k2 = gains[..., 0], gains[..., 1]
+    psi = bdot + k1 * b
+    h = 2.0 * (dv * dv).sum(-1) + k1 * bdot + k2 * psi
+    return -2.0 * dyn.accel_gain * dp, h, b
 
 
 def agent_distance(
@@ -90,10 +111,18 @@ def agent_distance(
         dx, dy = x[..., i] - y[..., i], x[..., j] - y[..., j]
         return dx * dx + dy * dy - radius * radius
 
+    analytic = None
     if drift is None and velocity is not None:
         drift = _constant_velocity(position, velocity)
+        if tuple(position) == (0, 1) and tuple(velocity) == (2, 3):
+            class_k = kw.get("class_k", "linear")
+
+            def analytic(x, y, shape, dyn, gains):
+                radius = min_distance * (1.0 + margin_scale * shape[..., 0])
+                return _double_integrator_distance_rows(x, y, radius, y[..., 2:4], dyn, gains, class_k,
+                                                        relative_degree)
     return Barrier(name, fn, relative_degree, True, 1, drift, n_shape_params=1,
-                   shape_default=[kw.pop("margin_default", 0.5)], **kw)
+                   shape_default=[kw.pop("margin_default", 0.5)], analytic=analytic, **kw)
 
 
 def circle_obstacle(name: str, agent_radius: float, position=(0, 1), relative_degree=2,
@@ -106,8 +135,16 @@ def circle_obstacle(name: str, agent_radius: float, position=(0, 1), relative_de
         dx, dy = x[..., i] - y[..., 0], x[..., j] - y[..., 1]
         return dx * dx + dy * dy - radius * radius
 
+    analytic = None
+    if tuple(position) == (0, 1):
+        class_k = kw.get("class_k", "linear")
+
+        def analytic(x, y, shape, dyn, gains):
+            radius = y[..., 2] + agent_radius * (1.0 + margin_scale * shape[..., 0])
+            return _double_integrator_distance_rows(x, y, radius, torch.zeros_like(x[..., 2:4]), dyn,
+                                                    gains, class_k, relative_degree)
     return Barrier(name, fn, relative_degree, True, 1, None, n_shape_params=1,
-                   shape_default=[kw.pop("margin_default", 0.5)], **kw)
+                   shape_default=[kw.pop("margin_default", 0.5)], analytic=analytic, **kw)
 
 
 def halfspace(name: str, agent_radius: float, position=(0, 1), relative_degree=2,

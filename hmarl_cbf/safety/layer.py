@@ -159,11 +159,13 @@ class SafetyLayer(torch.nn.Module):
                 mask = torch.ones(B, N, bar.n_values, dtype=torch.bool, device=x.device)
                 gains = gains.unsqueeze(2)  # broadcast over the family's values
 
-            alphas = [(lambda v, k=k, g=gains, c=ck: c(v, g[..., k])) for k in range(bar.relative_degree)]
-            G, h, b = cbf_rows(
-                lambda a, o, s=shape, f=bar.fn: f(a, o, s), xe, y, dyn, bar.drift,
-                bar.relative_degree, alphas,
-            )
+            rows = bar.analytic(xe, y, shape, dyn, gains) if bar.analytic is not None else None
+            if rows is None:
+                alphas = [(lambda v, k=k, g=gains, c=ck: c(v, g[..., k]))
+                          for k in range(bar.relative_degree)]
+                rows = cbf_rows(lambda a, o, s=shape, f=bar.fn: f(a, o, s), xe, y, dyn, bar.drift,
+                                bar.relative_degree, alphas)
+            G, h, b = rows
             Gs.append(torch.where(mask.unsqueeze(-1), G, torch.zeros_like(G)))
             hs.append(torch.where(mask, h, torch.full_like(h, torch.inf)))
             values[bar.name] = torch.where(mask, b.detach(), torch.full_like(b, torch.inf))

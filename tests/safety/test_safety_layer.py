@@ -239,3 +239,27 @@ def test_float32_and_closed_loop_safety_of_the_filter_example():
     inputs = _random_inputs(4, 3, seed=5, dtype=torch.float32)
     u, _ = layer(inputs, layer.spec.default(torch.float32))
     assert u.dtype == torch.float32 and torch.isfinite(u).all()
+
+
+@pytest.mark.parametrize("family", ["agents", "obstacles"])
+def test_closed_form_rows_equal_autodiff_rows_and_gradients(family):
+    layer = _lidar_like_layer()
+    bar = next(b for b in layer.barriers if b.name == family)
+    assert bar.analytic is not None
+    inputs = _random_inputs(4, 3, seed=7)
+    y = inputs.others[family]
+    x = inputs.x.unsqueeze(2).expand(*y.shape[:3], 4)
+    g = torch.Generator().manual_seed(1)
+    shape = torch.rand(*y.shape[:3], 1, generator=g, dtype=D64, requires_grad=True)
+    gains = (0.5 + torch.rand(*y.shape[:3], 2, generator=g, dtype=D64)).requires_grad_(True)
+    G_a, h_a, b_a = bar.analytic(x, y, shape, layer.dynamics, gains)
+    alphas = [lambda v, k=k: linear(v, gains[..., k]) for k in range(2)]
+    G_d, h_d, b_d = cbf_rows(lambda a, o: bar.fn(a, o, shape), x, y, layer.dynamics, bar.drift, 2, alphas)
+    for a, d in ((G_a, G_d), (h_a, h_d), (b_a, b_d)):
+        assert torch.allclose(a, d, rtol=1e-10, atol=1e-12)
+    ga = torch.autograd.grad(h_a.sum(), (shape, gains))
+    gd = torch.autograd.grad(h_d.sum(), (shape, gains))
+    for a, d in zip(ga, gd, strict=True):
+        assert torch.allclose(a, d, rtol=1e-10, atol=1e-12)
+    # not applicable to other dynamics: the layer falls back to autodiff
+    assert bar.analytic(x, y, shape, UnicycleBicycle(), gains) is None
