@@ -63,6 +63,18 @@ def _reduced_solve(P_SS: torch.Tensor, r_S: torch.Tensor):
         r1, r2 = r_S[..., 0], r_S[..., 1]
         lam = torch.stack([(d * r1 - b * r2) * inv_det, (a * r2 - b * r1) * inv_det], -1)
         return lam, ok
+    if k == 3:  # Cramer's rule: elementwise, much cheaper than batched LAPACK on 3 × 3 blocks
+        a, b, c = P_SS[..., 0, 0], P_SS[..., 0, 1], P_SS[..., 0, 2]
+        d, e, f = P_SS[..., 1, 1], P_SS[..., 1, 2], P_SS[..., 2, 2]
+        A00, A01, A02 = d * f - e * e, c * e - b * f, b * e - c * d
+        A11, A12, A22 = a * f - c * c, b * c - a * e, a * d - b * b
+        det = a * A00 + b * A01 + c * A02
+        ok = (a > tiny) & (d > tiny) & (f > tiny) & (det > SINGULAR_PIVOT * a * d * f)
+        inv = 1.0 / torch.where(ok, det, torch.ones_like(det))
+        r0, r1, r2 = r_S[..., 0], r_S[..., 1], r_S[..., 2]
+        lam = torch.stack([A00 * r0 + A01 * r1 + A02 * r2, A01 * r0 + A11 * r1 + A12 * r2,
+                           A02 * r0 + A12 * r1 + A22 * r2], -1) * inv.unsqueeze(-1)
+        return lam, ok
     scale = diag.clamp(min=tiny).rsqrt()
     C = P_SS * scale.unsqueeze(-1) * scale.unsqueeze(-2)
     L, info = torch.linalg.cholesky_ex(C)
