@@ -23,6 +23,8 @@ def _cmd_bench_qp(args) -> int:
     if args.methods:
         from .benchmarks.qp import run_method_crossover
 
+        if args.markdown or args.quick or args.batches or args.solvers:
+            raise ValueError("--methods times solve_qp's own methods; it takes only --json and --repeats")
         run_method_crossover(json_path=args.json, repeats=args.repeats)
         return 0
     kw = {}

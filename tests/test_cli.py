@@ -33,3 +33,8 @@ def test_unknown_solver_is_a_clear_error(capsys):
 def test_unknown_subcommand_exits_with_usage():
     with pytest.raises(SystemExit):
         main(["frobnicate"])
+
+
+def test_methods_mode_rejects_comparison_options(capsys):
+    assert main(["bench", "qp", "--methods", "--solvers", "qpth"]) == 2
+    assert "--methods" in capsys.readouterr().err

@@ -1,13 +1,19 @@
 """Exact batched QP solve by enumerating active sets (small ``n``).
 
 The optimum of a strictly convex QP with ``n`` variables is the KKT point of some
-linearly independent active set of at most ``n`` rows. For every candidate set ``S``
-(all subsets of size ``0..n`` of the ``M`` stacked rows) we solve the reduced system
-``P_SS λ_S = r_S`` with ``P = Ḡ H⁻¹ Ḡᵀ``, ``r = Ḡ a₀ − h̄`` and ``a₀ = −H⁻¹F``; the candidate
-point is ``a = a₀ − H⁻¹ G_Sᵀ λ_S``. Among candidates that are primal feasible and dual
-feasible (``λ_S ≥ 0``) the one of lowest cost wins; none primal feasible means the
-problem is infeasible. Everything is vectorised over (problem, candidate); the batch
-is processed in chunks to bound memory. Exact to rounding in float64.
+linearly independent active set of at most ``n`` rows. For a candidate set ``S`` (a subset
+of size ``0..n`` of the ``M`` stacked rows) the reduced system ``P_SS λ_S = r_S``, with
+``P = Ḡ H⁻¹ Ḡᵀ``, ``r = Ḡ a₀ − h̄`` and ``a₀ = −H⁻¹F``, gives its multipliers, its point
+``a = a₀ − H⁻¹ G_Sᵀ λ_S`` and its cost ``½F·a₀ + ½ λ_S·r_S``.
+
+1. *Screen* (float32): by weak duality every dual-feasible candidate (``λ_S ≥ 0``) costs at
+   most the optimum and the optimal set is one of them, so the dual-feasible candidate of
+   largest cost is the answer — found without checking any candidate against all rows.
+2. *Verify* (float64): the KKT point of the winner must be primal and dual feasible.
+3. *Fallback* for the problems that fail: if no candidate point is primal feasible the
+   problem is infeasible (a proof); the rest (degenerate ties) get the exhaustive check of
+   every candidate. Everything is vectorised over (problem, candidate) and chunked in the
+   batch to bound memory. Exact to rounding in float64.
 """
 
 from __future__ import annotations
@@ -18,7 +24,7 @@ from math import comb
 
 import torch
 
-from .kkt import solve_active_set
+from .kkt import dual_feasible, row_scale, solve_active_set
 from .status import QPStatus
 
 #: Candidates whose reduced system has (normalised) pivots below this are singular.
@@ -42,6 +48,14 @@ def subsets(n_rows: int, k: int, device: torch.device) -> torch.Tensor:
     return _subsets_cpu(n_rows, k).to(device)
 
 
+def _solve_2x2(a, b, d, r1, r2, tiny: float):
+    """``[[a, b], [b, d]] λ = [r1, r2]`` elementwise: ``(λ1, λ2, ok)``; ``ok`` False if singular."""
+    det = a * d - b * b
+    ok = (a > tiny) & (d > tiny) & (det > SINGULAR_PIVOT * a * d)
+    inv_det = 1.0 / torch.where(ok, det, torch.ones_like(det))
+    return (d * r1 - b * r2) * inv_det, (a * r2 - b * r1) * inv_det, ok
+
+
 def _reduced_solve(P_SS: torch.Tensor, r_S: torch.Tensor):
     """Solve ``P_SS λ = r_S`` for a batch of small PSD systems ``[..., k, k]``.
 
@@ -56,13 +70,9 @@ def _reduced_solve(P_SS: torch.Tensor, r_S: torch.Tensor):
         lam = r_S / torch.where(ok, p, torch.ones_like(p)).unsqueeze(-1)
         return lam, ok
     if k == 2:
-        a, b, d = P_SS[..., 0, 0], P_SS[..., 0, 1], P_SS[..., 1, 1]
-        det = a * d - b * b
-        ok = (a > tiny) & (d > tiny) & (det > SINGULAR_PIVOT * a * d)
-        inv_det = 1.0 / torch.where(ok, det, torch.ones_like(det))
-        r1, r2 = r_S[..., 0], r_S[..., 1]
-        lam = torch.stack([(d * r1 - b * r2) * inv_det, (a * r2 - b * r1) * inv_det], -1)
-        return lam, ok
+        l1, l2, ok = _solve_2x2(P_SS[..., 0, 0], P_SS[..., 0, 1], P_SS[..., 1, 1],
+                                r_S[..., 0], r_S[..., 1], tiny)
+        return torch.stack([l1, l2], -1), ok
     if k == 3:  # Cramer's rule: elementwise, much cheaper than batched LAPACK on 3 × 3 blocks
         a, b, c = P_SS[..., 0, 0], P_SS[..., 0, 1], P_SS[..., 0, 2]
         d, e, f = P_SS[..., 1, 1], P_SS[..., 1, 2], P_SS[..., 2, 2]
@@ -100,12 +110,8 @@ def _candidates(k, M, P, r, a0, W, device, points: bool = True):
         diag = P.diagonal(dim1=1, dim2=2)
         pa, pd = diag.index_select(1, i), diag.index_select(1, j)
         pb = P.flatten(1).index_select(1, i * M + j)
-        det = pa * pd - pb * pb
-        tiny = torch.finfo(P.dtype).tiny ** 0.5
-        ok = (pa > tiny) & (pd > tiny) & (det > SINGULAR_PIVOT * pa * pd)
-        inv_det = 1.0 / torch.where(ok, det, torch.ones_like(det))
         r1, r2 = r.index_select(1, i), r.index_select(1, j)
-        l1, l2 = (pd * r1 - pb * r2) * inv_det, (pa * r2 - pb * r1) * inv_det
+        l1, l2, ok = _solve_2x2(pa, pb, pd, r1, r2, torch.finfo(P.dtype).tiny ** 0.5)
         if not points:
             return torch.stack([l1, l2], -1), ok, None, torch.stack([r1, r2], -1)
         a = a0.unsqueeze(1) - l1.unsqueeze(-1) * W.index_select(1, i)
@@ -150,54 +156,21 @@ def _select(best_obj, best, k, obj, sel, maximize: bool):
     best[:, 1] = torch.where(better, cidx, best[:, 1])
 
 
-def _pair_gain(P, r, M: int, device, tol: float):
-    """Cost increase ``½ λᵀr_S`` of every dual-feasible 2-row set, ``-inf`` elsewhere ``[b, C]``.
-
-    Written without forming ``λ``: with ``det = p_ii p_jj − p_ij²`` and numerators
-    ``n_i = p_jj r_i − p_ij r_j``, ``n_j = p_ii r_j − p_ij r_i``, the set is dual feasible iff
-    ``n ≥ −tol·det`` and its gain is ``½ (r_i n_i + r_j n_j) / det``.
-    """
-    S = subsets(M, 2, device)
-    i, j = S[:, 0], S[:, 1]
-    diag = P.diagonal(dim1=1, dim2=2)
-    pa, pd = diag.index_select(1, i), diag.index_select(1, j)
-    pb = P.flatten(1).index_select(1, i * M + j)
-    r1, r2 = r.index_select(1, i), r.index_select(1, j)
-    det = pa * pd - pb * pb
-    n1 = pd * r1 - pb * r2
-    n2 = pa * r2 - pb * r1
-    tdet = -tol * det
-    ok = (det > SINGULAR_PIVOT * pa * pd) & (n1 >= tdet) & (n2 >= tdet)
-    gain = 0.5 * (r1 * n1 + r2 * n2) / det
-    return torch.where(ok, gain, -torch.inf)
-
-
 def _dual_chunk(H, F, G, h, tol):
-    """Active set of the dual-feasible candidate of largest cost, ``[b, 2]`` as ``(k, index)``.
+    """Screen: ``(k, candidate index) [b, 2]`` of the dual-feasible candidate of largest cost.
 
-    By weak duality every dual-feasible candidate (``λ_S ≥ 0``) costs at most the optimum, and
-    the optimal active set is among them, so the largest cost marks it, without checking any
-    candidate against all rows. Computed in float32 (a screen: the caller verifies the KKT
-    conditions of the winner in float64 and enumerates exhaustively where they fail).
+    Computed in float32; the caller verifies the winner in float64 (module docstring).
     """
     H, F, G, h = H.float(), F.float(), G.float(), h.float()
     tol = max(tol, 1e-6)
     b, M, n = G.shape
     a0, W, P, r, obj0 = _factor(H, F, G, h)
-    gain_best = torch.zeros_like(obj0)
+    best_obj = obj0.clone()  # the empty set: the unconstrained minimiser
     best = torch.zeros(b, 2, dtype=torch.long, device=G.device)
     for k in range(1, min(n, M) + 1):
-        if k == 2:
-            gain = _pair_gain(P, r, M, G.device, tol)
-        else:
-            lam, ok, _, r_S = _candidates(k, M, P, r, a0, W, G.device, points=False)
-            dual = ok & (lam >= -tol).all(-1)
-            gain = torch.where(dual, 0.5 * (lam * r_S).sum(-1), -torch.inf)
-        c, cidx = gain.max(-1)
-        better = c > gain_best
-        gain_best = torch.where(better, c, gain_best)
-        best[:, 0] = torch.where(better, k, best[:, 0])
-        best[:, 1] = torch.where(better, cidx, best[:, 1])
+        lam, ok, _, r_S = _candidates(k, M, P, r, a0, W, G.device, points=False)
+        obj = obj0.unsqueeze(1) + 0.5 * (lam * r_S).sum(-1)
+        _select(best_obj, best, k, obj, ok & (lam >= -tol).all(-1), maximize=True)
     return best
 
 
@@ -212,17 +185,20 @@ def _to_rows(choice, M: int, n: int, device):
     return idx
 
 
+def _scaled_rows(G, h, a0, r, tol):
+    """Rows divided by their :func:`row_scale` (``Gᵀ [b,n,M]``, ``h [b,1,M]``, so that one
+    ``baddbmm`` gives every candidate's scaled residuals) and whether ``a₀`` is feasible."""
+    scale = row_scale(G, h, a0)
+    return (G / scale.unsqueeze(-1)).transpose(1, 2), (h / scale).unsqueeze(1), (r / scale <= tol).all(-1)
+
+
 def _solve_chunk(H, F, G, h, tol):
     """Exhaustive primal + dual check of every candidate (exact fallback; detects infeasibility)."""
     b, M, n = G.shape
     a0, W, P, r, obj0 = _factor(H, F, G, h)
-    # rows scaled so that "feasible" reads (g·a - h) / scale <= tol for every row
-    row_scale = 1.0 + h.abs() + G.abs().sum(-1) * (1.0 + a0.abs().amax(-1, keepdim=True))
-    Gt_scaled = (G / row_scale.unsqueeze(-1)).transpose(1, 2)
-    h_scaled = (h / row_scale).unsqueeze(1)
+    Gt_scaled, h_scaled, feasible0 = _scaled_rows(G, h, a0, r, tol)
     inf = torch.full_like(obj0, torch.inf)
 
-    feasible0 = (r / row_scale <= tol).all(-1)
     best_obj = torch.where(feasible0, obj0, inf)  # primal + dual feasible candidates
     best_primal = best_obj.clone()  # primal feasible only (fallback for degenerate cases)
     best = torch.zeros(b, 2, dtype=torch.long, device=G.device)  # (k, candidate) of best_obj
@@ -231,7 +207,7 @@ def _solve_chunk(H, F, G, h, tol):
         lam, ok, a, r_S = _candidates(k, M, P, r, a0, W, G.device)
         viol = torch.baddbmm(-h_scaled, a, Gt_scaled).amax(-1)  # [b, C]
         primal = ok & (viol <= tol)
-        dual = (lam >= -tol * (1.0 + lam.abs().amax(-1, keepdim=True))).all(-1)
+        dual = dual_feasible(lam, tol)
         obj = obj0.unsqueeze(1) + 0.5 * (lam * r_S).sum(-1)
         _select(best_obj, best, k, obj, primal & dual, False)
         _select(best_primal, best_p, k, obj, primal, False)
@@ -253,10 +229,7 @@ def _any_feasible_chunk(H, F, G, h, tol):
     a feasible strictly convex QP has its optimum at one of the candidates."""
     b, M, n = G.shape
     a0, W, P, r, _ = _factor(H, F, G, h)
-    row_scale = 1.0 + h.abs() + G.abs().sum(-1) * (1.0 + a0.abs().amax(-1, keepdim=True))
-    Gt_scaled = (G / row_scale.unsqueeze(-1)).transpose(1, 2)
-    h_scaled = (h / row_scale).unsqueeze(1)
-    found = (r / row_scale <= tol).all(-1)
+    Gt_scaled, h_scaled, found = _scaled_rows(G, h, a0, r, tol)
     for k in range(1, min(n, M) + 1):
         _, ok, a, _ = _candidates(k, M, P, r, a0, W, G.device)
         viol = torch.baddbmm(-h_scaled, a, Gt_scaled).amax(-1)
@@ -276,9 +249,7 @@ def _chunked(fn, H, F, G, h, tol, per_problem: int):
 def solve_enumeration(H, F, G, h, tol: float = 1e-9):
     """Optimal active set of every problem by enumeration, with its KKT point.
 
-    First pass: the dual-feasible candidate of largest cost (:func:`_dual_chunk`), whose KKT
-    point is then checked for primal feasibility. Problems failing the check (infeasible ones,
-    degenerate ties) get the exhaustive primal + dual enumeration (:func:`_solve_chunk`).
+    Screen, verify, fallback as in the module docstring.
 
     Args:
         H ``[B,n,n]`` (PD, symmetric), F ``[B,n]``, G ``[B,M,n]``, h ``[B,M]``, all float64.
@@ -293,9 +264,8 @@ def solve_enumeration(H, F, G, h, tol: float = 1e-9):
     choice = torch.cat(_chunked(_dual_chunk, H, F, G, h, tol, C * n * n))
     idx = _to_rows(choice, M, n, G.device)
     x, lam, ok = solve_active_set(H, F, G, h, idx, idx >= 0)
-    viol = (G @ x.unsqueeze(-1)).squeeze(-1) - h
-    row_scale = 1.0 + h.abs() + G.abs().sum(-1) * (1.0 + x.abs().amax(-1, keepdim=True))
-    good = ok & (viol <= tol * row_scale).all(-1) & (lam >= -tol * (1.0 + lam.abs().amax(-1, True))).all(-1)
+    viol = ((G @ x.unsqueeze(-1)).squeeze(-1) - h) / row_scale(G, h, x)
+    good = ok & (viol <= tol).all(-1) & dual_feasible(lam, tol)
     status = torch.full((B,), QPStatus.OPTIMAL, dtype=torch.int8, device=G.device)
     if good.all():
         return idx, status, x, lam, ok

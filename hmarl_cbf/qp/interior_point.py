@@ -4,16 +4,15 @@ Solves ``min ½xᵀHx + Fᵀx  s.t.  Gx + s = h, s ≥ 0`` for every problem of 
 with per-problem convergence: a problem that has converged (or is certified infeasible)
 is frozen, so one hard problem never changes the others. Each iteration solves the
 reduced Newton system ``(H + Gᵀ diag(z/s) G) dx = rhs`` by a batched Cholesky factorisation.
-The result is then *polished*: the rows whose multiplier dominates their slack are taken as
-the active set and the equality-constrained KKT system is solved exactly
-(:func:`~hmarl_cbf.qp.kkt.solve_active_set`), which gives float64-exact solutions.
+The result is then *polished* (:func:`polish`): an active set read off the iterate is refined
+until its equality-constrained KKT point is verified, which gives float64-exact solutions.
 """
 
 from __future__ import annotations
 
 import torch
 
-from .kkt import solve_active_set
+from .kkt import dual_feasible, row_scale, solve_active_set
 from .status import QPStatus
 
 
@@ -143,13 +142,12 @@ def polish(H, F, G, h, x, z, s, status, tol: float = 1e-9, rounds: int = 4):
     B, M, n = G.shape
     idx, mask = active_set_from_ip(G, z, s)
     slots = torch.arange(n, device=G.device)
-    scale = 1.0 + h.abs() + G.abs().sum(-1) * (1.0 + x.abs().amax(-1, keepdim=True))
+    scale = row_scale(G, h, x)
     for r in range(rounds + 1):
         xp, lam, ok = solve_active_set(H, F, G, h, idx, mask)
         viol = ((G @ xp.unsqueeze(-1)).squeeze(-1) - h) / scale
         lam_S = torch.where(mask, torch.gather(lam, 1, idx.clamp(min=0)), torch.zeros_like(xp))
-        neg_tol = -tol * (1 + lam.abs().amax(-1, keepdim=True))
-        primal, dual = (viol <= tol).all(-1), (lam_S >= neg_tol).all(-1)
+        primal, dual = (viol <= tol).all(-1), dual_feasible(lam, tol)
         good = ok & primal & dual & (status != QPStatus.INFEASIBLE)
         if r == rounds or good.all():
             break

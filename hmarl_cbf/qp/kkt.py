@@ -36,6 +36,38 @@ def kkt_matrix(H: torch.Tensor, GS: torch.Tensor, mask: torch.Tensor) -> torch.T
     return K
 
 
+def _solve_padded(H, GS, mask, top, bottom):
+    """Solve ``K [x; y] = [top; bottom]`` for the padded KKT matrix of ``GS`` / ``mask``.
+
+    Returns ``x [B,n]``, ``y [B,k]`` (zero on unused slots) and ``ok [B]``; where the
+    matrix is singular or the result not finite, ``x`` and ``y`` are zero and ``ok`` False.
+    """
+    n = H.shape[-1]
+    rhs = torch.cat([top, bottom], dim=1).unsqueeze(-1)
+    sol, info = torch.linalg.solve_ex(kkt_matrix(H, GS, mask), rhs)
+    sol = sol.squeeze(-1)
+    ok = (info == 0) & torch.isfinite(sol).all(-1)
+    sol = torch.where(ok.unsqueeze(-1), sol, torch.zeros_like(sol))
+    return sol[:, :n], sol[:, n:] * mask, ok
+
+
+def _scatter(values_S, idx, n_rows: int):
+    """Values of the active slots ``[B,k]`` scattered to their rows ``[B, n_rows]``."""
+    return values_S.new_zeros(values_S.shape[0], n_rows).scatter_add_(1, idx.clamp(min=0), values_S)
+
+
+def row_scale(G: torch.Tensor, h: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """``[B,M]`` scale of each row's residual at points of size ``x`` (``[B,n]``):
+    ``1 + |h_i| + ‖g_i‖₁ (1 + ‖x‖∞)``; a row counts as satisfied when
+    ``(g_i·a − h_i) / scale_i ≤ tol``."""
+    return 1.0 + h.abs() + G.abs().sum(-1) * (1.0 + x.abs().amax(-1, keepdim=True))
+
+
+def dual_feasible(lam: torch.Tensor, tol: float) -> torch.Tensor:
+    """``[B]``: every multiplier ``≥ −tol (1 + max |λ|)``."""
+    return (lam >= -tol * (1.0 + lam.abs().amax(-1, keepdim=True))).all(-1)
+
+
 def solve_active_set(H, F, G, h, idx, mask):
     """Solve the QP with the rows ``idx`` held as equalities.
 
@@ -47,17 +79,9 @@ def solve_active_set(H, F, G, h, idx, mask):
         ``x [B,n]``, ``lam [B,M]`` (multipliers scattered to rows; zero off the set),
         ``ok [B]`` (the KKT matrix was nonsingular and the result finite).
     """
-    B, M, n = G.shape
     GS, hS = gather_rows(G, h, idx, mask)
-    K = kkt_matrix(H, GS, mask)
-    rhs = torch.cat([-F, hS], dim=1).unsqueeze(-1)
-    sol, info = torch.linalg.solve_ex(K, rhs)
-    sol = sol.squeeze(-1)
-    ok = (info == 0) & torch.isfinite(sol).all(-1)
-    sol = torch.where(ok.unsqueeze(-1), sol, torch.zeros_like(sol))
-    x, lam_S = sol[:, :n], sol[:, n:] * mask
-    lam = H.new_zeros(B, M).scatter_add_(1, idx.clamp(min=0), lam_S)
-    return x, lam, ok
+    x, lam_S, ok = _solve_padded(H, GS, mask, -F, hS)
+    return x, _scatter(lam_S, idx, G.shape[1]), ok
 
 
 def kkt_backward(H, G, x, lam, idx, mask, grad_x, solved):
@@ -70,15 +94,11 @@ def kkt_backward(H, G, x, lam, idx, mask, grad_x, solved):
     Shapes: H ``[B,n,n]``, G ``[B,M,n]``, x ``[B,n]``, lam ``[B,M]``, idx/mask ``[B,k]``.
     """
     B, M, n = G.shape
-    GS, _ = gather_rows(G, lam.new_zeros(B, M), idx, mask)
-    K = kkt_matrix(H, GS, mask)
-    rhs = torch.cat([-grad_x, grad_x.new_zeros(B, idx.shape[1])], dim=1).unsqueeze(-1)
-    sol, info = torch.linalg.solve_ex(K, rhs)
-    sol = sol.squeeze(-1)
-    good = solved & (info == 0) & torch.isfinite(sol).all(-1)
-    sol = torch.where(good.unsqueeze(-1), sol, torch.zeros_like(sol))
-    dx, dy_S = sol[:, :n], sol[:, n:] * mask
-    dy = x.new_zeros(B, M).scatter_add_(1, idx.clamp(min=0), dy_S)
+    GS, _ = gather_rows(G, lam, idx, mask)
+    dx, dy_S, ok = _solve_padded(H, GS, mask, -grad_x, grad_x.new_zeros(B, idx.shape[1]))
+    keep = (solved & ok).unsqueeze(-1)
+    dx, dy_S = dx * keep, dy_S * keep
+    dy = _scatter(dy_S, idx, M)
     grad_H = 0.5 * (dx.unsqueeze(-1) * x.unsqueeze(-2) + x.unsqueeze(-1) * dx.unsqueeze(-2))
     grad_G = lam.unsqueeze(-1) * dx.unsqueeze(-2) + dy.unsqueeze(-1) * x.unsqueeze(-2)
     return grad_H, dx, grad_G, -dy

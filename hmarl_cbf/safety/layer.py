@@ -223,10 +223,8 @@ class SafetyLayer(torch.nn.Module):
             G = torch.cat([G, torch.stack(rows, 2)], dim=2)
             h = torch.cat([h, torch.stack(rhs, 2)], dim=2)
             slack_w = torch.cat([p[f"clf/{c.name}/slack"] for c in clfs], -1)
-            H = torch.diag_embed(torch.cat([H_u.diagonal(dim1=-2, dim2=-1), slack_w], -1))
-            if not torch.equal(H_u, torch.diag_embed(H_u.diagonal(dim1=-2, dim2=-1))):
-                H = H.clone()
-                H[..., :nu, :nu] = H_u
+            H = torch.cat([torch.cat([H_u, x.new_zeros(B, N, nu, nc)], -1),
+                           torch.cat([x.new_zeros(B, N, nc, nu), torch.diag_embed(slack_w)], -1)], -2)
             F = torch.cat([F_u, x.new_zeros(B, N, nc)], -1)
         else:
             H, F = H_u, F_u

@@ -21,16 +21,23 @@ BarrierFn = Callable[[torch.Tensor, torch.Tensor | None], torch.Tensor]
 DriftFn = Callable[[torch.Tensor], torch.Tensor]
 
 
-def _time_derivative(fn, x, y, dyn: ControlAffineDynamics, drift: DriftFn | None):
-    """``d/dt fn(x, y)`` along the drift of both, as a function of ``(x, y)``."""
+def _along(fn, x, y, tx, ty):
+    """``(fn(x, y), d/dε fn(x + ε tx, y + ε ty))``; ``y``/``ty`` may be None (no other object)."""
     if y is None:
-        return lambda x_, y_: jvp(lambda a: fn(a, None), (x_,), (dyn.f(x_),))[1]
+        return jvp(lambda a: fn(a, None), (x,), (tx,))
+    return jvp(fn, (x, y), (tx, ty))
 
-    def derivative(x_, y_):
-        yd = drift(y_) if drift is not None else torch.zeros_like(y_)
-        return jvp(fn, (x_, y_), (dyn.f(x_), yd))[1]
 
-    return derivative
+def _ydot(y, drift: DriftFn | None):
+    """The other object's velocity ``ẏ`` (zero when static, None when there is none)."""
+    if y is None:
+        return None
+    return drift(y) if drift is not None else torch.zeros_like(y)
+
+
+def _time_derivative(fn, dyn: ControlAffineDynamics, drift: DriftFn | None):
+    """``d/dt fn(x, y)`` along the drift of both, as a function of ``(x, y)``."""
+    return lambda x_, y_: _along(fn, x_, y_, dyn.f(x_), _ydot(y_, drift))[1]
 
 
 def lie_derivatives(fn, x, y, dyn: ControlAffineDynamics, drift: DriftFn | None):
@@ -41,18 +48,10 @@ def lie_derivatives(fn, x, y, dyn: ControlAffineDynamics, drift: DriftFn | None)
     """
     x = x.contiguous()
     y = y.contiguous() if y is not None else None
-    if y is None:
-        value, lf = jvp(lambda a: fn(a, None), (x,), (dyn.f(x),))
-    else:
-        yd = drift(y) if drift is not None else torch.zeros_like(y)
-        value, lf = jvp(fn, (x, y), (dyn.f(x), yd))
+    value, lf = _along(fn, x, y, dyn.f(x), _ydot(y, drift))
     g = dyn.g(x)
-    lg = []
-    for c in range(g.shape[-1]):
-        if y is None:
-            lg.append(jvp(lambda a: fn(a, None), (x,), (g[..., c],))[1])
-        else:
-            lg.append(jvp(fn, (x, y), (g[..., c], torch.zeros_like(y)))[1])
+    still = None if y is None else torch.zeros_like(y)
+    lg = [_along(fn, x, y, g[..., c], still)[1] for c in range(g.shape[-1])]
     return value, lf, torch.stack(lg, dim=-1)
 
 
@@ -82,7 +81,7 @@ def cbf_rows(
     if relative_degree == 1:
         b, lf, lg = lie_derivatives(barrier, x, y, dyn, drift)
         return -lg, lf + alphas[0](b), b
-    bdot = _time_derivative(barrier, x, y, dyn, drift)
+    bdot = _time_derivative(barrier, dyn, drift)
 
     def psi1(x_, y_):
         return bdot(x_, y_) + alphas[0](barrier(x_, y_))
