@@ -40,6 +40,11 @@ class Barrier:
         analytic: optional closed-form rows ``(x, y, shape, dyn, gains) -> (G, h, b)`` or
             ``None`` when it does not apply to ``dyn``; a speed-up only, tested against
             the autodiff rows, which are used whenever it returns ``None``.
+        share: this agent's share of a reciprocal constraint: the row ``G u ≤ h`` becomes
+            ``G u ≤ share·h``. With ``0.5`` for agent–agent barriers that *both* agents
+            enforce, the two rows add up to the full CBF condition of the pair (each agent
+            takes half of the required correction, instead of assuming the other does not
+            react).
     """
 
     name: str
@@ -53,8 +58,11 @@ class Barrier:
     alpha_default: float = 1.0
     shape_default: list[float] = field(default_factory=list)
     analytic: Callable | None = None
+    share: float = 1.0
 
     def __post_init__(self):
+        if not 0.0 < self.share <= 1.0:
+            raise ValueError(f"barrier {self.name!r}: share must be in (0, 1]")
         if self.relative_degree not in (1, 2):
             raise ValueError(f"barrier {self.name!r}: relative_degree must be 1 or 2")
         if len(self.shape_default) != self.n_shape_params:
@@ -160,8 +168,22 @@ def halfspace(name: str, agent_radius: float, position=(0, 1), relative_degree=2
         margin = agent_radius * (1.0 + margin_scale * shape[..., 0])
         return y[..., 0] * x[..., i] + y[..., 1] * x[..., j] - y[..., 2] - margin
 
+    analytic = None
+    if tuple(position) == (0, 1):
+        class_k = kw.get("class_k", "linear")
+
+        def analytic(x, y, shape, dyn, gains):
+            from .dynamics import DoubleIntegrator
+
+            if not isinstance(dyn, DoubleIntegrator) or class_k != "linear" or relative_degree != 2:
+                return None
+            n = y[..., :2]
+            b = fn(x, y, shape)
+            bdot = (n * x[..., 2:4]).sum(-1)
+            k1, k2 = gains[..., 0], gains[..., 1]
+            return -dyn.accel_gain * n, k1 * bdot + k2 * (bdot + k1 * b), b
     return Barrier(name, fn, relative_degree, True, 1, None, n_shape_params=1,
-                   shape_default=[kw.pop("margin_default", 0.5)], **kw)
+                   shape_default=[kw.pop("margin_default", 0.5)], analytic=analytic, **kw)
 
 
 def frenet_agent_distance(name: str, base_radius: float, **kw) -> Barrier:

@@ -166,6 +166,8 @@ class SafetyLayer(torch.nn.Module):
                 rows = cbf_rows(lambda a, o, s=shape, f=bar.fn: f(a, o, s), xe, y, dyn, bar.drift,
                                 bar.relative_degree, alphas)
             G, h, b = rows
+            if bar.share != 1.0:
+                h = bar.share * h
             Gs.append(torch.where(mask.unsqueeze(-1), G, torch.zeros_like(G)))
             hs.append(torch.where(mask, h, torch.full_like(h, torch.inf)))
             values[bar.name] = torch.where(mask, b.detach(), torch.full_like(b, torch.inf))

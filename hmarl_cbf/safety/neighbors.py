@@ -15,6 +15,7 @@ def nearest_neighbors(
     radius: float = float("inf"),
     alive: torch.Tensor | None = None,
     position: tuple[int, int] = (0, 1),
+    distances: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The ``k`` nearest other agents of every agent.
 
@@ -23,6 +24,7 @@ def nearest_neighbors(
         k: neighbours kept per agent (``k ≤ N − 1``).
         radius: sensing radius; farther agents are masked out.
         alive: ``[B, N]`` bool, dead agents are never neighbours (default: all alive).
+        distances: precomputed ``[B, N, N]`` distances with ``inf`` on the diagonal (optional).
 
     Returns:
         ``others [B, N, k, nx]`` (nearest first; masked slots hold a copy of the agent
@@ -31,9 +33,12 @@ def nearest_neighbors(
     B, N, nx = states.shape
     if not 0 <= k <= N - 1:
         raise ValueError(f"k = {k} neighbours requested with only N = {N} agents (need k <= N - 1)")
-    p = states[..., list(position)]
-    dist = torch.cdist(p, p)  # [B, N, N]
-    dist = dist + torch.diag_embed(torch.full((B, N), torch.inf, dtype=dist.dtype, device=dist.device))
+    if distances is None:
+        p = states[..., list(position)]
+        dist = torch.cdist(p, p)  # [B, N, N]
+        dist = dist + torch.diag_embed(torch.full((B, N), torch.inf, dtype=dist.dtype, device=dist.device))
+    else:
+        dist = distances
     if alive is not None:
         dist = torch.where(alive.unsqueeze(1), dist, torch.full_like(dist, torch.inf))
     d, idx = dist.topk(k, dim=-1, largest=False)  # [B, N, k]

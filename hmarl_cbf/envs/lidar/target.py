@@ -1,0 +1,19 @@
+"""``lidar-target``: every agent reaches its own goal (double integrator; DGPPO's LidarTarget)."""
+
+from __future__ import annotations
+
+import torch
+
+from .agents import DoubleIntegratorAgents
+
+
+class LidarTarget(DoubleIntegratorAgents):
+    """Agent ``i`` has goal ``i``; ``d_i = ‖p_i − g_i‖``."""
+
+    name = "lidar-target"
+
+    def goal_distance(self) -> torch.Tensor:
+        return (self.states[..., :2] - self.goals).norm(dim=-1)
+
+    def agent_goals(self) -> torch.Tensor:
+        return self.goals
