@@ -30,7 +30,7 @@ from .status import QPStatus
 #: Candidates whose reduced system has (normalised) pivots below this are singular.
 SINGULAR_PIVOT = 1e-12
 #: Largest number of elements of one [chunk, candidates, rows] work tensor.
-MAX_WORK_ELEMENTS = 1 << 23
+MAX_WORK_ELEMENTS = 1 << 24
 
 
 def n_candidates(n_rows: int, n: int) -> int:
@@ -43,9 +43,43 @@ def _subsets_cpu(n_rows: int, k: int) -> torch.Tensor:
     return torch.tensor(list(itertools.combinations(range(n_rows), k)), dtype=torch.long)
 
 
-def subsets(n_rows: int, k: int, device: torch.device) -> torch.Tensor:
-    """All ``k``-subsets of ``range(n_rows)`` as ``[C, k]`` long tensor on ``device``."""
-    return _subsets_cpu(n_rows, k).to(device)
+@lru_cache(maxsize=256)
+def _structural_subsets_cpu(supports: tuple[int, ...], k: int) -> torch.Tensor:
+    keep = [c for c in itertools.combinations(range(len(supports)), k)
+            if bin(_union(supports, c)).count("1") >= k]
+    return torch.tensor(keep, dtype=torch.long).reshape(len(keep), k)
+
+
+def _union(supports, rows) -> int:
+    u = 0
+    for i in rows:
+        u |= supports[i]
+    return u
+
+
+def row_supports(G: torch.Tensor) -> tuple[int, ...]:
+    """Per row of ``G [B, M, n]``, the bitmask of the columns it touches in any problem."""
+    nz = (G != 0).any(0)  # [M, n]
+    weights = 1 << torch.arange(G.shape[-1], device=G.device)
+    return tuple((nz.long() * weights).sum(-1).tolist())
+
+
+def subsets(n_rows: int, k: int, device: torch.device, supports: tuple[int, ...] | None = None) -> torch.Tensor:
+    """The ``k``-subsets of ``range(n_rows)`` as ``[C, k]`` long tensor on ``device``.
+
+    With ``supports`` (:func:`row_supports`), subsets whose rows touch fewer than ``k``
+    columns in every problem are left out: their reduced system is singular by structure
+    (e.g. two bounds of one variable, or three rows that do not involve a CLF slack).
+    """
+    if supports is None or k == 1:
+        return _subsets_cpu(n_rows, k).to(device)
+    return _structural_subsets_cpu(supports, k).to(device)
+
+
+def n_structural_candidates(supports: tuple[int, ...], n: int) -> int:
+    """:func:`n_candidates` without the structurally singular sets."""
+    return 1 + sum(len(subsets(len(supports), k, torch.device("cpu"), supports))
+                   for k in range(1, min(n, len(supports)) + 1))
 
 
 def _solve_2x2(a, b, d, r1, r2, tiny: float):
@@ -54,6 +88,21 @@ def _solve_2x2(a, b, d, r1, r2, tiny: float):
     ok = (a > tiny) & (d > tiny) & (det > SINGULAR_PIVOT * a * d)
     inv_det = 1.0 / torch.where(ok, det, torch.ones_like(det))
     return (d * r1 - b * r2) * inv_det, (a * r2 - b * r1) * inv_det, ok
+
+
+def _solve_3x3(a, b, c, d, e, f, r_S):
+    """Symmetric ``[[a,b,c],[b,d,e],[c,e,f]] λ = r_S`` by Cramer's rule (elementwise, much
+    cheaper than batched LAPACK on 3 × 3 blocks): ``(λ [..., 3], ok)``."""
+    tiny = torch.finfo(a.dtype).tiny ** 0.5
+    A00, A01, A02 = d * f - e * e, c * e - b * f, b * e - c * d
+    A11, A12, A22 = a * f - c * c, b * c - a * e, a * d - b * b
+    det = a * A00 + b * A01 + c * A02
+    ok = (a > tiny) & (d > tiny) & (f > tiny) & (det > SINGULAR_PIVOT * a * d * f)
+    inv = 1.0 / torch.where(ok, det, torch.ones_like(det))
+    r0, r1, r2 = r_S[..., 0], r_S[..., 1], r_S[..., 2]
+    lam = torch.stack([A00 * r0 + A01 * r1 + A02 * r2, A01 * r0 + A11 * r1 + A12 * r2,
+                       A02 * r0 + A12 * r1 + A22 * r2], -1) * inv.unsqueeze(-1)
+    return lam, ok
 
 
 def _reduced_solve(P_SS: torch.Tensor, r_S: torch.Tensor):
@@ -73,18 +122,9 @@ def _reduced_solve(P_SS: torch.Tensor, r_S: torch.Tensor):
         l1, l2, ok = _solve_2x2(P_SS[..., 0, 0], P_SS[..., 0, 1], P_SS[..., 1, 1],
                                 r_S[..., 0], r_S[..., 1], tiny)
         return torch.stack([l1, l2], -1), ok
-    if k == 3:  # Cramer's rule: elementwise, much cheaper than batched LAPACK on 3 × 3 blocks
-        a, b, c = P_SS[..., 0, 0], P_SS[..., 0, 1], P_SS[..., 0, 2]
-        d, e, f = P_SS[..., 1, 1], P_SS[..., 1, 2], P_SS[..., 2, 2]
-        A00, A01, A02 = d * f - e * e, c * e - b * f, b * e - c * d
-        A11, A12, A22 = a * f - c * c, b * c - a * e, a * d - b * b
-        det = a * A00 + b * A01 + c * A02
-        ok = (a > tiny) & (d > tiny) & (f > tiny) & (det > SINGULAR_PIVOT * a * d * f)
-        inv = 1.0 / torch.where(ok, det, torch.ones_like(det))
-        r0, r1, r2 = r_S[..., 0], r_S[..., 1], r_S[..., 2]
-        lam = torch.stack([A00 * r0 + A01 * r1 + A02 * r2, A01 * r0 + A11 * r1 + A12 * r2,
-                           A02 * r0 + A12 * r1 + A22 * r2], -1) * inv.unsqueeze(-1)
-        return lam, ok
+    if k == 3:
+        return _solve_3x3(P_SS[..., 0, 0], P_SS[..., 0, 1], P_SS[..., 0, 2], P_SS[..., 1, 1],
+                          P_SS[..., 1, 2], P_SS[..., 2, 2], r_S)
     scale = diag.clamp(min=tiny).rsqrt()
     C = P_SS * scale.unsqueeze(-1) * scale.unsqueeze(-2)
     L, info = torch.linalg.cholesky_ex(C)
@@ -96,7 +136,7 @@ def _reduced_solve(P_SS: torch.Tensor, r_S: torch.Tensor):
     return y * scale, ok
 
 
-def _candidates(k, M, P, r, a0, W, device, points: bool = True):
+def _candidates(k, M, P, r, a0, W, device, points: bool = True, supports=None):
     """Multipliers, validity and (if ``points``) points of all ``k``-row active sets.
 
     Returns ``lam [b,C,k]``, ``ok [b,C]`` (nonsingular), ``a [b,C,n]`` (or None) and ``r_S [b,C,k]``.
@@ -104,7 +144,12 @@ def _candidates(k, M, P, r, a0, W, device, points: bool = True):
     if k == 1:
         lam, ok = _reduced_solve(P.diagonal(dim1=1, dim2=2).unsqueeze(-1).unsqueeze(-1), r.unsqueeze(-1))
         return lam, ok, (a0.unsqueeze(1) - lam * W) if points else None, r.unsqueeze(-1)
-    S = subsets(M, k, device)
+    S = subsets(M, k, device, supports)
+    if S.shape[0] == 0:
+        b = P.shape[0]
+        z = P.new_zeros(b, 0, k)
+        return z, torch.zeros(b, 0, dtype=torch.bool, device=device), (
+            P.new_zeros(b, 0, a0.shape[-1]) if points else None), z
     if k == 2:
         i, j = S[:, 0], S[:, 1]
         diag = P.diagonal(dim1=1, dim2=2)
@@ -117,6 +162,17 @@ def _candidates(k, M, P, r, a0, W, device, points: bool = True):
         a = a0.unsqueeze(1) - l1.unsqueeze(-1) * W.index_select(1, i)
         a = a - l2.unsqueeze(-1) * W.index_select(1, j)
         return torch.stack([l1, l2], -1), ok, a, torch.stack([r1, r2], -1)
+    if k == 3:  # the six entries of each symmetric 3 × 3 system by flat index_select (no big gathers)
+        i, j, l = S[:, 0], S[:, 1], S[:, 2]
+        Pf = P.flatten(1)
+        entries = [Pf.index_select(1, u * M + v) for u, v in ((i, i), (i, j), (i, l), (j, j), (j, l), (l, l))]
+        r_S = torch.stack([r.index_select(1, i), r.index_select(1, j), r.index_select(1, l)], -1)
+        lam, ok = _solve_3x3(*entries, r_S)
+        if not points:
+            return lam, ok, None, r_S
+        a = a0.unsqueeze(1) - lam[..., 0:1] * W.index_select(1, i)
+        a = a - lam[..., 1:2] * W.index_select(1, j) - lam[..., 2:3] * W.index_select(1, l)
+        return lam, ok, a, r_S
     r_S = r[:, S]
     lam, ok = _reduced_solve(P[:, S.unsqueeze(-1), S.unsqueeze(-2)], r_S)
     a = a0.unsqueeze(1) - (lam.unsqueeze(-1) * W[:, S]).sum(-2) if points else None
@@ -134,8 +190,17 @@ def _factor(H, F, G, h):
                          (a.unsqueeze(-1) * G1 - b.unsqueeze(-1) * G0) * inv_det], -1)
         r = G0 * a0[:, :1] + G1 * a0[:, 1:] - h
     else:
-        L, _ = torch.linalg.cholesky_ex(H)
-        Hinv = torch.cholesky_inverse(L)
+        if H.shape[-1] == 3:  # symmetric cofactor inverse, elementwise (cheaper than LAPACK)
+            a, b, c = H[:, 0, 0], H[:, 0, 1], H[:, 0, 2]
+            d, e, f = H[:, 1, 1], H[:, 1, 2], H[:, 2, 2]
+            A00, A01, A02 = d * f - e * e, c * e - b * f, b * e - c * d
+            A11, A12, A22 = a * f - c * c, b * c - a * e, a * d - b * b
+            inv_det = 1.0 / (a * A00 + b * A01 + c * A02)
+            Hinv = torch.stack([A00, A01, A02, A01, A11, A12, A02, A12, A22], -1).reshape(-1, 3, 3)
+            Hinv = Hinv * inv_det[:, None, None]
+        else:
+            L, _ = torch.linalg.cholesky_ex(H)
+            Hinv = torch.cholesky_inverse(L)
         a0 = -(Hinv @ F.unsqueeze(-1)).squeeze(-1)
         W = G @ Hinv
         r = (G @ a0.unsqueeze(-1)).squeeze(-1) - h
@@ -145,6 +210,8 @@ def _factor(H, F, G, h):
 
 def _select(best_obj, best, k, obj, sel, maximize: bool):
     """Fold the candidates of size ``k`` into the running best ``(k, index)`` (in place)."""
+    if obj.shape[-1] == 0:  # every set of this size is structurally singular
+        return
     if maximize:
         c, cidx = torch.where(sel, obj, -torch.inf).max(-1)
         better = c > best_obj
@@ -156,7 +223,7 @@ def _select(best_obj, best, k, obj, sel, maximize: bool):
     best[:, 1] = torch.where(better, cidx, best[:, 1])
 
 
-def _dual_chunk(H, F, G, h, tol):
+def _dual_chunk(H, F, G, h, tol, supports=None):
     """Screen: ``(k, candidate index) [b, 2]`` of the dual-feasible candidate of largest cost.
 
     Computed in float32; the caller verifies the winner in float64 (module docstring).
@@ -168,19 +235,19 @@ def _dual_chunk(H, F, G, h, tol):
     best_obj = obj0.clone()  # the empty set: the unconstrained minimiser
     best = torch.zeros(b, 2, dtype=torch.long, device=G.device)
     for k in range(1, min(n, M) + 1):
-        lam, ok, _, r_S = _candidates(k, M, P, r, a0, W, G.device, points=False)
+        lam, ok, _, r_S = _candidates(k, M, P, r, a0, W, G.device, points=False, supports=supports)
         obj = obj0.unsqueeze(1) + 0.5 * (lam * r_S).sum(-1)
         _select(best_obj, best, k, obj, ok & (lam >= -tol).all(-1), maximize=True)
     return best
 
 
-def _to_rows(choice, M: int, n: int, device):
+def _to_rows(choice, M: int, n: int, device, supports=None):
     """``(k, candidate index) [b, 2]`` -> active rows ``[b, n]`` (``-1`` padded)."""
     idx = torch.full((choice.shape[0], n), -1, dtype=torch.long, device=device)
     for k in range(1, min(n, M) + 1):
         sel = choice[:, 0] == k
         if sel.any():
-            rows = subsets(M, k, device)[choice[sel, 1]]
+            rows = subsets(M, k, device, supports)[choice[sel, 1]]
             idx[sel] = torch.cat([rows, rows.new_full((rows.shape[0], n - k), -1)], 1)
     return idx
 
@@ -192,7 +259,7 @@ def _scaled_rows(G, h, a0, r, tol):
     return (G / scale.unsqueeze(-1)).transpose(1, 2), (h / scale).unsqueeze(1), (r / scale <= tol).all(-1)
 
 
-def _solve_chunk(H, F, G, h, tol):
+def _solve_chunk(H, F, G, h, tol, supports=None):
     """Exhaustive primal + dual check of every candidate (exact fallback; detects infeasibility)."""
     b, M, n = G.shape
     a0, W, P, r, obj0 = _factor(H, F, G, h)
@@ -204,7 +271,7 @@ def _solve_chunk(H, F, G, h, tol):
     best = torch.zeros(b, 2, dtype=torch.long, device=G.device)  # (k, candidate) of best_obj
     best_p = best.clone()
     for k in range(1, min(n, M) + 1):
-        lam, ok, a, r_S = _candidates(k, M, P, r, a0, W, G.device)
+        lam, ok, a, r_S = _candidates(k, M, P, r, a0, W, G.device, supports=supports)
         viol = torch.baddbmm(-h_scaled, a, Gt_scaled).amax(-1)  # [b, C]
         primal = ok & (viol <= tol)
         dual = dual_feasible(lam, tol)
@@ -215,7 +282,7 @@ def _solve_chunk(H, F, G, h, tol):
     choice = torch.where(use_primal.unsqueeze(-1), best_p, best)
     feasible = torch.isfinite(best_obj) | torch.isfinite(best_primal)
 
-    idx = _to_rows(choice, M, n, G.device)
+    idx = _to_rows(choice, M, n, G.device, supports)
     status = torch.where(
         feasible,
         torch.full_like(choice[:, 0], QPStatus.OPTIMAL),
@@ -224,25 +291,25 @@ def _solve_chunk(H, F, G, h, tol):
     return idx, status
 
 
-def _any_feasible_chunk(H, F, G, h, tol):
+def _any_feasible_chunk(H, F, G, h, tol, supports=None):
     """``[b]`` bool: some candidate KKT point is primal feasible. False proves infeasibility:
     a feasible strictly convex QP has its optimum at one of the candidates."""
     b, M, n = G.shape
     a0, W, P, r, _ = _factor(H, F, G, h)
     Gt_scaled, h_scaled, found = _scaled_rows(G, h, a0, r, tol)
     for k in range(1, min(n, M) + 1):
-        _, ok, a, _ = _candidates(k, M, P, r, a0, W, G.device)
+        _, ok, a, _ = _candidates(k, M, P, r, a0, W, G.device, supports=supports)
         viol = torch.baddbmm(-h_scaled, a, Gt_scaled).amax(-1)
         found = found | (ok & (viol <= tol)).any(-1)
     return found
 
 
-def _chunked(fn, H, F, G, h, tol, per_problem: int):
+def _chunked(fn, H, F, G, h, tol, per_problem: int, supports):
     B = G.shape[0]
     if B == 0:
-        return [fn(H, F, G, h, tol)]
+        return [fn(H, F, G, h, tol, supports)]
     chunk = max(1, MAX_WORK_ELEMENTS // max(1, per_problem))
-    return [fn(H[i : i + chunk], F[i : i + chunk], G[i : i + chunk], h[i : i + chunk], tol)
+    return [fn(H[i : i + chunk], F[i : i + chunk], G[i : i + chunk], h[i : i + chunk], tol, supports)
             for i in range(0, B, chunk)]
 
 
@@ -260,9 +327,10 @@ def solve_enumeration(H, F, G, h, tol: float = 1e-9):
         ``x [B,n]``, ``lam [B,M]`` and ``ok [B]`` (nonsingular KKT system).
     """
     B, M, n = G.shape
-    C = n_candidates(M, n)
-    choice = torch.cat(_chunked(_dual_chunk, H, F, G, h, tol, C * n * n))
-    idx = _to_rows(choice, M, n, G.device)
+    supports = row_supports(G)
+    C = n_structural_candidates(supports, n)
+    choice = torch.cat(_chunked(_dual_chunk, H, F, G, h, tol, C * n * n, supports))
+    idx = _to_rows(choice, M, n, G.device, supports)
     x, lam, ok = solve_active_set(H, F, G, h, idx, idx >= 0)
     viol = ((G @ x.unsqueeze(-1)).squeeze(-1) - h) / row_scale(G, h, x)
     good = ok & (viol <= tol).all(-1) & dual_feasible(lam, tol)
@@ -271,11 +339,12 @@ def solve_enumeration(H, F, G, h, tol: float = 1e-9):
         return idx, status, x, lam, ok
     rest = (~good).nonzero().squeeze(-1)
     # most failures are infeasible problems: prove it cheaply, enumerate only the others
-    feas = torch.cat(_chunked(_any_feasible_chunk, H[rest], F[rest], G[rest], h[rest], tol, C * max(M, n)))
+    feas = torch.cat(_chunked(_any_feasible_chunk, H[rest], F[rest], G[rest], h[rest], tol, C * max(M, n),
+                              supports))
     status[rest[~feas]] = QPStatus.INFEASIBLE
     rest = rest[feas]
     if rest.numel():
-        outs = _chunked(_solve_chunk, H[rest], F[rest], G[rest], h[rest], tol, C * max(M, n))
+        outs = _chunked(_solve_chunk, H[rest], F[rest], G[rest], h[rest], tol, C * max(M, n), supports)
         idx_r, status_r = torch.cat([o[0] for o in outs]), torch.cat([o[1] for o in outs])
         x_r, lam_r, ok_r = solve_active_set(H[rest], F[rest], G[rest], h[rest], idx_r, idx_r >= 0)
         idx, status = idx.index_put((rest,), idx_r), status.index_put((rest,), status_r)

@@ -14,10 +14,10 @@ from typing import Literal
 
 import torch
 
-from .enumeration import n_candidates, solve_enumeration
+from .enumeration import n_candidates, n_structural_candidates, row_supports, solve_enumeration
 from .interior_point import polish, solve_interior_point
 from .kkt import kkt_backward
-from .problem import QPLayout, prepare
+from .problem import QPLayout, compact_rows, live_rows, prepare
 from .status import QPStatus
 
 Method = Literal["auto", "enumerate", "interior_point"]
@@ -52,11 +52,15 @@ class QPSolution:
         return self.status == QPStatus.OPTIMAL
 
 
-def choose_method(n_rows: int, n: int, method: Method) -> str:
+def choose_method(n_rows: int, n: int, method: Method, G: torch.Tensor | None = None) -> str:
     """Resolve ``"auto"``: enumeration for small problems, interior point otherwise
-    (crossover measured by ``hmarl bench qp --methods``, see docs/benchmarks.md)."""
+    (crossover measured by ``hmarl bench qp --methods``, see docs/benchmarks.md). With the
+    stacked rows ``G`` the structurally singular active sets are not counted."""
     if method == "auto":
-        return "enumerate" if n_candidates(n_rows, n) <= ENUMERATION_MAX_CANDIDATES else "interior_point"
+        count = n_candidates(n_rows, n)
+        if count > ENUMERATION_MAX_CANDIDATES and G is not None and count <= 8 * ENUMERATION_MAX_CANDIDATES:
+            count = n_structural_candidates(row_supports(G), n)
+        return "enumerate" if count <= ENUMERATION_MAX_CANDIDATES else "interior_point"
     if method not in ("enumerate", "interior_point"):
         raise ValueError(f"unknown QP method {method!r}; use 'auto', 'enumerate' or 'interior_point'")
     return method
@@ -172,6 +176,7 @@ def solve_qp(
     tol: float = 1e-9,
     max_iter: int = 60,
     validate: bool = True,
+    presolve: bool = True,
 ) -> QPSolution:
     """Solve a batch of ``min ½ aᵀHa + Fᵀa  s.t.  G a ≤ h,  lb ≤ a ≤ ub``.
 
@@ -189,16 +194,65 @@ def solve_qp(
         validate: raise :class:`~hmarl_cbf.qp.problem.QPInputError` on bad data
             (NaN, ``-inf`` in ``h``, non-PD ``H``). With ``False`` (inside rollouts) such
             problems get status ``NUMERICAL`` and a finite ``x`` instead.
+        presolve: drop rows that cannot bind inside the bounds (``h = +inf``, or ``h`` above
+            the row's maximum over the box) before choosing the method; exact, it only
+            makes the problems smaller (padding slots of CBF rows cost nothing).
 
     Batch dimensions broadcast (a parameter shared by all problems gets the *sum* of the
     per-problem gradients). Inputs may be float32 or float64; the computation runs in
     float64 on the inputs' device and results come back in the input dtype.
     """
     Hb, Fb, Gbar, hbar, layout = prepare(H, F, G, h, lb, ub, validate)
-    method = choose_method(layout.n_rows, layout.n, method)
-    x, lam, status, active = _QPFunction.apply(Hb, Fb, Gbar, hbar, method, tol, max_iter, validate)
+    args = (method, tol, max_iter, validate)
+    live = live_rows(Gbar, hbar, layout) if presolve and layout.m and Gbar.shape[0] else None
+    groups = _size_groups(live) if live is not None else None
+    if groups is None:
+        x, lam, status, active = _solve_compacted(Hb, Fb, Gbar, hbar, live, layout, *args)
+    else:
+        outs = [_solve_compacted(Hb[g], Fb[g], Gbar[g], hbar[g], live[g], layout, *args) for g in groups]
+        inverse = torch.argsort(torch.cat(groups))
+        x, lam, status, active = (torch.cat([o[i] for o in outs])[inverse] for i in range(4))
     x = _clip_unsolved(x, status, hbar, layout)
     return _unflatten(x, lam, status, active, layout)
+
+
+#: ``presolve`` splits batches of at least this many problems into groups by their number of
+#: live rows, so that a few crowded problems do not make every problem of the batch large.
+GROUP_MIN_BATCH = 2048
+
+
+def _size_groups(live: torch.Tensor):
+    """Problem indices grouped by live-row count (at most 3 groups, split at the 50% and 90%
+    quantiles), or ``None`` when one group is as good."""
+    B = live.shape[0]
+    if B < GROUP_MIN_BATCH:
+        return None
+    counts = live.sum(1)
+    hist = torch.bincount(counts, minlength=live.shape[1] + 1).cumsum(0)
+    cuts = sorted({int((hist >= q * B).nonzero()[0]) for q in (0.5, 0.9)})
+    cuts = [c for c in cuts if c < int(counts.max())]
+    if not cuts:
+        return None
+    edges = [-1, *cuts, live.shape[1]]
+    groups = [((counts > lo) & (counts <= hi)).nonzero().squeeze(-1) for lo, hi in zip(edges, edges[1:])]
+    return [g for g in groups if g.numel()]
+
+
+def _solve_compacted(Hb, Fb, Gbar, hbar, live, layout: QPLayout, method, tol, max_iter, validate):
+    """One :class:`_QPFunction` call on the problems' live rows; multipliers and active flags
+    are mapped back to every row of ``G``."""
+    compact = compact_rows(Gbar, hbar, layout, live) if live is not None else None
+    if compact is None:
+        method = choose_method(layout.n_rows, layout.n, method, Gbar)
+        return _QPFunction.apply(Hb, Fb, Gbar, hbar, method, tol, max_iter, validate)
+    Gc, hc, sel = compact
+    method = choose_method(Gc.shape[1], layout.n, method, Gc)
+    x, lam_c, status, active_c = _QPFunction.apply(Hb, Fb, Gc, hc, method, tol, max_iter, validate)
+    m, k = layout.m, sel.shape[1]
+    lam = torch.cat([lam_c.new_zeros(lam_c.shape[0], m).scatter(1, sel, lam_c[:, :k]), lam_c[:, k:]], 1)
+    active = torch.cat([active_c.new_zeros(active_c.shape[0], m).scatter(1, sel, active_c[:, :k]),
+                        active_c[:, k:]], 1)
+    return x, lam, status, active
 
 
 def _clip_unsolved(x, status, hbar, layout: QPLayout):

@@ -165,3 +165,52 @@ def _check_values(H, F, Gbar, hbar, lb, ub) -> None:
                 f"H is not positive definite (problem {bad} of the flattened batch); "
                 "HMARL-CBF QPs need a strictly convex cost"
             )
+
+
+def live_rows(Gbar: torch.Tensor, hbar: torch.Tensor, layout: QPLayout) -> torch.Tensor:
+    """``[B, m]`` bool: rows of ``G`` that can bind somewhere inside the bounds.
+
+    A row is dead when ``h = +inf`` or when ``h`` exceeds ``max_{lb ≤ a ≤ ub} g·a`` (the row
+    holds strictly for every admissible point, so it is inactive at the optimum and has zero
+    multiplier and zero gradient). Non-finite data keeps its rows (problems are sanitised later).
+    """
+    m, n = layout.m, layout.n
+    B = Gbar.shape[0]
+    n_ub = len(layout.ub_cols)
+    with torch.no_grad():
+        ub = Gbar.new_full((B, n), torch.inf)
+        lb = Gbar.new_full((B, n), -torch.inf)
+        if n_ub:
+            ub[:, list(layout.ub_cols)] = hbar[:, m : m + n_ub]
+        if layout.lb_cols:
+            lb[:, list(layout.lb_cols)] = -hbar[:, m + n_ub :]
+        G, h = Gbar[:, :m], hbar[:, :m]
+        zero = torch.zeros((), dtype=G.dtype, device=G.device)
+        reach = torch.where(G > 0, G * ub.unsqueeze(1), torch.where(G < 0, G * lb.unsqueeze(1), zero)).sum(-1)
+        dead = (h == torch.inf) | (h - reach > 1e-9 * (1.0 + h.abs()))
+    return ~dead
+
+
+def compact_rows(Gbar: torch.Tensor, hbar: torch.Tensor, layout: QPLayout, live: torch.Tensor | None = None):
+    """Drop the rows of ``G`` that cannot bind (:func:`live_rows`), keeping the bound rows.
+
+    Returns ``(Gbar', hbar', sel)`` with each problem's live rows first and the others
+    padded with ``h = +inf``; ``sel [B, m']`` maps the kept rows back to the rows of ``G``.
+    ``None`` when nothing can be dropped. Differentiable (gathers). ``live``: precomputed
+    :func:`live_rows`.
+    """
+    m = layout.m
+    if m == 0 or Gbar.shape[0] == 0:
+        return None
+    if live is None:
+        live = live_rows(Gbar, hbar, layout)
+    m_live = int(live.sum(1).max())
+    if m_live == m:
+        return None
+    order = torch.argsort((~live).to(torch.int8), dim=1, stable=True)
+    sel = order[:, :m_live]
+    n = Gbar.shape[-1]
+    G = torch.gather(Gbar[:, :m], 1, sel.unsqueeze(-1).expand(-1, -1, n))
+    h = torch.gather(hbar[:, :m], 1, sel)
+    h = torch.where(torch.gather(live, 1, sel), h, torch.full_like(h, torch.inf))
+    return torch.cat([G, Gbar[:, m:]], 1), torch.cat([h, hbar[:, m:]], 1), sel

@@ -45,6 +45,9 @@ class Barrier:
             enforce, the two rows add up to the full CBF condition of the pair (each agent
             takes half of the required correction, instead of assuming the other does not
             react).
+        as_bounds: every row of the family involves a single control (e.g. a wall under the
+            double integrator), so it is folded into that control's bounds instead of adding
+            QP rows; the CBF relaxation of infeasible QPs still relaxes it.
     """
 
     name: str
@@ -59,6 +62,7 @@ class Barrier:
     shape_default: list[float] = field(default_factory=list)
     analytic: Callable | None = None
     share: float = 1.0
+    as_bounds: bool = False
 
     def __post_init__(self):
         if not 0.0 < self.share <= 1.0:
@@ -218,4 +222,22 @@ def corridor(name: str, index: int = 1, lower: float | None = None, upper: float
         hi = y[..., 1] if upper is None else upper
         return torch.stack([hi - x[..., index], x[..., index] - lo], dim=-1)
 
-    return Barrier(name, fn, relative_degree, False, 2, None, **kw)
+    class_k = kw.get("class_k", "linear")
+
+    def analytic(x, y, shape, dyn, gains):
+        """Double integrator, position coordinate: ``b̈ = ∓ g u_k``."""
+        from .dynamics import DoubleIntegrator
+
+        if not isinstance(dyn, DoubleIntegrator) or index not in (0, 1) or class_k != "linear" \
+                or relative_degree != 2:
+            return None
+        b = fn(x, y, shape)  # [..., 2]
+        v = x[..., 2 + index]
+        bdot = torch.stack([-v, v], -1)
+        k1, k2 = gains[..., 0], gains[..., 1]
+        G = x.new_zeros(*b.shape, 2)
+        G[..., 0, index] = dyn.accel_gain
+        G[..., 1, index] = -dyn.accel_gain
+        return G, k1 * bdot + k2 * (bdot + k1 * b), b
+
+    return Barrier(name, fn, relative_degree, False, 2, None, analytic=analytic, **kw)

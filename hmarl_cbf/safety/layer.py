@@ -138,12 +138,15 @@ class SafetyLayer(torch.nn.Module):
         self.spec = spec
 
     # ------------------------------------------------------------------ rows
-    def constraint_rows(self, inputs: SafetyInputs, phi: dict[str, torch.Tensor]):
-        """CBF rows of all families: ``G [B,N,Mc,nu]``, ``h [B,N,Mc]`` and barrier values."""
+    def constraint_rows(self, inputs: SafetyInputs, phi: dict[str, torch.Tensor], as_bounds: bool = False):
+        """CBF rows ``G [B,N,M,nu]``, ``h [B,N,M]`` and barrier values of the families whose
+        ``as_bounds`` flag equals ``as_bounds``. Masked slots get ``G = 0, h = +inf``."""
         x, dyn = inputs.x, self.dynamics
         B, N, nx = x.shape
         Gs, hs, values = [], [], {}
         for bar in self.barriers:
+            if bar.as_bounds != as_bounds:
+                continue
             ck = get_class_k(bar.class_k)
             gains = phi[f"cbf/{bar.name}/alpha"]
             shape = phi.get(f"cbf/{bar.name}/shape", x.new_zeros(B, N, 0))
@@ -156,7 +159,9 @@ class SafetyLayer(torch.nn.Module):
                 gains, shape = gains.unsqueeze(2), shape.unsqueeze(2).expand(B, N, K, -1)
             else:
                 y, xe = inputs.context.get(bar.name), x
-                mask = torch.ones(B, N, bar.n_values, dtype=torch.bool, device=x.device)
+                mask = inputs.masks.get(bar.name)
+                if mask is None:
+                    mask = torch.ones(B, N, bar.n_values, dtype=torch.bool, device=x.device)
                 gains = gains.unsqueeze(2)  # broadcast over the family's values
 
             rows = bar.analytic(xe, y, shape, dyn, gains) if bar.analytic is not None else None
@@ -174,6 +179,25 @@ class SafetyLayer(torch.nn.Module):
         if not Gs:
             return x.new_zeros(B, N, 0, dyn.control_dim), x.new_zeros(B, N, 0), values
         return torch.cat(Gs, dim=2), torch.cat(hs, dim=2), values
+
+    @staticmethod
+    def fold_into_bounds(lb, ub, G, h):
+        """Tighten ``lb, ub [B, N, nu]`` by rows ``G u ≤ h`` that involve one control each.
+
+        Returns ``(lb', ub', crossed [B, N])``; ``crossed`` marks agents whose bounds became
+        empty (their hard QP is infeasible). Differentiable through the min / max.
+        """
+        if G.shape[2] == 0:
+            return lb, ub, torch.zeros(lb.shape[:2], dtype=torch.bool, device=lb.device)
+        nonzero = G != 0
+        if (nonzero.sum(-1) > 1).any():
+            raise ValueError("a barrier family with as_bounds=True produced a row that involves "
+                             "several controls; use as_bounds=False for it")
+        ratio = h.unsqueeze(-1) / torch.where(nonzero, G, torch.ones_like(G))  # [B, N, M, nu]
+        inf = torch.full_like(ratio, torch.inf)
+        ub = torch.minimum(ub, torch.where(G > 0, ratio, inf).amin(2))
+        lb = torch.maximum(lb, torch.where(G < 0, ratio, -inf).amax(2))
+        return lb, ub, (lb > ub).any(-1)
 
     # --------------------------------------------------------------- forward
     def forward(self, inputs: SafetyInputs, phi: torch.Tensor):
@@ -206,11 +230,14 @@ class SafetyLayer(torch.nn.Module):
         B, N, _ = x.shape
         nu = dyn.control_dim
         Gc, hc, values = self.constraint_rows(inputs, p)
+        Gb, hb, values_b = self.constraint_rows(inputs, p, as_bounds=True)
+        values.update(values_b)
         clfs = self.clfs if use_clfs else []
-        nc, Mc = len(clfs), Gc.shape[2]
+        nc, Mc, Mb = len(clfs), Gc.shape[2], Gb.shape[2]
         n = nu + nc
-        G = torch.cat([Gc, x.new_zeros(B, N, Mc, nc)], dim=-1)
-        h = hc
+        pad = lambda t: torch.cat([t, x.new_zeros(*t.shape[:3], nc)], dim=-1)  # noqa: E731
+        G, h = pad(Gc), hc
+        clf_G, clf_h = x.new_zeros(B, N, 0, n), x.new_zeros(B, N, 0)
         if nc:
             rows, rhs = [], []
             for j, clf in enumerate(clfs):
@@ -222,8 +249,10 @@ class SafetyLayer(torch.nn.Module):
                 e_col[..., j] = -1.0
                 rows.append(torch.cat([lg, e_col], -1))
                 rhs.append(r)
-            G = torch.cat([G, torch.stack(rows, 2)], dim=2)
-            h = torch.cat([h, torch.stack(rhs, 2)], dim=2)
+            clf_G, clf_h = torch.stack(rows, 2), torch.stack(rhs, 2)
+            # CLF rows first: they are never dropped by the presolve, so they keep their slot
+            # in every problem and enumeration can skip structurally singular active sets
+            G, h = torch.cat([clf_G, G], dim=2), torch.cat([clf_h, h], dim=2)
             slack_w = torch.cat([p[f"clf/{c.name}/slack"] for c in clfs], -1)
             H = torch.cat([torch.cat([H_u, x.new_zeros(B, N, nu, nc)], -1),
                            torch.cat([x.new_zeros(B, N, nc, nu), torch.diag_embed(slack_w)], -1)], -2)
@@ -231,23 +260,32 @@ class SafetyLayer(torch.nn.Module):
         else:
             H, F = H_u, F_u
         lb, ub = self._bounds(inputs, x, nc)
+        lb_t, ub_t, crossed = self.fold_into_bounds(lb[..., :nu], ub[..., :nu], Gb, hb)
+        # agents with empty folded bounds are solved with the plain bounds, then relaxed below
+        lb_t = torch.where(crossed.unsqueeze(-1), lb[..., :nu], lb_t)
+        ub_t = torch.where(crossed.unsqueeze(-1), ub[..., :nu], ub_t)
+        lb_h, ub_h = torch.cat([lb_t, lb[..., nu:]], -1), torch.cat([ub_t, ub[..., nu:]], -1)
 
         start = time.perf_counter()
         flat = lambda t: t.reshape(B * N, *t.shape[2:])  # noqa: E731
-        sol = solve_qp(flat(H), flat(F), flat(G), flat(h), flat(lb), flat(ub),
+        sol = solve_qp(flat(H), flat(F), flat(G), flat(h), flat(lb_h), flat(ub_h),
                        method=self.method, validate=False)
         z, status = sol.x, sol.status
+        status = torch.where(flat(crossed), torch.full_like(status, QPStatus.INFEASIBLE), status)
         unsolved = status != QPStatus.OPTIMAL
         relaxed = torch.zeros_like(unsolved)
         fallback = torch.zeros_like(unsolved)
         relaxation = x.new_zeros(B * N)
         if unsolved.any():
             idx = unsolved.nonzero().squeeze(-1)
-            col = torch.cat([x.new_full((Mc,), -1.0), x.new_zeros(nc)]).expand(idx.numel(), -1)
-            Gr = torch.cat([flat(G)[idx], col.unsqueeze(-1)], -1)
+            # every CBF row (folded ones included) relaxed by one shared slack σ ≥ 0
+            G_all = torch.cat([clf_G, pad(Gc), pad(Gb)], dim=2)
+            h_all = torch.cat([clf_h, hc, hb], dim=2)
+            col = torch.cat([x.new_zeros(nc), x.new_full((Mc + Mb,), -1.0)]).expand(idx.numel(), -1)
+            Gr = torch.cat([flat(G_all)[idx], col.unsqueeze(-1)], -1)
             Hr = torch.nn.functional.pad(flat(H)[idx], (0, 1, 0, 1))
             Hr[:, -1, -1] = self.relax_weight
-            sol_r = solve_qp(Hr, torch.nn.functional.pad(flat(F)[idx], (0, 1)), Gr, flat(h)[idx],
+            sol_r = solve_qp(Hr, torch.nn.functional.pad(flat(F)[idx], (0, 1)), Gr, flat(h_all)[idx],
                              torch.nn.functional.pad(flat(lb)[idx], (0, 1)),
                              torch.nn.functional.pad(flat(ub)[idx], (0, 1), value=torch.inf),
                              method=self.method, validate=False)

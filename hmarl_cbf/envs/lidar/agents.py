@@ -12,6 +12,7 @@ import torch
 from ...safety import (
     SafetyLayer,
     agent_distance,
+    corridor,
     halfspace,
     state_tracking,
     velocity_vector_tracking_bicycle,
@@ -63,10 +64,11 @@ class DoubleIntegratorAgents(LidarEnv):
         return torch.minimum(lb, ub), torch.maximum(lb, ub)
 
     def make_safety_layer(self, **kwargs) -> SafetyLayer:
-        """HOCBFs (relative degree 2) on agent distances (shared half-half with the neighbour)
-        and obstacle half-planes, and the velocity-vector CLF ``½‖v − v_des‖²``."""
-        r = self.cfg.agent_radius
-        barriers = []
+        """HOCBFs (relative degree 2) on agent distances (shared half-half with the neighbour),
+        obstacle half-planes and the arena walls (folded into the control bounds, so the
+        position is never clipped), and the velocity-vector CLF ``½‖v − v_des‖²``."""
+        r, a = self.cfg.agent_radius, self.cfg.area_size
+        barriers = [corridor("arena_x", 0, 0.0, a, as_bounds=True), corridor("arena_y", 1, 0.0, a, as_bounds=True)]
         if self.k_safe:
             barriers.append(agent_distance("agents", 2 * r, share=0.5))
         if self.cfg.n_obstacles:
@@ -119,9 +121,10 @@ class BicycleAgents(LidarEnv):
     def make_safety_layer(self, **kwargs) -> SafetyLayer:
         """HOCBFs on agent distances (neighbours coast along their heading) and obstacle
         half-planes, by forward-mode autodiff of the bicycle model; the velocity-vector CLF
-        ``½‖v[cosθ, sinθ] − v_des‖²`` (paper: one CLF tracks speed and heading)."""
-        r = self.cfg.agent_radius
-        barriers = []
+        ``½‖v[cosθ, sinθ] − v_des‖²`` (paper: one CLF tracks speed and heading). The arena
+        walls are HOCBF rows too, masked beyond ``comm_radius`` like obstacles."""
+        r, a = self.cfg.agent_radius, self.cfg.area_size
+        barriers = [corridor("arena_x", 0, 0.0, a), corridor("arena_y", 1, 0.0, a)]
         if self.k_safe:
             barriers.append(agent_distance("agents", 2 * r, velocity=None, drift=_bicycle_drift, share=0.5))
         if self.cfg.n_obstacles:

@@ -338,7 +338,8 @@ class LidarEnv(BatchedMultiAgentEnv):
     def safety_inputs(self, targets: dict[str, torch.Tensor] | None = None) -> SafetyInputs:
         """Features for :meth:`make_safety_layer`'s layer: the ``safety_neighbors`` nearest
         agents within ``comm_radius``, the supporting half-plane of every obstacle within
-        ``comm_radius`` (exact geometry: ``b = sdf − margin``), and velocity-keeping bounds."""
+        ``comm_radius`` (exact geometry: ``b = sdf − margin``), the arena walls within
+        ``comm_radius``, and velocity-keeping control bounds."""
         c = self.cfg
         others, mask = {}, {}
         if self.k_safe:
@@ -349,5 +350,8 @@ class LidarEnv(BatchedMultiAgentEnv):
             offset = (normal * self.states[..., :2].unsqueeze(2)).sum(-1) - sdf
             others["obstacles"] = torch.cat([normal, offset.unsqueeze(-1)], -1)
             mask["obstacles"] = sdf < c.comm_radius
+        p, a = self.states[..., :2], c.area_size
+        wall = torch.stack([a - p, p], -1) < c.comm_radius  # [B, N, axis, (upper, lower)]
+        mask["arena_x"], mask["arena_y"] = wall[:, :, 0], wall[:, :, 1]
         lb, ub = self.control_bounds()
         return SafetyInputs(self.states, others, mask, targets=dict(targets or {}), u_lb=lb, u_ub=ub)
