@@ -234,7 +234,8 @@ def _size_groups(live: torch.Tensor):
     if not cuts:
         return None
     edges = [-1, *cuts, live.shape[1]]
-    groups = [((counts > lo) & (counts <= hi)).nonzero().squeeze(-1) for lo, hi in zip(edges, edges[1:])]
+    bins = zip(edges[:-1], edges[1:], strict=True)
+    groups = [((counts > lo) & (counts <= hi)).nonzero().squeeze(-1) for lo, hi in bins]
     return [g for g in groups if g.numel()]
 
 

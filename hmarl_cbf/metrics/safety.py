@@ -1,0 +1,79 @@
+"""Safety diagnostics every rollout logs (METRICS.md "Safety diagnostics", both suites).
+
+:class:`SafetyDiagnostics` accumulates, per env of a batch, the safety layer's QP flags and
+the true barrier values (clearances ``≥ 0`` safe) of the visited states.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ..safety import SafetyInfo
+
+
+class SafetyDiagnostics:
+    """Per-env accumulators over one episode of a batch of ``B`` envs with ``N`` agents."""
+
+    def __init__(self, B: int, N: int, device=None):
+        z = lambda: torch.zeros(B, dtype=torch.float64, device=device)  # noqa: E731
+        self.agent_steps = z()
+        self.infeasible, self.relaxed, self.fallback = z(), z(), z()
+        self.slack_sum, self.slack_count, self.relaxation_sum = z(), z(), z()
+        self.solve_ms: list[float] = []
+        self.min_barrier: dict[str, torch.Tensor] = {}
+        self.violations = z()
+        self.violations_when_feasible = z()
+        self.states = z()
+        self._N = N
+
+    def record_qp(self, info: SafetyInfo) -> None:
+        """One safety-layer call (one env step of every env)."""
+        self.agent_steps += info.infeasible.shape[1]
+        self.infeasible += info.infeasible.sum(1)
+        self.relaxed += info.relaxed.sum(1)
+        self.fallback += info.fallback.sum(1)
+        self.relaxation_sum += info.relaxation.sum(1).double()
+        if info.clf_slack.numel():
+            self.slack_sum += info.clf_slack.abs().sum((1, 2)).double()
+            self.slack_count += info.clf_slack[0].numel()
+        self.solve_ms.append(info.solve_ms)
+
+    def record_state(self, clearances: dict[str, torch.Tensor], feasible_before: torch.Tensor | None) -> None:
+        """The true clearances ``[B, N]`` of one visited state, per barrier family.
+
+        ``feasible_before [B, N]``: the agent's QP of the step that led here was feasible
+        (``None`` for the initial state).
+        """
+        unsafe = None
+        for name, c in clearances.items():
+            c = c.double()
+            m = c.amin(1)
+            self.min_barrier[name] = torch.minimum(self.min_barrier[name], m) if name in self.min_barrier else m
+            unsafe = (c < 0) if unsafe is None else unsafe | (c < 0)
+        self.states += 1
+        if unsafe is not None:
+            self.violations += unsafe.sum(1)
+            if feasible_before is not None:
+                self.violations_when_feasible += (unsafe & feasible_before).sum(1)
+
+    def per_env(self) -> dict[str, torch.Tensor]:
+        """``[B]`` values of METRICS.md's safety diagnostics (and a few more)."""
+        steps = self.agent_steps.clamp(min=1)
+        out = {
+            "min_barrier": torch.stack(list(self.min_barrier.values()), -1).amin(-1) if self.min_barrier
+            else torch.full_like(steps, torch.inf),
+            "violations": self.violations,
+            "violations_fraction": self.violations / (self.states * self._N).clamp(min=1),
+            "violations_when_feasible": self.violations_when_feasible,
+            "qp_infeasible_rate": self.infeasible / steps,
+            "qp_fallback_rate": self.fallback / steps,
+            "qp_relaxed_rate": self.relaxed / steps,
+            "mean_slack": self.slack_sum / self.slack_count.clamp(min=1),
+            "mean_relaxation": self.relaxation_sum / self.relaxed.clamp(min=1),
+        }
+        for name, m in self.min_barrier.items():
+            out[f"min_barrier_{name}"] = m
+        return out
+
+    def mean_solve_ms(self) -> float:
+        return float(sum(self.solve_ms) / max(1, len(self.solve_ms)))

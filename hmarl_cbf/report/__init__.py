@@ -1,0 +1,1 @@
+"""Reports: trajectory files, pictures and videos (tables and plots come with training)."""

@@ -1,0 +1,124 @@
+"""Pictures and videos of LiDAR-suite episodes (matplotlib, no display needed).
+
+Everything draws from a trajectory dict (:mod:`hmarl_cbf.report.trajectories`); use
+:func:`env_snapshot` to draw one env of a live batch.
+"""
+
+from __future__ import annotations
+
+import colorsys
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.animation import FuncAnimation, PillowWriter  # noqa: E402
+from matplotlib.patches import Circle, Polygon  # noqa: E402
+
+from ..envs.lidar.geometry import rectangle_corners  # noqa: E402
+
+
+def agent_colors(n: int) -> list[tuple[float, float, float]]:
+    """``n`` distinct hues."""
+    return [colorsys.hls_to_rgb(i / max(n, 1), 0.45, 0.85) for i in range(n)]
+
+
+def env_snapshot(env, index: int = 0) -> dict[str, np.ndarray]:
+    """One env of a batch as a one-episode, one-step trajectory dict."""
+    import torch
+
+    i = index
+    v = env.velocity(env.states[i])
+    heading = (torch.atan2(env.states[i, :, 3], env.states[i, :, 2]) if env.state_dim == 5
+               else torch.atan2(v[:, 1], v[:, 0]))
+    return {
+        "positions": env.states[i, :, :2].cpu().numpy()[None, None],
+        "headings": heading.cpu().numpy()[None, None],
+        "alive": env.alive[i].cpu().numpy()[None, None],
+        "skills": np.zeros((1, 1, env.n_agents), dtype=np.int64),
+        "qp_feasible": np.ones((1, 1, env.n_agents), dtype=bool),
+        "final_positions": env.states[i, :, :2].cpu().numpy()[None],
+        "goals": env.goals[i].cpu().numpy()[None],
+        "obstacle_centers": env.centers[i].cpu().numpy()[None],
+        "obstacle_sizes": env.sizes[i].cpu().numpy()[None],
+        "obstacle_angles": env.angles[i].cpu().numpy()[None],
+        "agent_radius": np.array(env.cfg.agent_radius),
+        "area_size": np.array(env.cfg.area_size),
+    }
+
+
+def _scene(ax, traj, episode: int):
+    import torch
+
+    area = float(traj["area_size"])
+    ax.set_xlim(0, area)
+    ax.set_ylim(0, area)
+    ax.set_aspect("equal")
+    ax.set_xticks([])
+    ax.set_yticks([])
+    corners = rectangle_corners(torch.as_tensor(traj["obstacle_centers"][episode])[None],
+                                torch.as_tensor(traj["obstacle_sizes"][episode])[None],
+                                torch.as_tensor(traj["obstacle_angles"][episode])[None])[0].numpy()
+    for poly in corners:
+        ax.add_patch(Polygon(poly, closed=True, color="#8a0000", alpha=0.8))
+    r = float(traj["agent_radius"])
+    colors = agent_colors(traj["goals"].shape[1])
+    for g, c in zip(traj["goals"][episode], colors, strict=True):
+        ax.add_patch(Circle(g, r, fill=False, ec=c, lw=1.5, ls="--"))
+    return colors, r
+
+
+def render_frame(ax, traj, episode: int = 0, t: int = 0):
+    """Draw step ``t`` of an episode: obstacles, goals (dashed), agents (discs with heading;
+    a red edge marks an agent whose QP was infeasible at that step)."""
+    colors, r = _scene(ax, traj, episode)
+    pos, head = traj["positions"][episode, t], traj["headings"][episode, t]
+    feasible = traj["qp_feasible"][episode, t]
+    artists = []
+    for i, c in enumerate(colors):
+        artists.append(ax.add_patch(Circle(pos[i], r, color=c, ec="red" if not feasible[i] else c, lw=1.5)))
+        d = np.array([np.cos(head[i]), np.sin(head[i])]) * r
+        artists += ax.plot([pos[i, 0], pos[i, 0] + d[0]], [pos[i, 1], pos[i, 1] + d[1]], color="k", lw=1)
+    ax.set_title(f"t = {t}")
+    return artists
+
+
+def render_episode_gif(traj, path: str | Path, episode: int = 0, fps: int = 20, dpi: int = 80) -> None:
+    """Animated GIF (``.gif``, Pillow) or MP4 (``.mp4``, needs ffmpeg) of one episode."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(5, 5), dpi=dpi)
+    T = traj["positions"].shape[1]
+
+    def update(t):
+        ax.clear()
+        return render_frame(ax, traj, episode, t)
+
+    anim = FuncAnimation(fig, update, frames=T, interval=1000 / fps, blit=False)
+    writer = PillowWriter(fps=fps) if path.suffix.lower() == ".gif" else "ffmpeg"
+    anim.save(str(path), writer=writer, dpi=dpi)
+    plt.close(fig)
+
+
+def trajectory_picture(traj, path: str | Path, episode: int = 0, t: int | None = None, history: int = 10,
+                       dpi: int = 120) -> None:
+    """The paper's picture: each agent's last ``history`` positions up to step ``t`` (default
+    the last) in its own hue, fading from light (earlier) to dark (later)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pos = np.concatenate([traj["positions"][episode], traj["final_positions"][episode][None]], 0)
+    t = pos.shape[0] - 1 if t is None else t
+    fig, ax = plt.subplots(figsize=(5, 5), dpi=dpi)
+    colors, r = _scene(ax, traj, episode)
+    steps = list(range(max(0, t - history + 1), t + 1))
+    for i, c in enumerate(colors):
+        h, l, s = colorsys.rgb_to_hls(*c)
+        for j, k in enumerate(steps):
+            w = (j + 1) / len(steps)  # 0 → light, 1 → dark
+            shade = colorsys.hls_to_rgb(h, 0.85 - 0.55 * w, s)
+            ax.add_patch(Circle(pos[k, i], r, color=shade, lw=0))
+    ax.set_title(f"last {len(steps)} positions up to t = {t}")
+    fig.savefig(path, bbox_inches="tight")
+    plt.close(fig)
