@@ -223,3 +223,71 @@ def test_empty_batch(method):
     sol = solve_qp(H, F, G, h, lb=-1.0, ub=1.0, method=method)
     sol.x.sum().backward()
     assert sol.x.shape == (0, 2) and sol.status.shape == (0,) and F.grad.shape == (0, 2)
+
+
+def _cbf_like_batch(B, seed):
+    """n = 3 (two controls + a slack that only row 0 uses), rows that are padding (h = inf),
+    redundant inside the box, or live, in different numbers per problem."""
+    g = torch.Generator().manual_seed(seed)
+    m = 10
+    G = torch.randn(B, m, 3, generator=g, dtype=torch.float64)
+    G[:, 1:, 2] = 0.0
+    G[:, 0, 2] = -1.0
+    h = 0.5 * torch.randn(B, m, generator=g, dtype=torch.float64) + 1.0
+    n_live = torch.randint(1, m + 1, (B,), generator=g)
+    rows = torch.arange(m).expand(B, m)
+    pad = rows >= n_live.unsqueeze(1)
+    h = torch.where(pad & (rows % 2 == 0), torch.full_like(h, torch.inf), h)
+    h = torch.where(pad & (rows % 2 == 1), 5.0 + G[..., :2].abs().sum(-1), h)  # redundant in [-1, 1]²
+    H = torch.diag_embed(0.5 + torch.rand(B, 3, generator=g, dtype=torch.float64))
+    F = torch.randn(B, 3, generator=g, dtype=torch.float64)
+    lb = torch.tensor([-1.0, -1.0, -torch.inf], dtype=torch.float64)
+    ub = torch.tensor([1.0, 1.0, torch.inf], dtype=torch.float64)
+    return H, F, G, h, lb, ub
+
+
+def test_presolve_drops_rows_and_groups_problems_without_changing_anything(monkeypatch):
+    from hmarl_cbf.qp import layer as qp_layer
+
+    n_groups = []
+    real = qp_layer._size_groups
+    monkeypatch.setattr(qp_layer, "_size_groups", lambda live: n_groups.append(len(real(live) or [])) or real(live))
+
+    H, F, G, h, lb, ub = _cbf_like_batch(qp_layer.GROUP_MIN_BATCH + 500, seed=4)
+    F.requires_grad_(True)
+    G.requires_grad_(True)
+    fin = torch.isfinite(h)
+    h_param = torch.where(fin, h, torch.zeros_like(h)).requires_grad_(True)
+    outs = []
+    for presolve in (True, False):
+        hh = torch.where(fin, h_param, torch.full_like(h, torch.inf))
+        sol = solve_qp(H, F, G, hh, lb, ub, presolve=presolve)
+        grads = torch.autograd.grad((sol.x * torch.linspace(-1, 1, 3, dtype=torch.float64)).sum(), (F, G, h_param))
+        outs.append((sol, grads))
+    (a, ga), (b, gb) = outs
+    assert n_groups == [3]  # presolve split the batch by size
+    assert (a.status == b.status).all() and (a.status == QPStatus.OPTIMAL).float().mean() > 0.5
+    ok = a.status == QPStatus.OPTIMAL
+    assert (a.x[ok] - b.x[ok]).abs().max() < 1e-10
+    assert (a.lam[ok] - b.lam[ok]).abs().max() < 1e-8 and torch.equal(a.active[ok], b.active[ok])
+    for x, y in zip(ga, gb, strict=True):
+        assert (x - y).abs().max() < 1e-8
+    assert a.lam[~torch.isfinite(h)].abs().max() == 0  # padding rows never bind
+    # a subset of the problems agrees with the reference solver
+    idx = torch.arange(0, H.shape[0], 40)
+    sub = solve_qp(H[idx], F[idx].detach(), G[idx].detach(), h[idx], lb, ub)
+    assert assert_matches_reference(H[idx], F[idx].detach(), G[idx].detach(), h[idx], lb.numpy(), ub.numpy(),
+                                    sub) > 30
+
+
+def test_structurally_singular_active_sets_are_skipped():
+    from hmarl_cbf.qp.enumeration import n_candidates, n_structural_candidates, row_supports
+
+    G = torch.zeros(1, 12, 3)
+    G[0, 0] = torch.tensor([1.0, 1.0, -1.0])  # the CLF row with its slack
+    G[0, 1:8, :2] = 1.0  # CBF rows on the two controls
+    G[0, 8, 0], G[0, 9, 1], G[0, 10, 0], G[0, 11, 1] = 1.0, 1.0, -1.0, -1.0  # bounds
+    supports = row_supports(G)
+    # k = 2 loses the two pairs of bounds of one variable; k = 3 must contain row 0
+    assert n_structural_candidates(supports, 3) == 1 + 12 + (66 - 2) + 55
+    assert n_candidates(12, 3) == 299

@@ -263,3 +263,67 @@ def test_closed_form_rows_equal_autodiff_rows_and_gradients(family):
         assert torch.allclose(a, d, rtol=1e-10, atol=1e-12)
     # not applicable to other dynamics: the layer falls back to autodiff
     assert bar.analytic(x, y, shape, UnicycleBicycle(), gains) is None
+
+
+def _analytic_vs_autodiff(bar, x, y, dyn, n_values_shape):
+    g = torch.Generator().manual_seed(3)
+    shape = torch.rand(*n_values_shape, bar.n_shape_params, generator=g, dtype=D64)
+    gains = 0.5 + torch.rand(*n_values_shape, 2, generator=g, dtype=D64)
+    G_a, h_a, b_a = bar.analytic(x, y, shape, dyn, gains)
+    alphas = [lambda v, k=k: linear(v, gains[..., k]) for k in range(2)]
+    G_d, h_d, b_d = cbf_rows(lambda a, o: bar.fn(a, o, shape), x, y, dyn, bar.drift, 2, alphas)
+    for a, d in ((G_a, G_d), (h_a, h_d), (b_a, b_d)):
+        assert torch.allclose(a, d, rtol=1e-10, atol=1e-12)
+    assert bar.analytic(x, y, shape, UnicycleBicycle(), gains) is None
+
+
+def test_closed_form_rows_of_half_planes_and_walls_equal_autodiff():
+    from hmarl_cbf.safety import halfspace
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.cat([torch.rand(3, 4, 5, 2, generator=g, dtype=D64), 0.3 * torch.randn(3, 4, 5, 2, generator=g,
+                                                                                     dtype=D64)], -1)
+    angle = 2 * math.pi * torch.rand(3, 4, 5, generator=g, dtype=D64)
+    y = torch.stack([torch.cos(angle), torch.sin(angle), torch.rand(3, 4, 5, generator=g, dtype=D64)], -1)
+    _analytic_vs_autodiff(halfspace("obstacles", 0.05), x, y, DoubleIntegrator(), (3, 4, 5))
+    xs = x[:, :, 0]
+    for index in (0, 1):
+        _analytic_vs_autodiff(corridor("wall", index, 0.0, 1.5), xs, None, DoubleIntegrator(), (3, 4, 1))
+
+
+def test_walls_folded_into_bounds_give_the_same_controls_as_wall_rows():
+    inputs = _random_inputs(16, 5, seed=9)
+    rows = _lidar_like_layer()
+    folded = SafetyLayer(DoubleIntegrator(), [
+        agent_distance("agents", min_distance=0.1, alpha_default=3.0),
+        circle_obstacle("obstacles", agent_radius=0.05, alpha_default=3.0),
+        corridor("arena_x", index=0, lower=0.0, upper=1.5, as_bounds=True),
+        corridor("arena_y", index=1, lower=0.0, upper=1.5, as_bounds=True),
+    ], [state_tracking("velocity", (2, 3))], phi_max=10.0)
+    raw = torch.randn(16, 5, rows.spec.dim, generator=torch.Generator().manual_seed(4), dtype=D64)
+    phi = rows.spec.squash(raw).requires_grad_(True)
+    u_r, info_r = rows(inputs, phi)
+    u_f, info_f = folded(inputs, phi)
+    ok = info_r.status == QPStatus.OPTIMAL
+    assert ok.float().mean() > 0.5 and torch.equal(ok, info_f.status == QPStatus.OPTIMAL)
+    assert (u_r - u_f)[ok].abs().max() < 1e-9
+    w = torch.randn_like(u_r)
+    g_r = torch.autograd.grad((u_r * w)[ok].sum(), phi)[0]
+    g_f = torch.autograd.grad((u_f * w)[ok].sum(), phi)[0]
+    assert (g_r - g_f).abs().max() < 1e-7
+    bicycle = SafetyLayer(UnicycleBicycle(), [corridor("arena_x", 0, 0.0, 1.5, as_bounds=True)])
+    with pytest.raises(ValueError, match="several controls"):
+        bicycle(SafetyInputs(x=torch.tensor([[[0.5, 0.5, 0.6, 0.8, 0.3]]], dtype=D64)), bicycle.spec.default(D64))
+
+
+def test_reciprocal_share_halves_the_right_hand_side():
+    inputs = _random_inputs(4, 3, seed=2)
+    full = SafetyLayer(DoubleIntegrator(), [agent_distance("agents", 0.1)])
+    half = SafetyLayer(DoubleIntegrator(), [agent_distance("agents", 0.1, share=0.5)])
+    phi = full.spec.default(D64)
+    G1, h1, _ = full.constraint_rows(inputs, full.spec.split(phi.expand(4, 3, -1)))
+    G2, h2, _ = half.constraint_rows(inputs, half.spec.split(phi.expand(4, 3, -1)))
+    fin = torch.isfinite(h1)
+    assert torch.equal(G1, G2) and torch.allclose(h2[fin], 0.5 * h1[fin])
+    with pytest.raises(ValueError, match="share"):
+        agent_distance("agents", 0.1, share=0.0)

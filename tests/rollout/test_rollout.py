@@ -1,0 +1,56 @@
+"""Rollouts without learning: metrics, zero violations where the QP is feasible, trajectories."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from hmarl_cbf.cli import main
+from hmarl_cbf.envs import env_names
+from hmarl_cbf.report.trajectories import load_trajectories
+from hmarl_cbf.rollout import run_episodes
+
+METRIC_KEYS = ["safety_rate", "safety_rate_exact", "reward", "success_rate", "min_barrier", "violations",
+               "qp_infeasible_rate", "qp_fallback_rate", "mean_slack", "qp_solve_ms", "sps", "agent_sps"]
+
+
+@pytest.mark.parametrize("name", env_names("lidar"))
+def test_uniform_skills_through_the_safety_layer_never_collide_where_the_qp_is_feasible(name):
+    r = run_episodes(name, episodes=12, seed=3, env_args={"n_agents": 8})
+    m = r.metrics
+    for key in METRIC_KEYS:
+        assert key in m and np.isfinite(m[key])
+    assert m["violations_when_feasible"] == 0
+    assert m["qp_fallback_rate"] == 0.0
+    assert 0.0 <= m["qp_infeasible_rate"] < 0.05
+    assert m["safety_rate_exact"] >= 0.95 and m["min_barrier"] > -0.02
+    assert len(r.per_episode["reward"]) == 12 and m["reward"] < 0
+
+
+def test_the_same_seed_gives_the_same_metrics():
+    a = run_episodes("lidar-target", episodes=3, seed=5, env_args={"n_agents": 4, "max_steps": 20})
+    b = run_episodes("lidar-target", episodes=3, seed=5, env_args={"n_agents": 4, "max_steps": 20})
+    c = run_episodes("lidar-target", episodes=3, seed=6, env_args={"n_agents": 4, "max_steps": 20})
+    assert a.per_episode["reward"] == b.per_episode["reward"] != c.per_episode["reward"]
+
+
+def test_cli_rollout_writes_metrics_trajectories_and_pictures(tmp_path):
+    out = tmp_path / "m.json"
+    npz, gif, png = tmp_path / "t.npz", tmp_path / "e.gif", tmp_path / "p.png"
+    rc = main(["rollout", "--env", "lidar-spread", "--episodes", "3", "--batch", "2", "--seed", "1",
+               "--env-arg", "n_agents=4", "--env-arg", "max_steps=12", "--json", str(out),
+               "--trajectories", str(npz), "--gif", str(gif), "--picture", str(png)])
+    assert rc == 0
+    data = json.loads(out.read_text())
+    for key in METRIC_KEYS:
+        assert key in data
+    assert data["config"]["env_args"] == {"n_agents": "4", "max_steps": "12"}
+    traj = load_trajectories(npz)
+    assert traj["positions"].shape == (3, 12, 4, 2) and traj["qp_feasible"].shape == (3, 12, 4)
+    assert traj["headings"].shape == (3, 12, 4) and traj["skills"].max() < 4
+    assert traj["obstacle_centers"].shape == (3, 3, 2) and float(traj["agent_radius"]) == 0.05
+    assert gif.stat().st_size > 1000 and png.stat().st_size > 1000
+    assert main(["rollout", "--env", "lidar-target", "--env-arg", "n_agnts=3"]) == 2
+    assert main(["rollout", "--env", "lidar-target", "--policy", "greedy"]) == 2

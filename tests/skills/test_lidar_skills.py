@@ -1,0 +1,64 @@
+"""The four LiDAR skills: targets fixed at initiation, termination, availability."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from hmarl_cbf.envs import make_env
+from hmarl_cbf.skills import LidarSkillConfig, lidar_skills
+
+
+def _env_with_velocity(v):
+    env = make_env("lidar-target", num_envs=1, n_agents=len(v), n_obstacles=0)
+    env.states[0, :, 2:4] = torch.tensor(v, dtype=torch.float32)
+    env._cache.clear()
+    return env
+
+
+def test_targets_follow_the_paper_definitions():
+    cfg = LidarSkillConfig(delta_v=0.2, delta_theta=math.pi / 4, turn_speed=0.2)
+    skills = lidar_skills(cfg, v_max=0.5)
+    assert skills.names == ["speed_up", "slow_down", "turn_left", "turn_right"]
+    env = _env_with_velocity([[0.3, 0.0]] * 4)
+    skills.start(env, torch.tensor([[0, 1, 2, 3]]))
+    t = skills.clf_targets()["velocity"][0]
+    s = math.sqrt(0.5)
+    expected = torch.tensor([[0.5, 0.0], [0.1, 0.0], [0.3 * s, 0.3 * s], [0.3 * s, -0.3 * s]])
+    assert torch.allclose(t, expected, atol=1e-6)
+
+
+def test_at_rest_a_double_integrator_skill_heads_for_the_goal():
+    env = _env_with_velocity([[0.0, 0.0]])
+    env.goals[0, 0] = env.states[0, 0, :2] + torch.tensor([0.0, 0.3])
+    skills = lidar_skills()
+    skills.start(env, torch.tensor([[0]]))
+    assert torch.allclose(skills.target[0, 0], torch.tensor([0.0, 0.2]), atol=1e-6)
+
+
+def test_targets_are_fixed_at_initiation_and_skills_end_on_target_or_timeout():
+    env = _env_with_velocity([[0.3, 0.0], [0.3, 0.0]])
+    skills = lidar_skills(LidarSkillConfig(t_max=3, tolerance=0.05))
+    skills.start(env, torch.tensor([[0, 1]]))
+    first = skills.target.clone()
+    env.states[0, 0, 2:4] = torch.tensor([0.48, 0.0])  # agent 0 reached 0.5 (within tolerance)
+    env.states[0, 1, 2:4] = torch.tensor([0.3, 0.0])
+    ended = skills.advance(env)
+    assert torch.equal(skills.target, first)  # targets do not move with the state
+    assert ended.tolist() == [[True, False]]
+    # agent 1 never reaches its target: it times out after t_max steps
+    assert skills.advance(env).tolist()[0][1] is False
+    assert skills.advance(env).tolist()[0][1] is True
+    # restarting only agent 1 keeps agent 0's skill and counter
+    skills.start(env, torch.tensor([[3, 2]]), torch.tensor([[False, True]]))
+    assert skills.skill.tolist() == [[0, 2]] and skills.elapsed.tolist() == [[3, 0]]
+
+
+def test_availability_masks():
+    env = _env_with_velocity([[0.0, 0.0], [0.5, 0.0], [0.2, 0.0]])
+    avail = lidar_skills().availability(env)[0]
+    assert avail.tolist() == [[True, False, True, True], [False, True, True, True], [True, True, True, True]]
+    with pytest.raises(ValueError, match="skill indices"):
+        lidar_skills().start(env, torch.tensor([[0, 4, 1]]))
