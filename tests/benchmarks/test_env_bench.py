@@ -17,4 +17,5 @@ def test_bench_env_records(tmp_path):
     for r in records:
         assert set(r) == {"env", "batch", "n_agents", "mode", "env_steps_per_s", "agent_steps_per_s"}
         assert r["env"] == "lidar-bicycle-target" and r["n_agents"] == 3
-        assert r["env_steps_per_s"] > 0 and abs(r["agent_steps_per_s"] - 3 * r["env_steps_per_s"]) < 1e-6 * r["agent_steps_per_s"]
+        assert r["env_steps_per_s"] > 0
+        assert abs(r["agent_steps_per_s"] - 3 * r["env_steps_per_s"]) < 1e-6 * r["agent_steps_per_s"]
