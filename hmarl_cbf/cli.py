@@ -61,7 +61,7 @@ def _cmd_bench_env(args) -> int:
     from .benchmarks.env import run_env_benchmark
 
     run_env_benchmark(args.env, batches=args.batches, modes=args.modes, n_steps=args.steps, json_path=args.json,
-                      env_args=_parse_env_args(args.env_arg))
+                      env_args=_parse_env_args(args.env_arg), repeats=args.repeats)
     return 0
 
 
@@ -144,7 +144,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", help="write the records to this JSON file")
     p.add_argument("--batches", type=int, nargs="+", default=[1, 64, 1024], help="batch sizes")
     p.add_argument("--modes", nargs="+", default=["raw", "safety"], choices=["raw", "safety"])
-    p.add_argument("--steps", type=int, default=20, help="timed steps per configuration")
+    p.add_argument("--steps", type=int, default=20, help="timed steps per block")
+    p.add_argument("--repeats", type=int, default=3, help="timed blocks per configuration (the best is kept)")
     p.add_argument("--env-arg", action="append", metavar="KEY=VALUE", help="env argument (repeatable)")
     p.set_defaults(fn=_cmd_bench_env)
 

@@ -18,17 +18,22 @@ from ..envs import make_env
 from ..rollout import UniformSkillPolicy
 
 
-def _time_steps(step, n_steps: int, warmup: int) -> float:
+def _time_steps(step, n_steps: int, warmup: int, repeats: int) -> float:
+    """Seconds per step: the best of ``repeats`` blocks of ``n_steps`` (timeit's convention:
+    the fastest block is the least disturbed by other load on the machine)."""
     for _ in range(warmup):
         step()
-    start = time.perf_counter()
-    for _ in range(n_steps):
-        step()
-    return (time.perf_counter() - start) / n_steps
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for _ in range(n_steps):
+            step()
+        best = min(best, (time.perf_counter() - start) / n_steps)
+    return best
 
 
-def bench_env(env_name: str, batch: int, mode: str, n_steps: int = 20, warmup: int = 3, seed: int = 0,
-              env_args: dict | None = None, device: str = "cpu") -> dict:
+def bench_env(env_name: str, batch: int, mode: str, n_steps: int = 20, warmup: int = 5, seed: int = 0,
+              env_args: dict | None = None, device: str = "cpu", repeats: int = 3) -> dict:
     """One record ``{"env", "batch", "n_agents", "mode", "env_steps_per_s", "agent_steps_per_s"}``."""
     env = make_env(env_name, num_envs=batch, device=device, seed=seed, **(env_args or {}))
     gen = torch.Generator(device=env.device).manual_seed(seed)
@@ -55,23 +60,26 @@ def bench_env(env_name: str, batch: int, mode: str, n_steps: int = 20, warmup: i
     else:
         raise ValueError(f"mode must be 'raw' or 'safety', got {mode!r}")
     with torch.no_grad():
-        dt = _time_steps(step, n_steps, warmup)
+        dt = _time_steps(step, n_steps, warmup, repeats)
     return {"env": env_name, "batch": batch, "n_agents": N, "mode": mode,
             "env_steps_per_s": batch / dt, "agent_steps_per_s": batch * N / dt}
 
 
 def run_env_benchmark(env_name: str, batches=(1, 64, 1024), modes=("raw", "safety"), n_steps: int = 20,
-                      json_path: str | None = None, env_args: dict | None = None, device: str = "cpu") -> dict:
+                      json_path: str | None = None, env_args: dict | None = None, device: str = "cpu",
+                      repeats: int = 3) -> dict:
     """Every (batch, mode) record, printed as a table and optionally written as JSON."""
     records = []
     print(f"{'env':<22} {'batch':>6} {'agents':>6} {'mode':>7} {'env steps/s':>12} {'agent-steps/s':>14}")
     for mode in modes:
         for batch in batches:
-            rec = bench_env(env_name, batch, mode, n_steps=n_steps, env_args=env_args, device=device)
+            rec = bench_env(env_name, batch, mode, n_steps=n_steps, env_args=env_args, device=device,
+                            repeats=repeats)
             records.append(rec)
             print(f"{env_name:<22} {batch:>6} {rec['n_agents']:>6} {mode:>7} {rec['env_steps_per_s']:>12.0f} "
                   f"{rec['agent_steps_per_s']:>14.0f}")
-    result = {"records": records, "machine": {"platform": platform.platform(), "processor": platform.processor(),
+    result = {"records": records, "timing": f"best of {repeats} blocks of {n_steps} steps after 5 warm-up steps",
+              "machine": {"platform": platform.platform(), "processor": platform.processor(),
                                               "torch": torch.__version__, "threads": torch.get_num_threads(),
                                               "device": device}}
     if json_path:

@@ -6,9 +6,11 @@ of size ``0..n`` of the ``M`` stacked rows) the reduced system ``P_SS λ_S = r_S
 ``P = Ḡ H⁻¹ Ḡᵀ``, ``r = Ḡ a₀ − h̄`` and ``a₀ = −H⁻¹F``, gives its multipliers, its point
 ``a = a₀ − H⁻¹ G_Sᵀ λ_S`` and its cost ``½F·a₀ + ½ λ_S·r_S``.
 
-1. *Screen* (float32): by weak duality every dual-feasible candidate (``λ_S ≥ 0``) costs at
-   most the optimum and the optimal set is one of them, so the dual-feasible candidate of
-   largest cost is the answer — found without checking any candidate against all rows.
+1. *Screens* (float32): first the empty set and the single rows, accepted when their KKT
+   point is primal and dual feasible (most CBF-QPs: few rows bind); for the rest, by weak
+   duality every dual-feasible candidate (``λ_S ≥ 0``) costs at most the optimum and the
+   optimal set is one of them, so the dual-feasible candidate of largest cost is the answer —
+   found without checking any candidate against all rows.
 2. *Verify* (float64): the KKT point of the winner must be primal and dual feasible.
 3. *Fallback* for the problems that fail: if no candidate point is primal feasible the
    problem is infeasible (a proof); the rest (degenerate ties) get the exhaustive check of
@@ -241,6 +243,26 @@ def _dual_chunk(H, F, G, h, tol, supports=None):
     return best
 
 
+def _small_sets_chunk(H, F, G, h, tol, supports=None):
+    """First screen (float32): the empty set or a single row whose KKT point is primal and
+    dual feasible — most CBF-QPs (few rows bind). ``(k, candidate) [b, 2]``, ``k = −1`` where
+    neither is; those go to the dual screen. Verified in float64 by the caller like the rest."""
+    H, F, G, h = H.float(), F.float(), G.float(), h.float()
+    tol = max(tol, 1e-5)
+    b, M, n = G.shape
+    a0, W, P, r, _ = _factor(H, F, G, h)
+    Gt_scaled, h_scaled, feasible0 = _scaled_rows(G, h, a0, r, tol)
+    choice = torch.full((b, 2), -1, dtype=torch.long, device=G.device)
+    choice[feasible0] = 0
+    lam, ok, a, _ = _candidates(1, M, P, r, a0, W, G.device)
+    viol = torch.baddbmm(-h_scaled, a, Gt_scaled).amax(-1)  # [b, M]
+    good = ok & (viol <= tol) & (lam[..., 0] >= -tol * (1.0 + lam[..., 0].abs()))
+    single = good.any(-1) & ~feasible0
+    choice[single, 0] = 1
+    choice[single, 1] = good.to(torch.int8).argmax(-1)[single]
+    return choice
+
+
 def _to_rows(choice, M: int, n: int, device, supports=None):
     """``(k, candidate index) [b, 2]`` -> active rows ``[b, n]`` (``-1`` padded)."""
     idx = torch.full((choice.shape[0], n), -1, dtype=torch.long, device=device)
@@ -329,7 +351,10 @@ def solve_enumeration(H, F, G, h, tol: float = 1e-9):
     B, M, n = G.shape
     supports = row_supports(G)
     C = n_structural_candidates(supports, n)
-    choice = torch.cat(_chunked(_dual_chunk, H, F, G, h, tol, C * n * n, supports))
+    choice = torch.cat(_chunked(_small_sets_chunk, H, F, G, h, tol, M * M + M * n, supports))
+    rest = (choice[:, 0] < 0).nonzero().squeeze(-1)
+    if rest.numel():
+        choice[rest] = torch.cat(_chunked(_dual_chunk, H[rest], F[rest], G[rest], h[rest], tol, C * n * n, supports))
     idx = _to_rows(choice, M, n, G.device, supports)
     x, lam, ok = solve_active_set(H, F, G, h, idx, idx >= 0)
     viol = ((G @ x.unsqueeze(-1)).squeeze(-1) - h) / row_scale(G, h, x)

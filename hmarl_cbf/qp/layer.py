@@ -111,8 +111,7 @@ def _sanitize(H, F, G, h, checked: bool):
     broken = ~(torch.isfinite(H).flatten(1).all(-1) & torch.isfinite(F).all(-1))
     broken |= ~(torch.isfinite(G).flatten(1).all(-1) & torch.isfinite(h).all(-1))
     eye = torch.eye(H.shape[-1], dtype=H.dtype, device=H.device).expand_as(H)
-    _, info = torch.linalg.cholesky_ex(torch.where(broken[:, None, None], eye, H))
-    broken |= info > 0
+    broken |= ~_positive_definite(torch.where(broken[:, None, None], eye, H))
     if broken.any():
         b3, b2 = broken[:, None, None], broken[:, None]
         H = torch.where(b3, eye, H)
@@ -120,6 +119,22 @@ def _sanitize(H, F, G, h, checked: bool):
         G = torch.where(b3, torch.zeros_like(G), G)
         h = torch.where(b2, torch.ones_like(h), h)
     return H, F, G, h, broken
+
+
+def _positive_definite(H: torch.Tensor) -> torch.Tensor:
+    """``[B]`` bool: symmetric ``H`` is positive definite (leading minors for n ≤ 3, else Cholesky)."""
+    n = H.shape[-1]
+    if n > 3:
+        return torch.linalg.cholesky_ex(H)[1] == 0
+    a = H[:, 0, 0]
+    if n == 1:
+        return a > 0
+    m2 = a * H[:, 1, 1] - H[:, 0, 1] ** 2
+    if n == 2:
+        return (a > 0) & (m2 > 0)
+    b, c, d, e, f = H[:, 0, 1], H[:, 0, 2], H[:, 1, 1], H[:, 1, 2], H[:, 2, 2]
+    det = a * (d * f - e * e) - b * (b * f - e * c) + c * (b * e - d * c)
+    return (a > 0) & (m2 > 0) & (det > 0)
 
 
 class _QPFunction(torch.autograd.Function):
@@ -205,38 +220,9 @@ def solve_qp(
     Hb, Fb, Gbar, hbar, layout = prepare(H, F, G, h, lb, ub, validate)
     args = (method, tol, max_iter, validate)
     live = live_rows(Gbar, hbar, layout) if presolve and layout.m and Gbar.shape[0] else None
-    groups = _size_groups(live) if live is not None else None
-    if groups is None:
-        x, lam, status, active = _solve_compacted(Hb, Fb, Gbar, hbar, live, layout, *args)
-    else:
-        outs = [_solve_compacted(Hb[g], Fb[g], Gbar[g], hbar[g], live[g], layout, *args) for g in groups]
-        inverse = torch.argsort(torch.cat(groups))
-        x, lam, status, active = (torch.cat([o[i] for o in outs])[inverse] for i in range(4))
+    x, lam, status, active = _solve_compacted(Hb, Fb, Gbar, hbar, live, layout, *args)
     x = _clip_unsolved(x, status, hbar, layout)
     return _unflatten(x, lam, status, active, layout)
-
-
-#: ``presolve`` splits batches of at least this many problems into groups by their number of
-#: live rows, so that a few crowded problems do not make every problem of the batch large.
-GROUP_MIN_BATCH = 2048
-
-
-def _size_groups(live: torch.Tensor):
-    """Problem indices grouped by live-row count (at most 3 groups, split at the 50% and 90%
-    quantiles), or ``None`` when one group is as good."""
-    B = live.shape[0]
-    if B < GROUP_MIN_BATCH:
-        return None
-    counts = live.sum(1)
-    hist = torch.bincount(counts, minlength=live.shape[1] + 1).cumsum(0)
-    cuts = sorted({int((hist >= q * B).nonzero()[0]) for q in (0.5, 0.9)})
-    cuts = [c for c in cuts if c < int(counts.max())]
-    if not cuts:
-        return None
-    edges = [-1, *cuts, live.shape[1]]
-    bins = zip(edges[:-1], edges[1:], strict=True)
-    groups = [((counts > lo) & (counts <= hi)).nonzero().squeeze(-1) for lo, hi in bins]
-    return [g for g in groups if g.numel()]
 
 
 def _solve_compacted(Hb, Fb, Gbar, hbar, live, layout: QPLayout, method, tol, max_iter, validate):

@@ -36,9 +36,11 @@ class RolloutResult:
     info: dict[str, Any] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
-        out: dict[str, Any] = dict(self.metrics)
-        out["std"] = self.std
-        out["per_episode"] = self.per_episode
+        """A strict-JSON dict (a non-finite number, which would be invalid JSON, becomes ``None``)."""
+        clean = lambda v: v if math.isfinite(v) else None  # noqa: E731
+        out: dict[str, Any] = {k: clean(v) for k, v in self.metrics.items()}
+        out["std"] = {k: clean(v) for k, v in self.std.items()}
+        out["per_episode"] = {k: [clean(x) for x in v] for k, v in self.per_episode.items()}
         out["config"] = self.config
         out.update(self.info)
         return out

@@ -70,9 +70,12 @@ class SkillSet:
             mask = torch.ones(B, N, dtype=torch.bool, device=skill.device)
         if skill.min() < 0 or skill.max() >= len(self.skills):
             raise ValueError(f"skill indices must lie in [0, {len(self.skills) - 1}]")
+        fresh = self.skill is None or self.skill.shape != (B, N)
+        if not fresh and not bool(mask.any()):
+            return
         targets = torch.stack([s.target(env) for s in self.skills], 2)  # [B, N, S, dim]
         new = targets.gather(2, skill[..., None, None].expand(B, N, 1, targets.shape[-1])).squeeze(2)
-        if self.skill is None or self.skill.shape != (B, N):
+        if fresh:
             self.skill = torch.zeros(B, N, dtype=torch.long, device=skill.device)
             self.elapsed = torch.zeros(B, N, dtype=torch.long, device=skill.device)
             self.target = torch.zeros_like(new)

@@ -9,7 +9,7 @@ from hmarl_cbf.cli import main
 
 def test_bench_env_records(tmp_path):
     out = tmp_path / "env.json"
-    rc = main(["bench", "env", "--env", "lidar-bicycle-target", "--batches", "1", "4", "--steps", "2",
+    rc = main(["bench", "env", "--env", "lidar-bicycle-target", "--batches", "1", "4", "--steps", "2", "--repeats", "1",
                "--env-arg", "n_agents=3", "--json", str(out)])
     assert rc == 0
     records = json.loads(out.read_text())["records"]

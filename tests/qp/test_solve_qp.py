@@ -234,7 +234,7 @@ def _cbf_like_batch(B, seed):
     G[:, 1:, 2] = 0.0
     G[:, 0, 2] = -1.0
     h = 0.5 * torch.randn(B, m, generator=g, dtype=torch.float64) + 1.0
-    n_live = torch.randint(1, m + 1, (B,), generator=g)
+    n_live = torch.randint(1, m - 1, (B,), generator=g)  # at most m - 2 live rows
     rows = torch.arange(m).expand(B, m)
     pad = rows >= n_live.unsqueeze(1)
     h = torch.where(pad & (rows % 2 == 0), torch.full_like(h, torch.inf), h)
@@ -246,14 +246,14 @@ def _cbf_like_batch(B, seed):
     return H, F, G, h, lb, ub
 
 
-def test_presolve_drops_rows_and_groups_problems_without_changing_anything(monkeypatch):
+def test_presolve_drops_rows_without_changing_anything(monkeypatch):
     from hmarl_cbf.qp import layer as qp_layer
 
-    n_groups = []
-    real = qp_layer._size_groups
-    monkeypatch.setattr(qp_layer, "_size_groups", lambda live: n_groups.append(len(real(live) or [])) or real(live))
+    sizes = []
+    real = qp_layer._QPFunction.apply
+    monkeypatch.setattr(qp_layer._QPFunction, "apply", lambda *a: sizes.append(a[2].shape[1]) or real(*a))
 
-    H, F, G, h, lb, ub = _cbf_like_batch(qp_layer.GROUP_MIN_BATCH + 500, seed=4)
+    H, F, G, h, lb, ub = _cbf_like_batch(3000, seed=4)
     F.requires_grad_(True)
     G.requires_grad_(True)
     fin = torch.isfinite(h)
@@ -265,7 +265,7 @@ def test_presolve_drops_rows_and_groups_problems_without_changing_anything(monke
         grads = torch.autograd.grad((sol.x * torch.linspace(-1, 1, 3, dtype=torch.float64)).sum(), (F, G, h_param))
         outs.append((sol, grads))
     (a, ga), (b, gb) = outs
-    assert n_groups == [3]  # presolve split the batch by size
+    assert sizes[0] < sizes[1] == 10 + 4  # presolve solved fewer rows (no problem has all 10 live)
     assert (a.status == b.status).all() and (a.status == QPStatus.OPTIMAL).float().mean() > 0.5
     ok = a.status == QPStatus.OPTIMAL
     assert (a.x[ok] - b.x[ok]).abs().max() < 1e-10

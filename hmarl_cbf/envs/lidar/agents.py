@@ -20,6 +20,13 @@ from ...safety import (
 from ...safety.dynamics import DoubleIntegrator, UnicycleBicycle
 from .base import LidarEnv
 
+#: Default class-K gains of every CBF family (both HOCBF orders), i.e. the learned ``φ``'s
+#: starting point, per agent model; chosen by measuring uniform-skill rollouts
+#: (docs/benchmarks.md): larger gains keep the double integrator safe and make more far-away
+#: rows redundant (a smaller QP), while the bicycle's discretisation needs gentle gains.
+DOUBLE_INTEGRATOR_CBF_GAIN = 5.0
+BICYCLE_CBF_GAIN = 1.0
+
 
 def _bicycle_drift(y: torch.Tensor) -> torch.Tensor:
     """A neighbour bicycle ``[px, py, cosθ, sinθ, v]`` coasting: ``ṗ = v [cosθ, sinθ]``."""
@@ -63,16 +70,18 @@ class DoubleIntegratorAgents(LidarEnv):
         lb = ((-c.velocity_limit - v) / k).clamp(min=-c.control_limit)
         return torch.minimum(lb, ub), torch.maximum(lb, ub)
 
-    def make_safety_layer(self, **kwargs) -> SafetyLayer:
+    def make_safety_layer(self, cbf_gain: float = DOUBLE_INTEGRATOR_CBF_GAIN, **kwargs) -> SafetyLayer:
         """HOCBFs (relative degree 2) on agent distances (shared half-half with the neighbour),
         obstacle half-planes and the arena walls (folded into the control bounds, so the
         position is never clipped), and the velocity-vector CLF ``½‖v − v_des‖²``."""
         r, a = self.cfg.agent_radius, self.cfg.area_size
-        barriers = [corridor("arena_x", 0, 0.0, a, as_bounds=True), corridor("arena_y", 1, 0.0, a, as_bounds=True)]
+        k = {"alpha_default": cbf_gain}
+        barriers = [corridor("arena_x", 0, 0.0, a, as_bounds=True, **k),
+                    corridor("arena_y", 1, 0.0, a, as_bounds=True, **k)]
         if self.k_safe:
-            barriers.append(agent_distance("agents", 2 * r, share=0.5))
+            barriers.append(agent_distance("agents", 2 * r, share=0.5, **k))
         if self.cfg.n_obstacles:
-            barriers.append(halfspace("obstacles", r))
+            barriers.append(halfspace("obstacles", r, **k))
         return SafetyLayer(self.dynamics(), barriers, [state_tracking("velocity", (2, 3))], **kwargs)
 
 
@@ -118,15 +127,16 @@ class BicycleAgents(LidarEnv):
         return (torch.stack([-full, torch.minimum(lb1, ub1)], -1),
                 torch.stack([full, torch.maximum(lb1, ub1)], -1))
 
-    def make_safety_layer(self, **kwargs) -> SafetyLayer:
+    def make_safety_layer(self, cbf_gain: float = BICYCLE_CBF_GAIN, **kwargs) -> SafetyLayer:
         """HOCBFs on agent distances (neighbours coast along their heading) and obstacle
         half-planes, by forward-mode autodiff of the bicycle model; the velocity-vector CLF
         ``½‖v[cosθ, sinθ] − v_des‖²`` (paper: one CLF tracks speed and heading). The arena
         walls are HOCBF rows too, masked beyond ``comm_radius`` like obstacles."""
         r, a = self.cfg.agent_radius, self.cfg.area_size
-        barriers = [corridor("arena_x", 0, 0.0, a), corridor("arena_y", 1, 0.0, a)]
+        k = {"alpha_default": cbf_gain}
+        barriers = [corridor("arena_x", 0, 0.0, a, **k), corridor("arena_y", 1, 0.0, a, **k)]
         if self.k_safe:
-            barriers.append(agent_distance("agents", 2 * r, velocity=None, drift=_bicycle_drift, share=0.5))
+            barriers.append(agent_distance("agents", 2 * r, velocity=None, drift=_bicycle_drift, share=0.5, **k))
         if self.cfg.n_obstacles:
-            barriers.append(halfspace("obstacles", r))
+            barriers.append(halfspace("obstacles", r, **k))
         return SafetyLayer(self.dynamics(), barriers, [velocity_vector_tracking_bicycle("velocity")], **kwargs)
