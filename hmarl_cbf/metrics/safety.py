@@ -38,11 +38,12 @@ class SafetyDiagnostics:
             self.slack_count += info.clf_slack[0].numel()
         self.solve_ms.append(info.solve_ms)
 
-    def record_state(self, clearances: dict[str, torch.Tensor], feasible_before: torch.Tensor | None) -> None:
+    def record_state(self, clearances: dict[str, torch.Tensor], covered: torch.Tensor | None) -> None:
         """The true clearances ``[B, N]`` of one visited state, per barrier family.
 
-        ``feasible_before [B, N]``: the agent's QP of the step that led here was feasible
-        (``None`` for the initial state).
+        ``covered [B, N]``: the agent is unsafe although the QPs of every agent involved
+        (itself; for a collision of two agents, both) were feasible on the step that led
+        here — a violation the CBF guarantee covers (``None`` for the initial state).
         """
         unsafe = None
         for name, c in clearances.items():
@@ -53,8 +54,8 @@ class SafetyDiagnostics:
         self.states += 1
         if unsafe is not None:
             self.violations += unsafe.sum(1)
-            if feasible_before is not None:
-                self.violations_when_feasible += (unsafe & feasible_before).sum(1)
+            if covered is not None:
+                self.violations_when_feasible += (unsafe & covered).sum(1)
 
     def per_env(self) -> dict[str, torch.Tensor]:
         """``[B]`` values of METRICS.md's safety diagnostics (and a few more)."""

@@ -53,6 +53,15 @@ def _headings(env, states):
     return torch.atan2(v[..., 1], v[..., 0])
 
 
+def _covered(env, clear, feasible):
+    """``[B, N]``: unsafe states whose agents all had feasible QPs the step before — an
+    obstacle violation of a feasible agent, or a collision of two agents that were both
+    feasible (the reciprocal agent CBF needs both to take their share)."""
+    pair = env.pairwise_distances() < 2 * env.cfg.agent_radius  # [B, N, N]
+    both = feasible.unsqueeze(2) & feasible.unsqueeze(1)
+    return ((clear["obstacle"] < 0) & feasible) | (pair & both).any(-1)
+
+
 def run_episodes(
     env_name: str,
     policy: str = "uniform",
@@ -120,7 +129,7 @@ def run_episodes(
                 diag.record_qp(info)
                 task.record_step(res.reward, res.cost)
                 clear = dict(zip(("agent", "obstacle"), env.exact_clearance(), strict=True))
-                diag.record_state(clear, ~info.infeasible)
+                diag.record_state(clear, _covered(env, clear, ~info.infeasible))
                 task.record_state(clear)
                 ended = skills.advance(env)
         wall += time.perf_counter() - start

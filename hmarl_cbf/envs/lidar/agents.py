@@ -22,9 +22,10 @@ from .base import LidarEnv
 
 #: Default class-K gains of every CBF family (both HOCBF orders), i.e. the learned ``φ``'s
 #: starting point, per agent model; chosen by measuring uniform-skill rollouts
-#: (docs/benchmarks.md): larger gains keep the double integrator safe and make more far-away
-#: rows redundant (a smaller QP), while the bicycle's discretisation needs gentle gains.
-DOUBLE_INTEGRATOR_CBF_GAIN = 5.0
+#: (docs/benchmarks.md): larger gains make more far-away rows redundant (a smaller QP, a
+#: less timid agent) but, with dt = 0.03, more collisions (double integrator: after
+#: infeasible QPs at walls from 3 on; bicycle: after feasible ones from 3 on).
+DOUBLE_INTEGRATOR_CBF_GAIN = 2.0
 BICYCLE_CBF_GAIN = 1.0
 
 
