@@ -24,7 +24,7 @@ test: setup lint
 	$(VENV)/bin/hmarl verify-install
 	$(PY) -m pytest -q
 
-demo: setup bench-deps
+demo: setup
 	$(VENV)/bin/hmarl demo
 
 # The other QP layers compared by `hmarl bench qp` (qpth declares numpy<2 but runs on numpy 2).

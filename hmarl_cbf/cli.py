@@ -3,8 +3,8 @@
 Subcommands: ``verify-install`` (what is installed and working), ``bench qp`` (QP solver
 benchmark against qpth / cvxpylayers / proxsuite), ``bench env`` (env throughput, raw and
 with the safety layer), ``rollout`` (episodes without learning: metrics JSON, trajectories,
-pictures), ``demo`` (the main job; until the trainer lands it runs the quick QP benchmark
-and the safety-filter example).
+pictures), ``train`` / ``eval`` / ``report`` (HMARL-CBF runs), ``demo`` (the main job: train and evaluate
+HMARL-CBF on ``lidar-target``, write the table, the learning curves and a rollout GIF).
 """
 
 from __future__ import annotations
@@ -87,12 +87,62 @@ def _cmd_rollout(args) -> int:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(result.to_json(), indent=2))
         print(f"wrote {args.json}")
-    if args.trajectories:
+    _write_media(result, args)
+    return 0
+
+
+def _cmd_train(args) -> int:
+    from .config import load_config
+    from .train import train
+
+    if args.resume:
+        metrics = train(run_dir=args.resume, resume=True)
+        print(f"resumed and finished {args.resume}: reward {metrics['reward']:.4f}, "
+              f"success_rate {metrics['success_rate']:.3f}, safety_rate_exact {metrics['safety_rate_exact']:.3f}")
+        return 0
+    overrides = list(args.overrides or [])
+    if args.env:
+        overrides.append(f"env={args.env}")
+    if args.algo:
+        overrides.append(f"algo={args.algo}")
+    for kv in args.env_arg or []:
+        overrides.append(f"env_args.{kv}")
+    seeds = args.seeds or [None]
+    for seed in seeds:
+        over = overrides + ([f"seed={seed}"] if seed is not None else [])
+        cfg = load_config(args.config, over)
+        run_dir = args.run_dir or f"runs/{cfg.env}_{cfg.algo}"
+        if len(seeds) > 1 or seed is not None:
+            run_dir = f"{run_dir}/seed_{cfg.seed}"
+        metrics = train(cfg, run_dir)
+        print(f"{run_dir}: reward {metrics['reward']:.4f}, success_rate {metrics['success_rate']:.3f}, "
+              f"safety_rate_exact {metrics['safety_rate_exact']:.3f}")
+    return 0
+
+
+def _cmd_eval(args) -> int:
+    from .evaluate import evaluate_run, write_json
+
+    keep = bool(args.trajectories or args.gif or args.picture)
+    result = evaluate_run(args.run_dir, episodes=args.episodes, env_overrides=_parse_env_args(args.env_arg),
+                          checkpoint=args.checkpoint, keep_trajectories=keep)
+    for k in ("success_rate", "safety_rate", "safety_rate_exact", "reward", "min_barrier", "violations",
+              "qp_infeasible_rate"):
+        print(f"  {k:<22} {result.metrics[k]:>10.4f}")
+    if args.json:
+        write_json(result, args.json)
+        print(f"wrote {args.json}")
+    _write_media(result, args)
+    return 0
+
+
+def _write_media(result, args) -> None:
+    if getattr(args, "trajectories", None):
         from .report.trajectories import save_trajectories
 
         save_trajectories(args.trajectories, result.trajectories)
         print(f"wrote {args.trajectories}")
-    if args.gif or args.picture:
+    if getattr(args, "gif", None) or getattr(args, "picture", None):
         from .report.render import render_episode_gif, trajectory_picture
 
         if args.gif:
@@ -101,21 +151,49 @@ def _cmd_rollout(args) -> int:
         if args.picture:
             trajectory_picture(result.trajectories, args.picture, episode=0)
             print(f"wrote {args.picture}")
+
+
+def _cmd_report(args) -> int:
+    from .report.tables import write_report
+
+    paths = write_report(args.run_dirs, args.out)
+    print(open(paths["markdown"]).read())
+    for v in paths.values():
+        print(f"wrote {v}")
     return 0
 
 
 def _cmd_demo(args) -> int:
-    from .examples.safety_filter import run_safety_filter_example
+    import json
+    from pathlib import Path
 
-    out = args.out
-    print("== safety filter example (double integrators, CBF-QP) ==")
-    run_safety_filter_example(out_dir=out)
-    if not args.skip_bench:
-        from .benchmarks.qp import run_qp_benchmark
+    from .config import load_config
+    from .evaluate import evaluate_run
+    from .report.render import render_episode_gif, trajectory_picture
+    from .report.tables import write_report
+    from .rollout import run_episodes
+    from .train import latest_checkpoint, train
 
-        print("\n== QP benchmark (quick) ==")
-        run_qp_benchmark(json_path=f"{out}/bench_qp_quick.json", quick=True)
-    print(f"\nresults are in {out}/")
+    out = Path(args.out)
+    config = Path(__file__).parent / "configs" / "demo.yaml"
+    cfg = load_config(config, args.overrides)
+    resume = (out / "config.yaml").exists() and latest_checkpoint(out) is not None
+    print(f"== training HMARL-CBF on {cfg.env} ({cfg.env_args}), {cfg.total_env_steps} env steps -> {out}/ ==")
+    trained = train(None if resume else cfg, out, resume=resume)
+    print("\n== uniformly random skills on the same evaluation seeds ==")
+    uniform = run_episodes(cfg.env, episodes=cfg.eval_episodes, seed=cfg.eval_seed, env_args=cfg.env_args)
+    (out / "uniform.json").write_text(json.dumps(uniform.to_json(), indent=2))
+    paths = write_report([str(out)], out / "report", baselines={"uniform skills": uniform.metrics})
+    shown = evaluate_run(out, episodes=1, keep_trajectories=True)
+    render_episode_gif(shown.trajectories, out / "rollout.gif")
+    trajectory_picture(shown.trajectories, out / "trajectory.png")
+    print(Path(paths["markdown"]).read_text())
+    better = trained["reward"] > uniform.metrics["reward"]
+    print(f"trained reward {trained['reward']:.4f} vs uniform {uniform.metrics['reward']:.4f} "
+          f"({'better' if better else 'NOT better'}); safety_rate_exact {trained['safety_rate_exact']:.4f}")
+    print(f"\nresults: {out}/eval.json (METRICS.md names), {out}/uniform.json, {paths['markdown']}, "
+          f"{paths['latex']}, {paths['curves']}, {paths['scatter']}, {out}/rollout.gif, {out}/trajectory.png; "
+          f"TensorBoard: tensorboard --logdir {out}/tb")
     return 0
 
 
@@ -162,9 +240,36 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--picture", help="write the trajectory picture of episode 0 (PNG)")
     p.set_defaults(fn=_cmd_rollout)
 
-    p = sub.add_parser("demo", help="the main job on the embedded default")
-    p.add_argument("--out", default="results/demo", help="output directory")
-    p.add_argument("--skip-bench", action="store_true", help="skip the QP benchmark")
+    p = sub.add_parser("train", help="train a run (writes a run directory; --resume continues one)")
+    p.add_argument("--env", help="registered env name (default: the config's, lidar-target)")
+    p.add_argument("--algo", help="registered algorithm (default hmarl-cbf)")
+    p.add_argument("--config", help="YAML config file (defaults <- file <- overrides)")
+    p.add_argument("--run-dir", help="run directory (default runs/<env>_<algo>[/seed_S])")
+    p.add_argument("--seeds", type=int, nargs="+", help="train one run per seed")
+    p.add_argument("--env-arg", action="append", metavar="KEY=VALUE", help="env argument (repeatable)")
+    p.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR from its last checkpoint")
+    p.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="config overrides, e.g. ppo.lr_high=1e-3")
+    p.set_defaults(fn=_cmd_train)
+
+    p = sub.add_parser("eval", help="evaluate a run directory's checkpoint on the fixed evaluation seeds")
+    p.add_argument("run_dir")
+    p.add_argument("--episodes", type=int, help="episodes (default: the run's eval_episodes)")
+    p.add_argument("--checkpoint", choices=["best", "last"], default="best")
+    p.add_argument("--env-arg", action="append", metavar="KEY=VALUE", help="env override (generalisation tests)")
+    p.add_argument("--json", help="write the metrics to this JSON file")
+    p.add_argument("--trajectories", help="write the trajectories to this .npz file")
+    p.add_argument("--gif", help="write episode 0 as an animated GIF")
+    p.add_argument("--picture", help="write the trajectory picture of episode 0 (PNG)")
+    p.set_defaults(fn=_cmd_eval)
+
+    p = sub.add_parser("report", help="tables (mean ± std over seeds, Markdown + LaTeX) and plots of runs")
+    p.add_argument("run_dirs", nargs="+")
+    p.add_argument("--out", default="results/report", help="output directory")
+    p.set_defaults(fn=_cmd_report)
+
+    p = sub.add_parser("demo", help="the main job: train + evaluate HMARL-CBF on lidar-target, table and plots")
+    p.add_argument("--out", default="runs/demo", help="run directory (an existing one is resumed / re-reported)")
+    p.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="config overrides of the demo config")
     p.set_defaults(fn=_cmd_demo)
     return parser
 
@@ -173,7 +278,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.fn(args)
-    except (ValueError, KeyError, FileNotFoundError) as err:
+    except (ValueError, KeyError, FileNotFoundError, FileExistsError) as err:
         print(f"hmarl: error: {err}", file=sys.stderr)
         return 2
 

@@ -51,7 +51,7 @@ def bench_env(env_name: str, batch: int, mode: str, n_steps: int = 20, warmup: i
 
         def step():
             skills.start(env, policy.select_skills(state["obs"], skills.availability(env)), state["ended"])
-            u, _ = layer(env.safety_inputs(skills.clf_targets()), policy.qp_parameters(state["obs"], skills.skill))
+            u, _ = layer(env.safety_inputs(skills.clf_targets()), policy.qp_parameters(state["obs"], skills))
             res = env.step(u)
             state["obs"], state["ended"] = res.obs, skills.advance(env)
             if bool(res.truncated.any()):

@@ -78,3 +78,12 @@ class SafetyDiagnostics:
 
     def mean_solve_ms(self) -> float:
         return float(sum(self.solve_ms) / max(1, len(self.solve_ms)))
+
+
+def covered_violations(env, clearances: dict[str, torch.Tensor], feasible: torch.Tensor) -> torch.Tensor:
+    """``[B, N]``: the unsafe states that the CBF guarantee covers — an obstacle violation of an
+    agent whose QP was feasible, or a collision of two agents that were both feasible (the
+    reciprocal agent CBF needs both to take their share)."""
+    pair = env.pairwise_distances() < 2 * env.cfg.agent_radius  # [B, N, N]
+    both = feasible.unsqueeze(2) & feasible.unsqueeze(1)
+    return ((clearances["obstacle"] < 0) & feasible) | (pair & both).any(-1)

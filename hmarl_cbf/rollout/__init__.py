@@ -1,6 +1,6 @@
 """Rollouts: policies and episode collection through skills and the safety layer."""
 
 from .episodes import RolloutResult, run_episodes
-from .policies import POLICIES, UniformSkillPolicy
+from .policies import POLICIES, LearnedSkillPolicy, UniformSkillPolicy
 
-__all__ = ["POLICIES", "RolloutResult", "UniformSkillPolicy", "run_episodes"]
+__all__ = ["POLICIES", "LearnedSkillPolicy", "RolloutResult", "UniformSkillPolicy", "run_episodes"]

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from ..envs import make_env
-from ..metrics import LidarEpisodeMetrics, SafetyDiagnostics
+from ..metrics import LidarEpisodeMetrics, SafetyDiagnostics, covered_violations
 from .policies import POLICIES
 
 
@@ -51,15 +51,6 @@ def _headings(env, states):
         return torch.atan2(states[..., 3], states[..., 2])
     v = env.velocity(states)
     return torch.atan2(v[..., 1], v[..., 0])
-
-
-def _covered(env, clear, feasible):
-    """``[B, N]``: unsafe states whose agents all had feasible QPs the step before — an
-    obstacle violation of a feasible agent, or a collision of two agents that were both
-    feasible (the reciprocal agent CBF needs both to take their share)."""
-    pair = env.pairwise_distances() < 2 * env.cfg.agent_radius  # [B, N, N]
-    both = feasible.unsqueeze(2) & feasible.unsqueeze(1)
-    return ((clear["obstacle"] < 0) & feasible) | (pair & both).any(-1)
 
 
 def run_episodes(
@@ -116,7 +107,7 @@ def run_episodes(
             for _ in range(T):
                 avail = skills.availability(env)
                 skills.start(env, pol.select_skills(obs, avail), ended)
-                phi = pol.qp_parameters(obs, skills.skill)
+                phi = pol.qp_parameters(obs, skills)
                 u, info = layer(env.safety_inputs(skills.clf_targets()), phi)
                 if keep_trajectories:
                     steps["positions"].append(env.states[..., :2].clone())
@@ -129,7 +120,7 @@ def run_episodes(
                 diag.record_qp(info)
                 task.record_step(res.reward, res.cost)
                 clear = dict(zip(("agent", "obstacle"), env.exact_clearance(), strict=True))
-                diag.record_state(clear, _covered(env, clear, ~info.infeasible))
+                diag.record_state(clear, covered_violations(env, clear, ~info.infeasible))
                 task.record_state(clear)
                 ended = skills.advance(env)
         wall += time.perf_counter() - start

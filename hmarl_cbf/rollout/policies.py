@@ -2,8 +2,9 @@
 
 A policy has two methods, batched over ``[B, N]`` agents:
 ``select_skills(obs, available) -> skill [B, N]`` (called for agents whose skill ended) and
-``qp_parameters(obs, skill) -> φ [B, N, dim]`` (every step). The learned HMARL-CBF policy
-implements the same two methods.
+``qp_parameters(obs, skills) -> φ [B, N, dim]`` (every step; ``skills`` is the env's
+:class:`~hmarl_cbf.skills.SkillSet` with every agent's running skill, target and elapsed
+steps). The learned HMARL-CBF policy implements the same two methods.
 """
 
 from __future__ import annotations
@@ -29,8 +30,25 @@ class UniformSkillPolicy:
         weights = available.reshape(B * N, S).to(torch.float32)
         return torch.multinomial(weights, 1, generator=self.generator).reshape(B, N)
 
-    def qp_parameters(self, obs: torch.Tensor, skill: torch.Tensor) -> torch.Tensor:
-        return self.phi_default.to(obs).expand(*skill.shape, -1)
+    def qp_parameters(self, obs: torch.Tensor, skills) -> torch.Tensor:
+        return self.phi_default.to(obs).expand(*obs.shape[:2], -1)
+
+
+class LearnedSkillPolicy:
+    """A trained :class:`~hmarl_cbf.algos.HMARLCBF` agent, acting greedily (most likely skill,
+    mean QP parameters) or by sampling."""
+
+    name = "learned"
+
+    def __init__(self, agent, deterministic: bool = True, generator: torch.Generator | None = None):
+        self.agent, self.deterministic, self.generator = agent, deterministic, generator
+
+    def select_skills(self, obs, available):
+        return self.agent.select_skills(obs, available, self.deterministic, self.generator)[0]
+
+    def qp_parameters(self, obs, skills):
+        low = self.agent.low_obs(obs, skills)
+        return self.agent.sample_qp_parameters(low, self.deterministic, self.generator)[0]
 
 
 POLICIES = {"uniform": UniformSkillPolicy}

@@ -85,7 +85,14 @@ def _constant_velocity(pos: tuple[int, int], vel: tuple[int, int]) -> DriftFn:
 
 def _double_integrator_distance_rows(x, y, radius, other_velocity, dyn, gains, class_k, degree):
     """Closed-form HOCBF rows of ``b = ‖p − q‖² − R²`` for the double integrator (linear
-    class-K only): ``ψ₁ = ḃ + k₁b``, ``L_f ψ₁ = 2‖Δv‖² + k₁ḃ``, ``L_g ψ₁ = 2 g_a Δp``."""
+    class-K only): ``ψ₁ = ḃ + k₁b``, ``L_f ψ₁ = 2‖Δv‖² + k₁ḃ``, ``L_g ψ₁ = 2 g_a Δp``.
+
+    With ``dyn.dt > 0`` the rows are those of the Euler-discretised system, exactly: then
+    ``b' − b = dt ḃ + dt²‖Δv‖²`` (so ``ψ ≥ 0`` gives ``b' ≥ (1 − k₁dt) b``) and
+    ``ψ' − ψ = dt [2‖Δv‖²(1 + k₁dt/2) + k₁ḃ] + 2 g dt (Δp + dt Δv)·Δu``, which is linear in
+    the controls; the row ``ψ' ≥ (1 − k₂dt) ψ`` replaces ``Δp`` by ``Δp + dt Δv`` in ``L_g ψ``
+    and adds ``k₁ dt ‖Δv‖²``. Continuous-time rows let the ``dt²`` terms erode ``ψ``
+    (collisions with large learned gains); these do not."""
     from .dynamics import DoubleIntegrator
 
     if not isinstance(dyn, DoubleIntegrator) or class_k != "linear" or degree != 2:
@@ -96,8 +103,9 @@ def _double_integrator_distance_rows(x, y, radius, other_velocity, dyn, gains, c
     bdot = 2.0 * (dp * dv).sum(-1)
     k1, k2 = gains[..., 0], gains[..., 1]
     psi = bdot + k1 * b
-    h = 2.0 * (dv * dv).sum(-1) + k1 * bdot + k2 * psi
-    return -2.0 * dyn.accel_gain * dp, h, b
+    dv2 = (dv * dv).sum(-1)
+    h = 2.0 * dv2 + k1 * bdot + k2 * psi + k1 * dyn.dt * dv2
+    return -2.0 * dyn.accel_gain * (dp + dyn.dt * dv), h, b
 
 
 def agent_distance(

@@ -51,10 +51,14 @@ class DoubleIntegrator(ControlAffineDynamics):
     """Planar double integrator ``x = [px, py, vx, vy]``, ``v̇ = accel_gain · u``.
 
     DGPPO's LiDAR envs integrate ``v += dt · 10 · a`` with ``a ∈ [-1, 1]²``: ``accel_gain = 10``.
+    ``dt > 0`` makes the closed-form distance HOCBF rows exact for the Euler-discretised system
+    (``p' = p + dt v``, ``v' = v + dt g u``) instead of the continuous-time one (see
+    :mod:`hmarl_cbf.safety.barriers`); ``0`` means continuous time.
     """
 
     accel_gain: float = 10.0
     u_max: float = 1.0
+    dt: float = 0.0
     state_dim: int = 4
     control_dim: int = 2
 

@@ -44,7 +44,8 @@ class DoubleIntegratorAgents(LidarEnv):
     state_dim = 4
 
     def dynamics(self) -> DoubleIntegrator:
-        return DoubleIntegrator(accel_gain=self.cfg.gain, u_max=self.cfg.control_limit)
+        """With the env's ``dt``: the distance HOCBF rows are exact for its Euler step."""
+        return DoubleIntegrator(accel_gain=self.cfg.gain, u_max=self.cfg.control_limit, dt=self.cfg.dt)
 
     def integrate(self, states, u):
         c = self.cfg

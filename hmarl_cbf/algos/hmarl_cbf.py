@@ -1,0 +1,123 @@
+"""HMARL-CBF, on-policy (paper Algorithm 1): MAPPO over skills, PPO over QP parameters.
+
+The high level is a shared skill actor ``π_H(z | o_i)`` (decentralised, masked) with a
+centralised critic ``V_H(s, o_i)``, trained with PPO on the semi-Markov decisions
+(:func:`~hmarl_cbf.algos.smdp.smdp_gae`). The low level is a shared Gaussian over the
+unconstrained QP parameters ``Γ_ν(o, z)`` with a critic ``V_L``, trained with PPO on the
+revised reward ``λ A_H / N + (1 − λ) r_L`` (eq. ``revised_low_reward``); the safety layer
+maps its samples to certified controls. PPO treats the sampled QP parameters as the action,
+so the likelihood ratio needs no gradient through the QP (the off-policy variant, which
+differentiates the critic through the QP, does). Both levels are updated alternately from
+the same collected data.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from ..config import TrainConfig
+from ..policies import QPParameterActor, SkillActor, ValueNet
+from .ppo import clipped_policy_loss, normalize, value_loss
+
+
+class HMARLCBF(nn.Module):
+    """Networks, optimisers and the update of both levels.
+
+    Args:
+        obs_dim, state_dim: env observation / global-state sizes.
+        n_skills: size of the skill set; t_max: the skills' timeout (for the elapsed feature).
+        spec: the safety layer's :class:`~hmarl_cbf.safety.QPParameterSpec`.
+        target_dim: size of the skills' CLF target.
+        cfg: the run's :class:`~hmarl_cbf.config.TrainConfig`.
+    """
+
+    name = "hmarl-cbf"
+
+    def __init__(self, obs_dim: int, state_dim: int, n_skills: int, t_max: int, spec, target_dim: int,
+                 cfg: TrainConfig):
+        super().__init__()
+        h = cfg.network.hidden
+        self.cfg, self.spec, self.n_skills, self.t_max = cfg, spec, n_skills, t_max
+        self.low_obs_dim = obs_dim + n_skills + target_dim + 1
+        self.skill_actor = SkillActor(obs_dim, n_skills, h)
+        self.high_critic = ValueNet(state_dim + obs_dim, h)
+        raw_default = spec.unsquash(spec.default(torch.float32))
+        self.qp_actor = QPParameterActor(self.low_obs_dim, spec.dim, h, raw_default, cfg.network.init_log_std)
+        self.low_critic = ValueNet(self.low_obs_dim, h)
+        high = list(self.skill_actor.parameters()) + list(self.high_critic.parameters())
+        low = list(self.qp_actor.parameters()) + list(self.low_critic.parameters())
+        self.opt_high = torch.optim.Adam(high, lr=cfg.ppo.lr_high, eps=1e-5)
+        self.opt_low = torch.optim.Adam(low, lr=cfg.ppo.lr_low, eps=1e-5)
+
+    # ------------------------------------------------------------------ acting
+    def low_obs(self, obs: torch.Tensor, skills) -> torch.Tensor:
+        """``[B, N, low_obs_dim]``: observation, one-hot skill, its CLF target, elapsed / t_max."""
+        onehot = torch.nn.functional.one_hot(skills.skill, self.n_skills).to(obs.dtype)
+        elapsed = (skills.elapsed.to(obs.dtype) / self.t_max).unsqueeze(-1)
+        return torch.cat([obs, onehot, skills.target.to(obs.dtype), elapsed], -1)
+
+    def high_critic_input(self, obs: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        return torch.cat([state.unsqueeze(1).expand(-1, obs.shape[1], -1), obs], -1)
+
+    def select_skills(self, obs, available, deterministic: bool = False, generator=None):
+        """``(skill [B, N], log π [B, N])``."""
+        dist = self.skill_actor.dist(obs, available)
+        if deterministic:
+            z = dist.probs.argmax(-1)
+        else:
+            u = torch.rand(dist.probs.shape[:-1] + (1,), generator=generator, device=obs.device)
+            z = (dist.probs.cumsum(-1) < u).sum(-1).clamp(max=self.n_skills - 1)
+        return z, dist.log_prob(z)
+
+    def sample_qp_parameters(self, low_obs, deterministic: bool = False, generator=None):
+        """``(φ [B, N, dim], raw, log π)``; ``φ = spec.squash(raw)``."""
+        dist = self.qp_actor.dist(low_obs)
+        if deterministic:
+            raw = dist.mean
+        else:
+            raw = dist.mean + dist.stddev * torch.randn(dist.mean.shape, generator=generator, device=low_obs.device)
+        return self.spec.squash(raw), raw, dist.log_prob(raw).sum(-1)
+
+    # ------------------------------------------------------------------ update
+    def update(self, batch: dict[str, torch.Tensor], generator: torch.Generator) -> dict[str, float]:
+        """One PPO update of each level from one iteration's data (flat tensors, see the collector)."""
+        c = self.cfg.ppo
+        stats: dict[str, float] = {}
+        hl = {k[3:]: v for k, v in batch.items() if k.startswith("hl_")}
+        ll = {k[3:]: v for k, v in batch.items() if k.startswith("ll_")}
+        hl["adv"] = normalize(hl["adv"])
+        ll["adv"] = normalize(ll["adv"])
+        for level, data, opt in (("high", hl, self.opt_high), ("low", ll, self.opt_low)):
+            n = data["adv"].shape[0]
+            acc: dict[str, float] = {}
+            count = 0
+            for _ in range(c.epochs):
+                perm = torch.randperm(n, generator=generator)
+                for idx in perm.chunk(c.minibatches):
+                    mb = {k: v[idx] for k, v in data.items()}
+                    if level == "high":
+                        dist = self.skill_actor.dist(mb["obs"], mb["available"])
+                        logp, entropy = dist.log_prob(mb["action"]), dist.entropy().mean()
+                        v = self.high_critic(mb["critic_in"])
+                        ent_w = c.entropy_high
+                    else:
+                        dist = self.qp_actor.dist(mb["obs"])
+                        logp, entropy = dist.log_prob(mb["action"]).sum(-1), dist.entropy().sum(-1).mean()
+                        v = self.low_critic(mb["obs"])
+                        ent_w = c.entropy_low
+                    pi_loss, clipped = clipped_policy_loss(logp, mb["logp"], mb["adv"], c.clip)
+                    v_loss = value_loss(v, mb["ret"])
+                    loss = pi_loss + c.value_coef * v_loss - ent_w * entropy
+                    opt.zero_grad()
+                    loss.backward()
+                    params = [p for g in opt.param_groups for p in g["params"]]
+                    nn.utils.clip_grad_norm_(params, c.max_grad_norm)
+                    opt.step()
+                    for k, val in (("policy_loss", pi_loss), ("value_loss", v_loss), ("entropy", entropy),
+                                   ("clip_fraction", clipped)):
+                        acc[k] = acc.get(k, 0.0) + float(val.detach())
+                    count += 1
+            stats.update({f"losses/{level}_{k}": v / max(count, 1) for k, v in acc.items()})
+        stats["losses/low_log_std"] = float(self.qp_actor.log_std.detach().mean())
+        return stats

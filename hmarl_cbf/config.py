@@ -1,0 +1,222 @@
+"""Typed run configuration: dataclasses with documented fields, YAML files, ``key=value`` overrides.
+
+``load_config(path, overrides)`` starts from the defaults, applies a YAML file (optional)
+and then command-line overrides such as ``ppo.lr_high=3e-4`` or ``env_args.n_agents=3``;
+an unknown key fails with the list of valid ones. A run directory stores the resolved
+config as ``config.yaml``, so ``eval`` and ``resume`` need only the run directory.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+
+class ConfigError(ValueError):
+    """A config file or override names an unknown key or has a bad value."""
+
+
+@dataclass
+class PPOConfig:
+    """Optimisation of both levels (MAPPO for skills, PPO for QP parameters).
+
+    Attributes:
+        lr_high, lr_low: Adam learning rates of the high- and low-level networks (actor and critic).
+        gamma: discount per env step (a skill of ``k`` steps is discounted by ``γ^k``).
+        gae_lambda: GAE λ (per decision for the high level, per step for the low level).
+        clip: PPO ratio clip.
+        epochs: passes over the collected data per update.
+        minibatches: minibatches per pass.
+        entropy_high, entropy_low: entropy bonus weights.
+        value_coef: weight of the critics' losses.
+        max_grad_norm: gradient clipping.
+    """
+
+    lr_high: float = 5e-4
+    lr_low: float = 3e-4
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip: float = 0.2
+    epochs: int = 4
+    minibatches: int = 4
+    entropy_high: float = 0.01
+    entropy_low: float = 0.0
+    value_coef: float = 0.5
+    max_grad_norm: float = 1.0
+
+
+@dataclass
+class RewardConfig:
+    """Rewards of both levels.
+
+    Attributes:
+        cbf_penalty: ``p`` of paper eq. ``stage_cost``: ``r_H = r_env + p Σ_i min(b_i, 0)`` over the
+            true barrier values (clearances) of every agent.
+        skill_switch_cost: skill regularisation: ``r_H −= c`` per agent that switched to a
+            different skill this step (divided by the number of agents).
+        revised_lambda: ``λ`` of eq. ``revised_low_reward``: ``r̃_L = λ A_H / N + (1 − λ) r_L``.
+        c1, c2: intrinsic reward ``r_L = −c1 ‖u‖² − c2 ‖v − v_des‖² / v_max² + c5 · progress``
+            (the appendix's control effort and reference-tracking terms for the LiDAR suite).
+        c5: progress bonus: decrease of the goal distance per step, in units of ``v_max·dt``.
+    """
+
+    cbf_penalty: float = 1.0
+    skill_switch_cost: float = 0.0
+    revised_lambda: float = 0.5
+    c1: float = 0.01
+    c2: float = 0.1
+    c5: float = 0.05
+
+
+@dataclass
+class NetworkConfig:
+    """Network sizes.
+
+    Attributes:
+        hidden: width of the two hidden layers of every network.
+        init_log_std: initial log standard deviation of the QP-parameter Gaussian (in the
+            unconstrained space before squashing).
+    """
+
+    hidden: int = 64
+    init_log_std: float = -1.0
+
+
+@dataclass
+class TrainConfig:
+    """One training run.
+
+    Attributes:
+        env: registered env name.
+        env_args: env arguments (validated by the env).
+        algo: registered algorithm name.
+        seed: seeds the envs, the networks and the sampling.
+        num_envs: envs collected in parallel.
+        total_env_steps: training length in env steps (one step of one multi-agent env); an
+            iteration collects one episode of each of the ``num_envs`` envs.
+        eval_every: evaluate every this many iterations (0: only at the end).
+        eval_episodes: episodes per evaluation (fixed evaluation seeds).
+        eval_seed: first evaluation seed (different from training seeds).
+        checkpoint_every: iterations between checkpoints.
+        keep_checkpoints: how many recent checkpoints to keep (plus ``best.pt``).
+        device: torch device.
+        threads: torch CPU threads (0: torch's default).
+    """
+
+    env: str = "lidar-target"
+    env_args: dict[str, Any] = field(default_factory=lambda: {"n_agents": 3})
+    algo: str = "hmarl-cbf"
+    seed: int = 0
+    num_envs: int = 32
+    total_env_steps: int = 200_000
+    eval_every: int = 10
+    eval_episodes: int = 32
+    eval_seed: int = 10_000
+    checkpoint_every: int = 10
+    keep_checkpoints: int = 3
+    device: str = "cpu"
+    threads: int = 0
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+
+    def validate(self) -> None:
+        checks = [
+            (self.num_envs >= 1, "num_envs must be >= 1"),
+            (self.total_env_steps >= 1, "total_env_steps must be >= 1"),
+            (0.0 <= self.reward.revised_lambda <= 1.0, "reward.revised_lambda must lie in [0, 1]"),
+            (0.0 < self.ppo.gamma <= 1.0 and 0.0 <= self.ppo.gae_lambda <= 1.0,
+             "need 0 < ppo.gamma <= 1 and 0 <= ppo.gae_lambda <= 1"),
+            (self.ppo.epochs >= 1 and self.ppo.minibatches >= 1, "ppo.epochs and ppo.minibatches must be >= 1"),
+            (self.keep_checkpoints >= 1, "keep_checkpoints must be >= 1"),
+        ]
+        for ok, msg in checks:
+            if not ok:
+                raise ConfigError(f"config: {msg}")
+
+
+def to_dict(cfg) -> dict[str, Any]:
+    return dataclasses.asdict(cfg)
+
+
+def _apply(obj, data: dict[str, Any], prefix: str = "") -> None:
+    fields = {f.name: f for f in dataclasses.fields(obj)}
+    for key, value in data.items():
+        if key not in fields:
+            close = difflib.get_close_matches(key, fields, n=1)
+            hint = f"; did you mean {prefix + close[0]!r}?" if close else ""
+            raise ConfigError(f"unknown config key {prefix + key!r}{hint} (valid: {', '.join(sorted(fields))})")
+        current = getattr(obj, key)
+        if dataclasses.is_dataclass(current):
+            if not isinstance(value, dict):
+                raise ConfigError(f"config key {prefix + key!r} is a section; set {prefix}{key}.<field>=...")
+            _apply(current, value, f"{prefix}{key}.")
+        else:
+            setattr(obj, key, _coerce(value, current, prefix + key))
+
+
+def _coerce(value, current, name: str):
+    if isinstance(current, dict):
+        if not isinstance(value, dict):
+            raise ConfigError(f"config key {name!r} must be a mapping")
+        return dict(value)
+    if isinstance(value, str) and not isinstance(current, str):
+        try:
+            value = yaml.safe_load(value)
+        except yaml.YAMLError as err:
+            raise ConfigError(f"config key {name!r}: cannot parse {value!r}") from err
+    if isinstance(current, bool):
+        if not isinstance(value, bool):
+            raise ConfigError(f"config key {name!r} must be true or false, got {value!r}")
+        return value
+    if isinstance(current, int) and not isinstance(current, bool):
+        if isinstance(value, float) and value.is_integer():
+            value = int(value)
+        if not isinstance(value, int):
+            raise ConfigError(f"config key {name!r} must be an integer, got {value!r}")
+        return value
+    if isinstance(current, float):
+        if not isinstance(value, int | float) or isinstance(value, bool):
+            raise ConfigError(f"config key {name!r} must be a number, got {value!r}")
+        return float(value)
+    return value
+
+
+def parse_overrides(pairs: list[str] | None) -> dict[str, Any]:
+    """``["ppo.lr_high=1e-3", "env_args.n_agents=3"]`` -> nested dict."""
+    out: dict[str, Any] = {}
+    for pair in pairs or []:
+        if "=" not in pair:
+            raise ConfigError(f"override {pair!r} must look like key=value")
+        key, value = pair.split("=", 1)
+        parts = key.strip().split(".")
+        node = out
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+        node[parts[-1]] = value.strip()
+    return out
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | dict | None = None) -> TrainConfig:
+    """Defaults ← YAML file ← overrides; validated."""
+    cfg = TrainConfig()
+    if path is not None:
+        data = yaml.safe_load(Path(path).read_text()) or {}
+        if not isinstance(data, dict):
+            raise ConfigError(f"{path}: the config file must be a mapping")
+        _apply(cfg, data)
+    over = overrides if isinstance(overrides, dict) else parse_overrides(overrides)
+    if "env_args" in over:
+        cfg.env_args = {**cfg.env_args, **over.pop("env_args")}
+    _apply(cfg, over)
+    cfg.validate()
+    return cfg
+
+
+def save_config(cfg: TrainConfig, path: str | Path) -> None:
+    Path(path).write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))

@@ -1,0 +1,11 @@
+# The main job (`make demo` / `hmarl demo`): HMARL-CBF on lidar-target, 3 agents, 3 obstacles,
+# sized to finish in about 10 minutes on 2 CPU cores.
+env: lidar-target
+env_args: {n_agents: 3}
+algo: hmarl-cbf
+seed: 0
+num_envs: 32
+total_env_steps: 400000
+eval_every: 10
+eval_episodes: 64
+checkpoint_every: 10

@@ -1,0 +1,42 @@
+"""``hmarl eval``: evaluate a run directory's checkpoint on fixed evaluation seeds.
+
+Everything comes from the run directory (``config.yaml`` + ``checkpoints/``); env
+arguments may be overridden for generalisation tests (e.g. another ``n_agents`` — the
+observation size must stay the same, so train with ``obs_neighbors`` below the smaller
+agent count).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from .config import load_config
+from .train import build, evaluate_agent, latest_checkpoint, load_checkpoint
+
+
+def evaluate_run(run_dir: str | Path, episodes: int | None = None, env_overrides: dict | None = None,
+                 checkpoint: str = "best", keep_trajectories: bool = False):
+    """``RolloutResult`` of the run's ``best`` (or ``last``) checkpoint, greedy policy."""
+    run_dir = Path(run_dir)
+    if not (run_dir / "config.yaml").exists():
+        raise FileNotFoundError(f"{run_dir} is not a run directory (no config.yaml); train one with `hmarl train`")
+    cfg = load_config(run_dir / "config.yaml")
+    if env_overrides:
+        cfg.env_args = {**cfg.env_args, **env_overrides}
+    path = run_dir / "checkpoints" / "best.pt" if checkpoint == "best" else latest_checkpoint(run_dir)
+    if checkpoint == "best" and not path.exists():
+        path = latest_checkpoint(run_dir)
+    if path is None or not path.exists():
+        raise FileNotFoundError(f"{run_dir} has no checkpoint yet")
+    cfg.num_envs = 1
+    _, _, _, agent = build(cfg)
+    load_checkpoint(path, agent, cfg)
+    result = evaluate_agent(agent, cfg, episodes or cfg.eval_episodes, keep_trajectories=keep_trajectories)
+    result.info["checkpoint"] = str(path)
+    return result
+
+
+def write_json(result, path: str | Path) -> None:
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(result.to_json(), indent=2))

@@ -1,0 +1,150 @@
+"""``hmarl report``: paper-format tables (mean ± std over seeds) and learning-curve plots.
+
+Runs are grouped by ``(env, algo)`` (the seeds of one configuration); every number comes
+from the runs' own ``eval.json`` and ``progress.csv`` (METRICS.md names).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+
+LIDAR_COLUMNS = ["success_rate", "safety_rate", "safety_rate_exact", "reward", "min_barrier", "qp_infeasible_rate"]
+
+
+def load_run(run_dir: str | Path) -> dict:
+    run_dir = Path(run_dir)
+    path = run_dir / "eval.json"
+    if not path.exists():
+        raise FileNotFoundError(f"{run_dir} has no eval.json (is the run finished? `hmarl eval {run_dir}` writes one "
+                                "with --json)")
+    data = json.loads(path.read_text())
+    curve = []
+    if (run_dir / "progress.csv").exists():
+        with (run_dir / "progress.csv").open() as f:
+            curve = list(csv.DictReader(f))
+    cfg = data.get("run", {}).get("config", {})
+    return {"dir": str(run_dir), "env": cfg.get("env", data["config"]["env"]), "algo": cfg.get("algo", "?"),
+            "seed": cfg.get("seed"), "metrics": data, "curve": curve}
+
+
+def group_runs(runs: list[dict]) -> dict[tuple[str, str], list[dict]]:
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for r in runs:
+        groups.setdefault((r["env"], r["algo"]), []).append(r)
+    return groups
+
+
+def _cell(values: list[float]) -> tuple[float, float]:
+    a = np.array([v for v in values if v is not None], dtype=float)
+    return (float(a.mean()), float(a.std())) if a.size else (float("nan"), float("nan"))
+
+
+def summary_rows(runs: list[dict], columns=LIDAR_COLUMNS) -> list[dict]:
+    rows = []
+    for (env, algo), group in sorted(group_runs(runs).items()):
+        row = {"env": env, "algo": algo, "seeds": len(group)}
+        for c in columns:
+            row[c] = _cell([g["metrics"].get(c) for g in group])
+        rows.append(row)
+    return rows
+
+
+def markdown_table(rows: list[dict], columns=LIDAR_COLUMNS) -> str:
+    head = "| env | algo | seeds | " + " | ".join(columns) + " |"
+    sep = "|---|---|---:|" + "---:|" * len(columns)
+    lines = [head, sep]
+    for r in rows:
+        cells = [f"{r[c][0]:.3f} ± {r[c][1]:.3f}" for c in columns]
+        lines.append(f"| {r['env']} | {r['algo']} | {r['seeds']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def latex_table(rows: list[dict], columns=LIDAR_COLUMNS) -> str:
+    names = [c.replace("_", r"\_") for c in columns]
+    lines = [r"\begin{tabular}{ll" + "c" * len(columns) + "}", r"\toprule",
+             "Env & Method & " + " & ".join(names) + r" \\", r"\midrule"]
+    for r in rows:
+        cells = [f"${r[c][0]:.3f} \\pm {r[c][1]:.3f}$" for c in columns]
+        lines.append(f"{r['env']} & {r['algo']} & " + " & ".join(cells) + r" \\")
+    lines += [r"\bottomrule", r"\end{tabular}"]
+    return "\n".join(lines)
+
+
+def plot_curves(runs: list[dict], path: str | Path, keys=("eval/success_rate", "eval/reward")) -> None:
+    """Learning curves (mean ± std band over the seeds of each group) against env steps."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(keys), figsize=(5 * len(keys), 3.6))
+    for ax, key in zip(np.atleast_1d(axes), keys, strict=True):
+        for (env, algo), group in sorted(group_runs(runs).items()):
+            series = []
+            for g in group:
+                pts = [(float(r["env_steps"]), float(r[key])) for r in g["curve"] if r.get(key) not in (None, "")]
+                if pts:
+                    series.append(np.array(pts))
+            if not series:
+                continue
+            n = min(len(s) for s in series)
+            x = series[0][:n, 0]
+            ys = np.stack([s[:n, 1] for s in series])
+            m, sd = ys.mean(0), ys.std(0)
+            ax.plot(x, m, label=f"{env} {algo} ({len(series)} seeds)")
+            ax.fill_between(x, m - sd, m + sd, alpha=0.25)
+        ax.set_xlabel("env steps")
+        ax.set_ylabel(key.split("/")[-1])
+        ax.grid(alpha=0.3)
+    np.atleast_1d(axes)[0].legend(fontsize=7)
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_success_vs_reward(runs: list[dict], path: str | Path, extra: dict[str, dict] | None = None) -> None:
+    """The LiDAR-suite scatter: success rate against reward, one point per run (and baselines)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(4.5, 3.6))
+    for (env, algo), group in sorted(group_runs(runs).items()):
+        ax.scatter([g["metrics"]["reward"] for g in group], [g["metrics"]["success_rate"] for g in group],
+                   label=f"{env} {algo}")
+    for name, m in (extra or {}).items():
+        ax.scatter([m["reward"]], [m["success_rate"]], marker="x", label=name)
+    ax.set_xlabel("reward")
+    ax.set_ylabel("success rate")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def write_report(run_dirs: list[str], out_dir: str | Path, baselines: dict[str, dict] | None = None) -> dict:
+    """Markdown + LaTeX tables and the plots of a set of runs; returns the written paths."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    runs = [load_run(d) for d in run_dirs]
+    rows = summary_rows(runs)
+    md = markdown_table(rows)
+    if baselines:
+        extra = [{"env": runs[0]["env"], "algo": name, "seeds": 1,
+                  **{c: (float(m.get(c, float("nan"))), 0.0) for c in LIDAR_COLUMNS}} for name, m in baselines.items()]
+        md = markdown_table(rows + extra)
+        rows = rows + extra
+    paths = {"markdown": out / "table.md", "latex": out / "table.tex", "curves": out / "curves.png",
+             "scatter": out / "success_vs_reward.png"}
+    paths["markdown"].write_text(md + "\n")
+    paths["latex"].write_text(latex_table(rows) + "\n")
+    plot_curves(runs, paths["curves"])
+    plot_success_vs_reward(runs, paths["scatter"], baselines)
+    return {k: str(v) for k, v in paths.items()}

@@ -1,0 +1,103 @@
+"""Training-data collection with asynchronous skill termination (paper Algorithm 1).
+
+One iteration runs one episode of every env of the batch. At each step agents whose skill
+ended (all at ``t = 0``) pick a new one; agents whose skill continues are not re-decided
+(their high-level sample is discarded and masked out of the data). Every agent samples QP
+parameters, the safety layer certifies, the env steps. The result holds flat high-level
+samples (one per decision) and flat low-level samples (one per agent-step) with their
+advantages and returns, plus the episode's metrics and safety diagnostics.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ..algos.smdp import gae, revised_low_reward, segment_values, smdp_gae
+from ..metrics import LidarEpisodeMetrics, SafetyDiagnostics, covered_violations
+
+
+def _clearances(env):
+    agent, obstacle = env.exact_clearance()
+    return {"agent": agent, "obstacle": obstacle}
+
+
+def collect(env, skills, layer, agent, cfg, generator: torch.Generator, keep_steps: bool = False):
+    """Collect one episode of every env; returns ``(batch, stats)`` (``keep_steps``: also the
+    per-step ``[T, B, N, ...]`` tensors under ``batch["steps"]``, for inspection).
+
+    ``batch`` keys: ``hl_obs, hl_available, hl_action, hl_logp, hl_adv, hl_ret, hl_critic_in``
+    (decisions) and ``ll_obs, ll_action, ll_logp, ll_adv, ll_ret`` (agent-steps).
+    """
+    rc, pc = cfg.reward, cfg.ppo
+    B, N, T = env.num_envs, env.n_agents, env.max_steps
+    v_max, dt, r = env.cfg.velocity_limit, env.cfg.dt, env.cfg.agent_radius
+    keys = ("obs", "avail", "z", "logp_z", "decide", "crit", "v_h", "low_obs", "raw", "logp_phi", "v_l",
+            "r_h", "r_l")
+    buf: dict[str, list[torch.Tensor]] = {k: [] for k in keys}
+    diag, task = SafetyDiagnostics(B, N, env.device), LidarEpisodeMetrics(B, N, env.device)
+    obs = env.observation()
+    decide = torch.ones(B, N, dtype=torch.bool, device=env.device)
+    prev_skill = torch.full((B, N), -1, dtype=torch.long, device=env.device)
+    clear = _clearances(env)
+    diag.record_state(clear, None)
+    task.record_state(clear)
+    with torch.no_grad():
+        for _ in range(T):
+            avail = skills.availability(env)
+            z, logp_z = agent.select_skills(obs, avail, generator=generator)
+            skills.start(env, z, decide)
+            crit = agent.high_critic_input(obs, env.global_state())
+            low = agent.low_obs(obs, skills)
+            phi, raw, logp_phi = agent.sample_qp_parameters(low, generator=generator)
+            for k, v in (("obs", obs), ("avail", avail), ("z", skills.skill.clone()), ("logp_z", logp_z),
+                         ("decide", decide), ("crit", crit), ("v_h", agent.high_critic(crit)), ("low_obs", low),
+                         ("raw", raw), ("logp_phi", logp_phi), ("v_l", agent.low_critic(low))):
+                buf[k].append(v)
+            target = skills.target.clone()
+            goal_before = (env.states[..., :2] - env.agent_goals()).norm(dim=-1)
+            u, info = layer(env.safety_inputs(skills.clf_targets()), phi)
+            res = env.step(u)
+            obs = res.obs
+            clear = _clearances(env)
+            penalty = sum(c.clamp(max=0.0) for c in clear.values()).sum(-1)  # [B], ≤ 0
+            switched = (decide & (skills.skill != prev_skill)).to(obs.dtype).mean(-1)
+            r_h = res.reward + rc.cbf_penalty * penalty - rc.skill_switch_cost * switched
+            goal_after = (env.states[..., :2] - env.agent_goals()).norm(dim=-1)
+            v_err = (env.velocity(env.states) - target).pow(2).sum(-1) / v_max ** 2
+            r_l = -rc.c1 * u.pow(2).sum(-1) - rc.c2 * v_err + rc.c5 * (goal_before - goal_after) / (v_max * dt)
+            buf["r_h"].append(r_h.unsqueeze(-1).expand(B, N))
+            buf["r_l"].append(r_l)
+            diag.record_qp(info)
+            task.record_step(res.reward, res.cost)
+            diag.record_state(clear, covered_violations(env, clear, ~info.infeasible))
+            task.record_state(clear)
+            prev_skill = skills.skill.clone()
+            decide = skills.advance(env)
+        last_h = agent.high_critic(agent.high_critic_input(obs, env.global_state()))
+        last_l = agent.low_critic(agent.low_obs(obs, skills))
+
+    S = {k: torch.stack(v) for k, v in buf.items()}  # [T, B, N, ...]
+    adv_h, ret_h, k_h = smdp_gae(S["r_h"], S["decide"], S["v_h"], last_h, pc.gamma, pc.gae_lambda)
+    seg_adv = segment_values(adv_h, S["decide"])
+    r_rev = revised_low_reward(seg_adv, S["r_l"], rc.revised_lambda, N)
+    adv_l, ret_l = gae(r_rev, S["v_l"], last_l, pc.gamma, pc.gae_lambda)
+    d = S["decide"]
+    batch = {
+        "hl_obs": S["obs"][d], "hl_available": S["avail"][d], "hl_action": S["z"][d], "hl_logp": S["logp_z"][d],
+        "hl_adv": adv_h[d], "hl_ret": ret_h[d], "hl_critic_in": S["crit"][d],
+        "ll_obs": S["low_obs"].flatten(0, 2), "ll_action": S["raw"].flatten(0, 2),
+        "ll_logp": S["logp_phi"].flatten(0, 2), "ll_adv": adv_l.flatten(), "ll_ret": ret_l.flatten(),
+    }
+    if keep_steps:
+        batch["steps"] = {**S, "hl_adv": adv_h, "seg_adv": seg_adv, "r_rev": r_rev}
+    final_d = (env.states[..., :2] - env.agent_goals()).norm(dim=-1)
+    per_env = {**task.per_env(final_d, r), **diag.per_env()}
+    stats = {f"train/{k}": float(v.double().mean()) for k, v in per_env.items()}
+    stats["train/violations"] = float(per_env["violations"].sum())
+    stats["train/violations_when_feasible"] = float(per_env["violations_when_feasible"].sum())
+    stats["train/extrinsic_return"] = float(S["r_h"][..., 0].sum(0).mean())
+    stats["train/intrinsic_reward"] = float(S["r_l"].mean())
+    stats["train/skill_length"] = float(k_h[d].mean())
+    stats["train/decisions"] = int(d.sum())
+    stats["train/qp_solve_ms"] = diag.mean_solve_ms()
+    return batch, stats

@@ -1,0 +1,205 @@
+"""``hmarl train``: a training run in a run directory, resumable, with periodic evaluation.
+
+A run directory holds ``config.yaml`` (the resolved config), ``progress.csv`` (one row per
+iteration; the same scalars go to TensorBoard under ``tb/`` with namespaced tags:
+``train/``, ``losses/``, ``eval/``, ``charts/``), ``checkpoints/iter_XXXXXX.pt`` (the last
+``keep_checkpoints``), ``checkpoints/best.pt`` (best evaluation reward) and ``eval.json``
+(the final evaluation). Checkpoints are written atomically (temporary file + rename) and
+hold everything needed to continue exactly: networks, optimisers, iteration, env steps and
+every random generator, so ``--resume`` gives the same next update as an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from pathlib import Path
+
+import torch
+
+from .algos import get_algorithm
+from .config import ConfigError, TrainConfig, load_config, save_config, to_dict
+from .envs import make_env
+from .rollout import LearnedSkillPolicy, run_episodes
+from .rollout.collector import collect
+
+CHECKPOINT_VERSION = 1
+
+
+def build(cfg: TrainConfig):
+    """Env batch, skills, safety layer and agent of a config."""
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    env = make_env(cfg.env, num_envs=cfg.num_envs, device=cfg.device, seed=cfg.seed, **cfg.env_args)
+    skills, layer = env.make_skills(), env.make_safety_layer()
+    algo = get_algorithm(cfg.algo)["cls"]
+    target_dim = 2
+    agent = algo(env.obs_dim, env.global_state_dim, len(skills), skills.t_max, layer.spec, target_dim, cfg)
+    return env, skills, layer, agent.to(cfg.device)
+
+
+def _atomic_save(obj, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    tmp.replace(path)
+
+
+def save_checkpoint(run_dir: Path, agent, state: dict, keep: int, best: bool = False) -> Path:
+    ck = run_dir / "checkpoints"
+    ck.mkdir(parents=True, exist_ok=True)
+    payload = {"version": CHECKPOINT_VERSION, "agent": agent.state_dict(),
+               "opt_high": agent.opt_high.state_dict(), "opt_low": agent.opt_low.state_dict(), **state}
+    path = ck / f"iter_{state['iteration']:06d}.pt"
+    _atomic_save(payload, path)
+    for old in sorted(ck.glob("iter_*.pt"))[:-keep]:
+        old.unlink()
+    if best:
+        _atomic_save(payload, ck / "best.pt")
+    return path
+
+
+def latest_checkpoint(run_dir: Path) -> Path | None:
+    found = sorted((run_dir / "checkpoints").glob("iter_*.pt"))
+    return found[-1] if found else None
+
+
+def load_checkpoint(path: Path, agent, cfg: TrainConfig) -> dict:
+    payload = torch.load(path, map_location=cfg.device, weights_only=False)
+    if payload.get("version") != CHECKPOINT_VERSION:
+        raise ValueError(f"{path}: checkpoint format {payload.get('version')} is not {CHECKPOINT_VERSION}")
+    if payload.get("env") != cfg.env:
+        raise ValueError(f"{path} was trained on {payload.get('env')!r}, not {cfg.env!r}; "
+                         "evaluate it on its own env (or pass the matching run directory)")
+    try:
+        agent.load_state_dict(payload["agent"])
+    except RuntimeError as err:
+        raise ValueError(f"{path} does not fit this env/config (network shapes differ: different "
+                         f"n_agents or skills?): {str(err).splitlines()[0]}") from err
+    agent.opt_high.load_state_dict(payload["opt_high"])
+    agent.opt_low.load_state_dict(payload["opt_low"])
+    return payload
+
+
+class RunLogger:
+    """CSV + TensorBoard (if installed) with the same namespaced scalars."""
+
+    def __init__(self, run_dir: Path):
+        self.path = run_dir / "progress.csv"
+        self.fields: list[str] | None = None
+        if self.path.exists():
+            with self.path.open() as f:
+                self.fields = next(csv.reader(f), None)
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.tb = SummaryWriter(str(run_dir / "tb"))
+        except ImportError:  # TensorBoard is optional
+            self.tb = None
+
+    def log(self, step: int, scalars: dict[str, float]) -> None:
+        new = sorted(set(scalars) - set(self.fields or []))
+        if self.fields is None or new:  # (re)write the header with the new columns
+            rows = []
+            if self.fields is not None:
+                with self.path.open() as f:
+                    rows = list(csv.DictReader(f))
+            self.fields = ["env_steps", *sorted(set(self.fields or []) - {"env_steps"} | set(scalars))]
+            with self.path.open("w", newline="") as f:
+                w = csv.DictWriter(f, self.fields)
+                w.writeheader()
+                w.writerows(rows)
+        row = [step] + [scalars.get(k, "") for k in self.fields[1:]]
+        with self.path.open("a", newline="") as f:
+            csv.writer(f).writerow(row)
+        if self.tb is not None:
+            for k, v in scalars.items():
+                self.tb.add_scalar(k, v, step)
+
+    def close(self):
+        if self.tb is not None:
+            self.tb.close()
+
+
+def evaluate_agent(agent, cfg: TrainConfig, episodes: int, env_args: dict | None = None, keep_trajectories=False):
+    """Greedy policy on the fixed evaluation seeds (``cfg.eval_seed``)."""
+    args = {**cfg.env_args, **(env_args or {})}
+    agent.eval()
+    try:
+        return run_episodes(cfg.env, episodes=episodes, seed=cfg.eval_seed, env_args=args, device=cfg.device,
+                            batch=min(episodes, 64), keep_trajectories=keep_trajectories,
+                            policy_obj=LearnedSkillPolicy(agent))
+    finally:
+        agent.train()
+
+
+def train(cfg: TrainConfig | None = None, run_dir: str | Path = "runs/run", resume: bool = False,
+          progress: bool = True) -> dict:
+    """Train (or resume) a run; returns the final evaluation metrics."""
+    run_dir = Path(run_dir)
+    if resume:
+        if not (run_dir / "config.yaml").exists():
+            raise FileNotFoundError(f"{run_dir} is not a run directory (no config.yaml)")
+        cfg = load_config(run_dir / "config.yaml")
+    elif cfg is None:
+        raise ConfigError("train() needs a config (or resume=True)")
+    elif (run_dir / "checkpoints").exists() and any((run_dir / "checkpoints").glob("iter_*.pt")):
+        raise FileExistsError(f"{run_dir} already holds a run; use --resume {run_dir} or another --run-dir")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    save_config(cfg, run_dir / "config.yaml")
+    env, skills, layer, agent = build(cfg)
+    gen = torch.Generator().manual_seed(cfg.seed + 7)
+    state = {"iteration": 0, "env_steps": 0, "best_reward": -float("inf"), "env": cfg.env}
+    if resume and latest_checkpoint(run_dir) is not None:
+        payload = load_checkpoint(latest_checkpoint(run_dir), agent, cfg)
+        state = {k: payload[k] for k in ("iteration", "env_steps", "best_reward", "env")}
+        gen.set_state(payload["generator"])
+        torch.set_rng_state(payload["torch_rng"])
+    logger = RunLogger(run_dir)
+    per_iter = cfg.num_envs * env.max_steps
+    n_iter = max(1, -(-cfg.total_env_steps // per_iter))
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n_iter, initial=state["iteration"], desc=f"{cfg.env} {cfg.algo}", unit="it")
+    try:
+        while state["iteration"] < n_iter:
+            it = state["iteration"]
+            start = time.perf_counter()
+            env.reset(seed=cfg.seed * 1_000_003 + it)  # every iteration's episodes are reproducible
+            batch, stats = collect(env, skills, layer, agent, cfg, gen)
+            collect_s = time.perf_counter() - start
+            stats.update(agent.update(batch, gen))
+            state["iteration"] = it + 1
+            state["env_steps"] += per_iter
+            elapsed = time.perf_counter() - start
+            stats["charts/sps"] = per_iter / elapsed
+            stats["charts/collect_sps"] = per_iter / collect_s
+            stats["charts/iteration"] = state["iteration"]
+            last = state["iteration"] == n_iter
+            is_best = False
+            if (cfg.eval_every and state["iteration"] % cfg.eval_every == 0) or last:
+                ev = evaluate_agent(agent, cfg, cfg.eval_episodes).metrics
+                stats.update({f"eval/{k}": v for k, v in ev.items()})
+                is_best = ev["reward"] > state["best_reward"]
+                state["best_reward"] = max(state["best_reward"], ev["reward"])
+            logger.log(state["env_steps"], stats)
+            if state["iteration"] % cfg.checkpoint_every == 0 or last or is_best:
+                save_checkpoint(run_dir, agent, {**state, "generator": gen.get_state(),
+                                                 "torch_rng": torch.get_rng_state()}, cfg.keep_checkpoints, is_best)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(sps=f"{stats['charts/sps']:.0f}", reward=f"{stats['train/reward']:.3f}",
+                                safety=f"{stats['train/safety_rate_exact']:.3f}")
+    finally:
+        if bar is not None:
+            bar.close()
+        logger.close()
+    final = evaluate_agent(agent, cfg, cfg.eval_episodes)
+    out = final.to_json()
+    out["run"] = {"dir": str(run_dir), "config": to_dict(cfg), "iterations": state["iteration"],
+                  "env_steps": state["env_steps"]}
+    (run_dir / "eval.json").write_text(json.dumps(out, indent=2))
+    return final.metrics

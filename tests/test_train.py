@@ -1,0 +1,109 @@
+"""Training runs with tiny configs: every env, resume determinism, eval from a run dir, errors."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from hmarl_cbf.cli import main
+from hmarl_cbf.config import ConfigError, load_config
+from hmarl_cbf.envs import env_names
+from hmarl_cbf.rollout.collector import collect
+from hmarl_cbf.train import build, train
+
+
+def tiny(env="lidar-target", **over):
+    pairs = [f"env={env}", "num_envs=2", "env_args.max_steps=8", "env_args.n_agents=3", "total_env_steps=16",
+             "eval_every=1", "eval_episodes=2", "checkpoint_every=1", "ppo.epochs=1", "ppo.minibatches=2"]
+    pairs += [f"{k}={v}" for k, v in over.items()]
+    return load_config(overrides=pairs)
+
+
+@pytest.mark.parametrize("name", env_names())
+def test_every_registered_env_trains_one_iteration(name, tmp_path):
+    metrics = train(tiny(name), tmp_path / "run", progress=False)
+    assert 0.0 <= metrics["safety_rate_exact"] <= 1.0 and "reward" in metrics
+    assert (tmp_path / "run" / "progress.csv").exists() and (tmp_path / "run" / "eval.json").exists()
+
+
+def test_collection_respects_masks_and_does_not_redecide_running_skills():
+    cfg = tiny(**{"env_args.max_steps": 20})
+    env, skills, layer, agent = build(cfg)
+    batch, stats = collect(env, skills, layer, agent, cfg, torch.Generator().manual_seed(0), keep_steps=True)
+    st = batch["steps"]
+    z, d = st["z"], st["decide"]
+    assert d[0].all() and not d.all()  # some skills run for several steps
+    changed = z[1:] != z[:-1]
+    assert not (changed & ~d[1:]).any()  # a skill changes only where its agent decided
+    assert batch["hl_action"].shape[0] == int(d.sum()) == stats["train/decisions"]
+    picked = batch["hl_available"].gather(1, batch["hl_action"].unsqueeze(1))
+    assert picked.all()  # never an unavailable skill
+    assert batch["ll_obs"].shape[0] == 20 * 2 * 3
+    assert torch.allclose(st["r_rev"], 0.5 * st["seg_adv"] / 3 + 0.5 * st["r_l"])
+
+
+def _params(run_dir):
+    ck = sorted((run_dir / "checkpoints").glob("iter_*.pt"))[-1]
+    return torch.load(ck, weights_only=False)["agent"]
+
+
+def test_resume_gives_the_same_next_update(tmp_path):
+    cfg = tiny(total_env_steps=32)  # 2 iterations
+    train(cfg, tmp_path / "full", progress=False)
+    half = tiny(total_env_steps=16)
+    train(half, tmp_path / "split", progress=False)
+    # extend the stopped run's budget and resume it from its last checkpoint
+    text = (tmp_path / "split" / "config.yaml").read_text().replace("total_env_steps: 16", "total_env_steps: 32")
+    (tmp_path / "split" / "config.yaml").write_text(text)
+    assert main(["train", "--resume", str(tmp_path / "split")]) == 0
+    a, b = _params(tmp_path / "full"), _params(tmp_path / "split")
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    rows = (tmp_path / "split" / "progress.csv").read_text().strip().splitlines()
+    assert len(rows) == 3  # header + 2 iterations
+
+
+def test_eval_needs_only_the_run_dir_and_rejects_foreign_checkpoints(tmp_path):
+    run = tmp_path / "run"
+    train(tiny(), run, progress=False)
+    out = tmp_path / "eval.json"
+    assert main(["eval", str(run), "--json", str(out), "--episodes", "2"]) == 0
+    data = json.loads(out.read_text())
+    for key in ("success_rate", "safety_rate", "safety_rate_exact", "reward", "min_barrier", "qp_infeasible_rate"):
+        assert key in data
+    # a checkpoint of lidar-target loaded for lidar-spread is refused with a clear message
+    text = (run / "config.yaml").read_text().replace("env: lidar-target", "env: lidar-spread")
+    (run / "config.yaml").write_text(text)
+    assert main(["eval", str(run)]) == 2
+    with pytest.raises(ValueError, match="trained on 'lidar-target'"):
+        from hmarl_cbf.evaluate import evaluate_run
+
+        evaluate_run(run)
+
+
+def test_report_writes_tables_and_plots(tmp_path):
+    runs = []
+    for seed in (0, 1):
+        train(tiny(seed=seed), tmp_path / f"s{seed}", progress=False)
+        runs.append(str(tmp_path / f"s{seed}"))
+    assert main(["report", *runs, "--out", str(tmp_path / "rep")]) == 0
+    md = (tmp_path / "rep" / "table.md").read_text()
+    assert "lidar-target" in md and "±" in md and "| 2 |" in md
+    assert "\\pm" in (tmp_path / "rep" / "table.tex").read_text()
+    assert (tmp_path / "rep" / "curves.png").stat().st_size > 1000
+
+
+def test_config_errors_are_one_line_and_runs_are_not_overwritten(tmp_path):
+    with pytest.raises(ConfigError, match="unknown config key 'ppo.lr_hgh'; did you mean 'ppo.lr_high'"):
+        load_config(overrides=["ppo.lr_hgh=1e-3"])
+    with pytest.raises(ConfigError, match="must be an integer"):
+        load_config(overrides=["num_envs=many"])
+    with pytest.raises(ConfigError, match="revised_lambda"):
+        load_config(overrides=["reward.revised_lambda=2"])
+    train(tiny(), tmp_path / "run", progress=False)
+    assert main(["train", "--run-dir", str(tmp_path / "run"), "num_envs=2", "total_env_steps=16",
+                 "env_args.max_steps=8"]) == 2
+    assert main(["train", "--resume", str(tmp_path / "nothing")]) == 2
