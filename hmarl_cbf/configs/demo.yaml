@@ -5,7 +5,7 @@ env_args: {n_agents: 3}
 algo: hmarl-cbf
 seed: 0
 num_envs: 32
-total_env_steps: 400000
-eval_every: 10
+total_env_steps: 800000
+eval_every: 20
 eval_episodes: 64
 checkpoint_every: 10

@@ -45,6 +45,13 @@ class Barrier:
             enforce, the two rows add up to the full CBF condition of the pair (each agent
             takes half of the required correction, instead of assuming the other does not
             react).
+        learned_orders: the HOCBF orders whose class-K gain the policy sets through ``φ``
+            (default: all); the others stay at ``alpha_default``. A first-order gain that
+            changes from step to step can make ``ψ₁ = ḃ + k₁b`` jump below zero and break
+            forward invariance, while any second-order gain in ``(0, 1/dt]`` keeps it.
+        learn_shape: whether ``φ`` sets the shape parameters (else ``shape_default``); a
+            radius that changes between steps, or differs between the two agents of a
+            reciprocal pair, breaks the same argument.
         as_bounds: every row of the family involves a single control (e.g. a wall under the
             double integrator), so it is folded into that control's bounds instead of adding
             QP rows; the CBF relaxation of infeasible QPs still relaxes it.
@@ -63,8 +70,15 @@ class Barrier:
     analytic: Callable | None = None
     share: float = 1.0
     as_bounds: bool = False
+    learned_orders: tuple[int, ...] | None = None
+    learn_shape: bool = True
 
     def __post_init__(self):
+        if self.learned_orders is None:
+            self.learned_orders = tuple(range(self.relative_degree))
+        self.learned_orders = tuple(self.learned_orders)
+        if any(k not in range(self.relative_degree) for k in self.learned_orders):
+            raise ValueError(f"barrier {self.name!r}: learned_orders must be in 0..{self.relative_degree - 1}")
         if not 0.0 < self.share <= 1.0:
             raise ValueError(f"barrier {self.name!r}: share must be in (0, 1]")
         if self.relative_degree not in (1, 2):

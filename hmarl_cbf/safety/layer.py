@@ -129,8 +129,10 @@ class SafetyLayer(torch.nn.Module):
         spec.add("H", [h_default] * nu)
         spec.add("F", [phi_max / 2] * nu)
         for b in self.barriers:
-            spec.add(f"cbf/{b.name}/alpha", [b.alpha_default] * b.relative_degree)
-            if b.n_shape_params:
+            orders = b.learned_orders
+            if orders:
+                spec.add(f"cbf/{b.name}/alpha", [b.alpha_default] * len(orders))
+            if b.n_shape_params and b.learn_shape:
                 spec.add(f"cbf/{b.name}/shape", b.shape_default)
         for c in self.clfs:
             spec.add(f"clf/{c.name}/rate", [c.rate_default])
@@ -148,8 +150,11 @@ class SafetyLayer(torch.nn.Module):
             if bar.as_bounds != as_bounds:
                 continue
             ck = get_class_k(bar.class_k)
-            gains = phi[f"cbf/{bar.name}/alpha"]
-            shape = phi.get(f"cbf/{bar.name}/shape", x.new_zeros(B, N, 0))
+            gains = self._gains(bar, phi, x)
+            if bar.n_shape_params and not bar.learn_shape:
+                shape = x.new_tensor(bar.shape_default).expand(B, N, -1)
+            else:
+                shape = phi.get(f"cbf/{bar.name}/shape", x.new_zeros(B, N, 0))
             if bar.needs_other:
                 if bar.name not in inputs.others:
                     raise KeyError(f"SafetyInputs.others lacks {bar.name!r} (barrier family)")
@@ -179,6 +184,19 @@ class SafetyLayer(torch.nn.Module):
         if not Gs:
             return x.new_zeros(B, N, 0, dyn.control_dim), x.new_zeros(B, N, 0), values
         return torch.cat(Gs, dim=2), torch.cat(hs, dim=2), values
+
+    @staticmethod
+    def _gains(bar: Barrier, phi: dict[str, torch.Tensor], x: torch.Tensor) -> torch.Tensor:
+        """``[B, N, relative_degree]`` class-K gains: learned orders from ``φ``, the others fixed."""
+        B, N = x.shape[:2]
+        learned = phi.get(f"cbf/{bar.name}/alpha")
+        cols = []
+        for k in range(bar.relative_degree):
+            if k in bar.learned_orders:
+                cols.append(learned[..., bar.learned_orders.index(k)])
+            else:
+                cols.append(x.new_full((B, N), bar.alpha_default))
+        return torch.stack(cols, -1)
 
     @staticmethod
     def fold_into_bounds(lb, ub, G, h):

@@ -327,3 +327,52 @@ def test_reciprocal_share_halves_the_right_hand_side():
     assert torch.equal(G1, G2) and torch.allclose(h2[fin], 0.5 * h1[fin])
     with pytest.raises(ValueError, match="share"):
         agent_distance("agents", 0.1, share=0.0)
+
+
+def test_fixed_orders_and_shapes_are_not_parameters_and_use_their_defaults():
+    inputs = _random_inputs(4, 3, seed=6)
+    fixed = SafetyLayer(DoubleIntegrator(), [agent_distance("agents", 0.1, alpha_default=6.0, learned_orders=(1,),
+                                                            learn_shape=False, margin_default=0.5)])
+    full = SafetyLayer(DoubleIntegrator(), [agent_distance("agents", 0.1, alpha_default=6.0, margin_default=0.5)])
+    assert [e[0] for e in fixed.spec.entries] == ["H", "F", "cbf/agents/alpha"]
+    assert fixed.spec.dim == full.spec.dim - 2
+    # φ sets only k2: with k2 = 3 the rows equal the fully learned layer's with (k1, k2, shape) = (6, 3, 0.5)
+    p_fixed = fixed.spec.default(D64).clone()
+    p_fixed[-1] = 3.0
+    p_full = full.spec.default(D64).clone()
+    sl = full.spec.slices()["cbf/agents/alpha"]
+    p_full[sl] = torch.tensor([6.0, 3.0], dtype=D64)
+    G1, h1, _ = fixed.constraint_rows(inputs, fixed.spec.split(p_fixed.expand(4, 3, -1)))
+    G2, h2, _ = full.constraint_rows(inputs, full.spec.split(p_full.expand(4, 3, -1)))
+    fin = torch.isfinite(h1)
+    assert torch.equal(G1, G2) and torch.allclose(h1[fin], h2[fin])
+    with pytest.raises(ValueError, match="learned_orders"):
+        agent_distance("agents", 0.1, learned_orders=(2,))
+
+
+def test_discrete_time_distance_rows_keep_the_hocbf_invariant_for_the_euler_step():
+    """Rows with ``dt``: if both agents satisfy their half with equality, ψ' = (1 − k₂dt) ψ exactly."""
+    dt, g, k1, k2, R = 0.03, 10.0, 6.0, 4.0, 0.1
+    dyn = DoubleIntegrator(dt=dt)
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(20):
+        pos, vel = torch.rand(2, 2, generator=gen, dtype=D64), 0.5 * torch.randn(2, 2, generator=gen, dtype=D64)
+        x = torch.cat([pos, vel], -1)
+        rows = []
+        for i, j in ((0, 1), (1, 0)):
+            bar = agent_distance("agents", R, share=0.5, margin_default=0.0)
+            G, h, _ = bar.analytic(x[i], x[j], torch.zeros(1, dtype=D64), dyn, torch.tensor([k1, k2], dtype=D64))
+            h = 0.5 * h
+            rows.append((G, h))
+        # each agent takes its half with equality along its row direction
+        u = [h / (G @ G) * G for G, h in rows]
+        x1 = x.clone()
+        for i in range(2):
+            x1[i, :2] = x[i, :2] + dt * x[i, 2:]
+            x1[i, 2:] = x[i, 2:] + dt * g * u[i]
+
+        def psi(s):
+            dp, dv = s[0, :2] - s[1, :2], s[0, 2:] - s[1, 2:]
+            return 2 * (dp @ dv) + k1 * ((dp @ dp) - R * R)
+
+        assert float(psi(x1)) == pytest.approx((1 - k2 * dt) * float(psi(x)), abs=1e-10)

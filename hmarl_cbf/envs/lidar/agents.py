@@ -20,13 +20,18 @@ from ...safety import (
 from ...safety.dynamics import DoubleIntegrator, UnicycleBicycle
 from .base import LidarEnv
 
-#: Default class-K gains of every CBF family (both HOCBF orders), i.e. the learned ``φ``'s
-#: starting point, per agent model; chosen by measuring uniform-skill rollouts
-#: (docs/benchmarks.md): larger gains make more far-away rows redundant (a smaller QP, a
-#: less timid agent) but, with dt = 0.03, more collisions (double integrator: after
-#: infeasible QPs at walls from 3 on; bicycle: after feasible ones from 3 on).
-DOUBLE_INTEGRATOR_CBF_GAIN = 2.0
+#: Default class-K gains of every CBF family, per agent model. The first-order gain is
+#: fixed (see ``LEARNED``) and must make ``ψ₁ = ḃ + k₁b ≥ 0`` hold when a neighbour enters the
+#: sensing radius R_s = 0.5 at the largest closing speed (1.41 m/s):
+#: ``k₁ ≥ 2 R_s·1.41 / (R_s² − (2r)²) ≈ 6``; measured: with 2, trained policies (faster than
+#: random skills) collided with feasible QPs. The bicycle keeps 1 (its rows are continuous-time).
+DOUBLE_INTEGRATOR_CBF_GAIN = 6.0
 BICYCLE_CBF_GAIN = 1.0
+#: What the low-level policy may change: the second-order class-K gain of every HOCBF (any
+#: value keeps ψ₁ ≥ 0 invariant); the first-order gain and the safety margins stay fixed,
+#: since changing them between steps (or between the two agents of a pair) breaks the
+#: guarantee — measured: collisions with feasible QPs during training when they were learned.
+LEARNED = {"learned_orders": (1,), "learn_shape": False}
 
 
 def _bicycle_drift(y: torch.Tensor) -> torch.Tensor:
@@ -77,7 +82,7 @@ class DoubleIntegratorAgents(LidarEnv):
         obstacle half-planes and the arena walls (folded into the control bounds, so the
         position is never clipped), and the velocity-vector CLF ``½‖v − v_des‖²``."""
         r, a = self.cfg.agent_radius, self.cfg.area_size
-        k = {"alpha_default": cbf_gain}
+        k = {"alpha_default": cbf_gain, **LEARNED}
         barriers = [corridor("arena_x", 0, 0.0, a, as_bounds=True, **k),
                     corridor("arena_y", 1, 0.0, a, as_bounds=True, **k)]
         if self.k_safe:
@@ -135,7 +140,7 @@ class BicycleAgents(LidarEnv):
         ``½‖v[cosθ, sinθ] − v_des‖²`` (paper: one CLF tracks speed and heading). The arena
         walls are HOCBF rows too, masked beyond ``comm_radius`` like obstacles."""
         r, a = self.cfg.agent_radius, self.cfg.area_size
-        k = {"alpha_default": cbf_gain}
+        k = {"alpha_default": cbf_gain, **LEARNED}
         barriers = [corridor("arena_x", 0, 0.0, a, **k), corridor("arena_y", 1, 0.0, a, **k)]
         if self.k_safe:
             barriers.append(agent_distance("agents", 2 * r, velocity=None, drift=_bicycle_drift, share=0.5, **k))
