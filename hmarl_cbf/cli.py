@@ -154,9 +154,12 @@ def _write_media(result, args) -> None:
 
 
 def _cmd_report(args) -> int:
+    import shlex
+
     from .report.tables import write_report
 
-    paths = write_report(args.run_dirs, args.out)
+    command = "hmarl " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if args.doc else None
+    paths = write_report(args.run_dirs, args.out, uniform=args.uniform, doc=args.doc, command=args.command or command)
     print(open(paths["markdown"]).read())
     for v in paths.values():
         print(f"wrote {v}")
@@ -265,6 +268,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("report", help="tables (mean ± std over seeds, Markdown + LaTeX) and plots of runs")
     p.add_argument("run_dirs", nargs="+")
     p.add_argument("--out", default="results/report", help="output directory")
+    p.add_argument("--uniform", action="store_true", help="add uniformly-random-skill rows (same eval episodes)")
+    p.add_argument("--doc", help="also write a Markdown document (table, plots, runs, the command)")
+    p.add_argument("--command", help="the command to print in --doc as how to reproduce")
     p.set_defaults(fn=_cmd_report)
 
     p = sub.add_parser("demo", help="the main job: train + evaluate HMARL-CBF on lidar-target, table and plots")

@@ -16,6 +16,7 @@ OPTIONAL = {
     "cvxpylayers": "bench extra: compared in `hmarl bench qp`",
     "proxsuite": "bench extra: compared in `hmarl bench qp`",
     "matplotlib": "plots and trajectory pictures",
+    "tensorboard": "TensorBoard logs of training runs (CSV is always written)",
     "metadrive": "metadrive extra: driving suite",
     "ray": "ray extra: distributed rollouts",
 }
@@ -55,6 +56,23 @@ def _check_safety() -> str:
     return "certify() filters a head-on approach"
 
 
+def _check_envs() -> str:
+    import torch
+
+    from .envs import env_names, make_env
+
+    names = env_names("lidar")
+    for name in names:
+        env = make_env(name, num_envs=2, n_agents=3)
+        skills, layer = env.make_skills(), env.make_safety_layer()
+        skills.start(env, torch.zeros(2, 3, dtype=torch.long))
+        u, _ = layer(env.safety_inputs(skills.clf_targets()), layer.spec.default())
+        res = env.step(u)
+        if not torch.isfinite(res.obs).all():
+            raise RuntimeError(f"{name}: non-finite observation")
+    return f"{', '.join(names)}: one safe step each"
+
+
 def verify_install() -> bool:
     """Print a table of versions and self-checks; return True when the core works."""
     console = Console()
@@ -64,11 +82,11 @@ def verify_install() -> bool:
     table.add_column("detail")
     ok = True
     table.add_row("python", "ok", platform.python_version())
-    for dist in ("hmarl-cbf", "torch", "numpy", "pyyaml", "rich"):
+    for dist in ("hmarl-cbf", "torch", "numpy", "pyyaml", "rich", "gymnasium", "pettingzoo"):
         v = _version(dist)
         ok &= v is not None
         table.add_row(dist, "ok" if v else "MISSING", v or "pip install -e .")
-    for name, check in (("qp solver", _check_qp), ("safety layer", _check_safety)):
+    for name, check in (("qp solver", _check_qp), ("safety layer", _check_safety), ("lidar envs", _check_envs)):
         try:
             table.add_row(name, "ok", check())
         except Exception as err:  # noqa: BLE001 - reported, not raised

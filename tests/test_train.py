@@ -89,11 +89,13 @@ def test_report_writes_tables_and_plots(tmp_path):
     for seed in (0, 1):
         train(tiny(seed=seed), tmp_path / f"s{seed}", progress=False)
         runs.append(str(tmp_path / f"s{seed}"))
-    assert main(["report", *runs, "--out", str(tmp_path / "rep")]) == 0
+    assert main(["report", *runs, "--out", str(tmp_path / "rep"), "--uniform", "--doc", str(tmp_path / "r.md")]) == 0
     md = (tmp_path / "rep" / "table.md").read_text()
     assert "lidar-target" in md and "±" in md and "| 2 |" in md
     assert "\\pm" in (tmp_path / "rep" / "table.tex").read_text()
     assert (tmp_path / "rep" / "curves.png").stat().st_size > 1000
+    doc = (tmp_path / "r.md").read_text()
+    assert "uniform skills" in doc and "hmarl report" in doc and "curves.png" in doc
 
 
 def test_config_errors_are_one_line_and_runs_are_not_overwritten(tmp_path):

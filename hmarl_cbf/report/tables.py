@@ -129,22 +129,64 @@ def plot_success_vs_reward(runs: list[dict], path: str | Path, extra: dict[str, 
     plt.close(fig)
 
 
-def write_report(run_dirs: list[str], out_dir: str | Path, baselines: dict[str, dict] | None = None) -> dict:
-    """Markdown + LaTeX tables and the plots of a set of runs; returns the written paths."""
+def uniform_baselines(runs: list[dict]) -> list[dict]:
+    """Uniformly random skills on each env's evaluation episodes (same seeds and env args as the
+    runs), as table rows."""
+    from ..rollout import run_episodes
+
+    rows = []
+    for (env, _), group in sorted(group_runs(runs).items()):
+        cfg = group[0]["metrics"].get("run", {}).get("config", {})
+        res = run_episodes(env, episodes=cfg.get("eval_episodes", 32), seed=cfg.get("eval_seed", 10_000),
+                           env_args=cfg.get("env_args", {}))
+        rows.append({"env": env, "algo": "uniform skills", "seeds": 1,
+                     **{c: (float(res.metrics[c]), 0.0) for c in LIDAR_COLUMNS}, "metrics": res.metrics})
+    return rows
+
+
+def write_report(run_dirs: list[str], out_dir: str | Path, baselines: dict[str, dict] | None = None,
+                 uniform: bool = False, doc: str | Path | None = None, command: str | None = None) -> dict:
+    """Markdown + LaTeX tables and the plots of a set of runs; returns the written paths.
+
+    ``baselines``: extra named metric dicts (one row each); ``uniform``: add uniform-skill rows
+    per env; ``doc``: also write a Markdown document (table, plots, per-run numbers, command).
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     runs = [load_run(d) for d in run_dirs]
     rows = summary_rows(runs)
-    md = markdown_table(rows)
+    extra = []
     if baselines:
-        extra = [{"env": runs[0]["env"], "algo": name, "seeds": 1,
-                  **{c: (float(m.get(c, float("nan"))), 0.0) for c in LIDAR_COLUMNS}} for name, m in baselines.items()]
-        md = markdown_table(rows + extra)
-        rows = rows + extra
+        extra += [{"env": runs[0]["env"], "algo": name, "seeds": 1,
+                   **{c: (float(m.get(c, float("nan"))), 0.0) for c in LIDAR_COLUMNS}}
+                  for name, m in baselines.items()]
+    if uniform:
+        extra += uniform_baselines(runs)
+    rows = sorted(rows + extra, key=lambda r: (r["env"], r["algo"] == "uniform skills"))
+    md = markdown_table(rows)
     paths = {"markdown": out / "table.md", "latex": out / "table.tex", "curves": out / "curves.png",
              "scatter": out / "success_vs_reward.png"}
     paths["markdown"].write_text(md + "\n")
     paths["latex"].write_text(latex_table(rows) + "\n")
     plot_curves(runs, paths["curves"])
-    plot_success_vs_reward(runs, paths["scatter"], baselines)
+    points = {f"{r['env']} {r['algo']}": r["metrics"] for r in extra if "metrics" in r}
+    points.update(baselines or {})
+    plot_success_vs_reward(runs, paths["scatter"], points)
+    if doc is not None:
+        doc = Path(doc)
+        rel = lambda p: Path(p).resolve().relative_to(doc.parent.resolve()) if Path(p).resolve().is_relative_to(  # noqa: E731
+            doc.parent.resolve()) else Path(p)
+        lines = ["# Results", "", "Produced by `hmarl report` from the runs' own `eval.json` / `progress.csv`",
+                 "(evaluation: greedy policy on the fixed evaluation episodes; mean ± std over seeds).", ""]
+        if command:
+            lines += ["Reproduce:", "", "```bash", command, "```", ""]
+        lines += [md, "", f"![learning curves]({rel(paths['curves'])})",
+                  f"![success vs reward]({rel(paths['scatter'])})", "", "Runs:", ""]
+        for r in runs:
+            m = r["metrics"]
+            lines.append(f"- `{r['dir']}` (seed {r['seed']}): success {m['success_rate']:.3f}, safety (exact) "
+                         f"{m['safety_rate_exact']:.3f}, reward {m['reward']:.3f}, env steps "
+                         f"{m.get('run', {}).get('env_steps', '?')}")
+        doc.write_text("\n".join(lines) + "\n")
+        paths["doc"] = doc
     return {k: str(v) for k, v in paths.items()}
