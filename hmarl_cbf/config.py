@@ -88,6 +88,24 @@ class NetworkConfig:
 
 
 @dataclass
+class GroupingConfig:
+    """Algorithm 1's ``Grouping`` flag (paper eq. ``policy_grouping``).
+
+    Attributes:
+        enabled: train the high level on group rewards with group-level critics.
+        group_size: agents per group. Rule: at the start of every episode the agents are
+            sorted by the angle of their start position around the arena centre and cut into
+            consecutive groups of ``group_size`` (spatially contiguous sectors; the last group
+            may be smaller). A group's reward is the sum of its members' rewards (the env's
+            per-agent reward terms plus their CBF penalties); its critic sees the agent's
+            observation and the mean observation of its group instead of the global state.
+    """
+
+    enabled: bool = False
+    group_size: int = 2
+
+
+@dataclass
 class TrainConfig:
     """One training run.
 
@@ -124,6 +142,7 @@ class TrainConfig:
     ppo: PPOConfig = field(default_factory=PPOConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
     network: NetworkConfig = field(default_factory=NetworkConfig)
+    grouping: GroupingConfig = field(default_factory=GroupingConfig)
 
     def validate(self) -> None:
         checks = [
@@ -134,6 +153,7 @@ class TrainConfig:
              "need 0 < ppo.gamma <= 1 and 0 <= ppo.gae_lambda <= 1"),
             (self.ppo.epochs >= 1 and self.ppo.minibatches >= 1, "ppo.epochs and ppo.minibatches must be >= 1"),
             (self.keep_checkpoints >= 1, "keep_checkpoints must be >= 1"),
+            (self.grouping.group_size >= 1, "grouping.group_size must be >= 1"),
         ]
         for ok, msg in checks:
             if not ok:

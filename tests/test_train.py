@@ -109,3 +109,26 @@ def test_config_errors_are_one_line_and_runs_are_not_overwritten(tmp_path):
     assert main(["train", "--run-dir", str(tmp_path / "run"), "num_envs=2", "total_env_steps=16",
                  "env_args.max_steps=8"]) == 2
     assert main(["train", "--resume", str(tmp_path / "nothing")]) == 2
+
+
+def test_spatial_groups_and_group_rewards():
+    from hmarl_cbf.envs import make_env
+    from hmarl_cbf.rollout.collector import spatial_groups
+
+    pos = torch.tensor([[[1.0, 0.5], [0.5, 1.0], [0.0, 0.5], [0.5, 0.0], [0.9, 0.9]]])  # angles 0, 90, 180, -90, 45
+    m = spatial_groups(pos, 1.0, 2)
+    # angular order: -90 (3), 0 (0), 45 (4), 90 (1), 180 (2) -> groups {3, 0}, {4, 1}, {2}
+    assert m[0, 3, 0] and m[0, 4, 1] and not m[0, 0, 4] and m[0, 2].sum() == 1 and torch.equal(m, m.transpose(1, 2))
+    env = make_env("lidar-target", num_envs=3, n_agents=5)
+    u = torch.rand(3, 5, 2) * 2 - 1
+    assert torch.allclose(env.agent_rewards(u).mean(-1), env.reward(u), atol=1e-7)
+
+
+def test_grouping_trains_with_group_critics(tmp_path):
+    cfg = tiny(**{"grouping.enabled": "true", "grouping.group_size": 2})
+    env, skills, layer, agent = build(cfg)
+    assert agent.high_critic.net[0].in_features == 2 * env.obs_dim
+    batch, _ = collect(env, skills, layer, agent, cfg, torch.Generator().manual_seed(0), keep_steps=True)
+    r = batch["steps"]["r_h"]  # [T, B, N]: agents of one group share their group's reward
+    assert not torch.allclose(r[..., 0], r[..., 1]) or not torch.allclose(r[..., 1], r[..., 2])
+    assert train(cfg, tmp_path / "run", progress=False)["safety_rate_exact"] >= 0.0

@@ -41,7 +41,8 @@ class HMARLCBF(nn.Module):
         self.cfg, self.spec, self.n_skills, self.t_max = cfg, spec, n_skills, t_max
         self.low_obs_dim = obs_dim + n_skills + target_dim + 1
         self.skill_actor = SkillActor(obs_dim, n_skills, h)
-        self.high_critic = ValueNet(state_dim + obs_dim, h)
+        self.grouping = cfg.grouping.enabled
+        self.high_critic = ValueNet(2 * obs_dim if self.grouping else state_dim + obs_dim, h)
         raw_default = spec.unsquash(spec.default(torch.float32))
         self.qp_actor = QPParameterActor(self.low_obs_dim, spec.dim, h, raw_default, cfg.network.init_log_std)
         self.low_critic = ValueNet(self.low_obs_dim, h)
@@ -57,7 +58,12 @@ class HMARLCBF(nn.Module):
         elapsed = (skills.elapsed.to(obs.dtype) / self.t_max).unsqueeze(-1)
         return torch.cat([obs, onehot, skills.target.to(obs.dtype), elapsed], -1)
 
-    def high_critic_input(self, obs: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+    def high_critic_input(self, obs: torch.Tensor, state: torch.Tensor, members: torch.Tensor | None = None):
+        """``[B, N, ·]``: the global state and the agent's observation (MAPPO's agent-specific
+        state), or with grouping (``members [B, N, N]``) the agent's and its group's mean observation."""
+        if self.grouping:
+            m = members.to(obs.dtype)
+            return torch.cat([obs, (m @ obs) / m.sum(-1, keepdim=True)], -1)
         return torch.cat([state.unsqueeze(1).expand(-1, obs.shape[1], -1), obs], -1)
 
     def select_skills(self, obs, available, deterministic: bool = False, generator=None):

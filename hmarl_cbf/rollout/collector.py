@@ -16,6 +16,17 @@ from ..algos.smdp import gae, revised_low_reward, segment_values, smdp_gae
 from ..metrics import LidarEpisodeMetrics, SafetyDiagnostics, covered_violations
 
 
+def spatial_groups(positions: torch.Tensor, area_size: float, group_size: int) -> torch.Tensor:
+    """``[B, N, N]`` bool membership (``[b, i, k]``: agents ``i`` and ``k`` share a group):
+    agents sorted by the angle of their position around the arena centre, cut into
+    consecutive groups of ``group_size`` (see :class:`~hmarl_cbf.config.GroupingConfig`)."""
+    c = positions - 0.5 * area_size
+    order = torch.atan2(c[..., 1], c[..., 0]).argsort(-1)  # [B, N]
+    rank = order.argsort(-1)  # position of each agent in the angular order
+    gid = torch.div(rank, group_size, rounding_mode="floor")
+    return gid.unsqueeze(-1) == gid.unsqueeze(-2)
+
+
 def _clearances(env):
     agent, obstacle = env.exact_clearance()
     return {"agent": agent, "obstacle": obstacle}
@@ -41,12 +52,14 @@ def collect(env, skills, layer, agent, cfg, generator: torch.Generator, keep_ste
     clear = _clearances(env)
     diag.record_state(clear, None)
     task.record_state(clear)
+    grouping = cfg.grouping.enabled
+    members = spatial_groups(env.states[..., :2], env.cfg.area_size, cfg.grouping.group_size) if grouping else None
     with torch.no_grad():
         for _ in range(T):
             avail = skills.availability(env)
             z, logp_z = agent.select_skills(obs, avail, generator=generator)
             skills.start(env, z, decide)
-            crit = agent.high_critic_input(obs, env.global_state())
+            crit = agent.high_critic_input(obs, env.global_state(), members)
             low = agent.low_obs(obs, skills)
             phi, raw, logp_phi = agent.sample_qp_parameters(low, generator=generator)
             for k, v in (("obs", obs), ("avail", avail), ("z", skills.skill.clone()), ("logp_z", logp_z),
@@ -56,16 +69,24 @@ def collect(env, skills, layer, agent, cfg, generator: torch.Generator, keep_ste
             target = skills.target.clone()
             goal_before = (env.states[..., :2] - env.agent_goals()).norm(dim=-1)
             u, info = layer(env.safety_inputs(skills.clf_targets()), phi)
+            r_agents = env.agent_rewards(u.clamp(-env.cfg.control_limit, env.cfg.control_limit)) if grouping else None
             res = env.step(u)
             obs = res.obs
             clear = _clearances(env)
-            penalty = sum(c.clamp(max=0.0) for c in clear.values()).sum(-1)  # [B], ≤ 0
-            switched = (decide & (skills.skill != prev_skill)).to(obs.dtype).mean(-1)
-            r_h = res.reward + rc.cbf_penalty * penalty - rc.skill_switch_cost * switched
+            pen_agents = sum(c.clamp(max=0.0) for c in clear.values())  # [B, N], ≤ 0
+            switched = (decide & (skills.skill != prev_skill)).to(obs.dtype)
+            if grouping:  # the group's reward: the sum over its members (eq. policy_grouping)
+                m = members.to(obs.dtype)
+                r_h = m @ (r_agents + rc.cbf_penalty * pen_agents - rc.skill_switch_cost * switched
+                           / env.n_agents).unsqueeze(-1)
+                r_h = r_h.squeeze(-1)
+            else:
+                r_h = (res.reward + rc.cbf_penalty * pen_agents.sum(-1)
+                       - rc.skill_switch_cost * switched.mean(-1)).unsqueeze(-1).expand(B, N)
             goal_after = (env.states[..., :2] - env.agent_goals()).norm(dim=-1)
             v_err = (env.velocity(env.states) - target).pow(2).sum(-1) / v_max ** 2
             r_l = -rc.c1 * u.pow(2).sum(-1) - rc.c2 * v_err + rc.c5 * (goal_before - goal_after) / (v_max * dt)
-            buf["r_h"].append(r_h.unsqueeze(-1).expand(B, N))
+            buf["r_h"].append(r_h)
             buf["r_l"].append(r_l)
             diag.record_qp(info)
             task.record_step(res.reward, res.cost)
@@ -73,7 +94,7 @@ def collect(env, skills, layer, agent, cfg, generator: torch.Generator, keep_ste
             task.record_state(clear)
             prev_skill = skills.skill.clone()
             decide = skills.advance(env)
-        last_h = agent.high_critic(agent.high_critic_input(obs, env.global_state()))
+        last_h = agent.high_critic(agent.high_critic_input(obs, env.global_state(), members))
         last_l = agent.low_critic(agent.low_obs(obs, skills))
 
     S = {k: torch.stack(v) for k, v in buf.items()}  # [T, B, N, ...]
@@ -95,7 +116,7 @@ def collect(env, skills, layer, agent, cfg, generator: torch.Generator, keep_ste
     stats = {f"train/{k}": float(v.double().mean()) for k, v in per_env.items()}
     stats["train/violations"] = float(per_env["violations"].sum())
     stats["train/violations_when_feasible"] = float(per_env["violations_when_feasible"].sum())
-    stats["train/extrinsic_return"] = float(S["r_h"][..., 0].sum(0).mean())
+    stats["train/extrinsic_return"] = float(S["r_h"].sum(0).mean())
     stats["train/intrinsic_reward"] = float(S["r_l"].mean())
     stats["train/skill_length"] = float(k_h[d].mean())
     stats["train/decisions"] = int(d.sum())

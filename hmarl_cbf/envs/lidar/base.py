@@ -251,6 +251,13 @@ class LidarEnv(BatchedMultiAgentEnv):
         r = -0.01 * d.mean(-1) - 0.001 * (d > self.cfg.goal_tolerance).to(d.dtype).mean(-1)
         return r - 0.0001 * (u * u).sum(-1).mean(-1)
 
+    def agent_rewards(self, u: torch.Tensor) -> torch.Tensor:
+        """``[B, N]`` per-agent reward terms (for grouping): DGPPO's terms with ``d_i`` the
+        distance to the agent's goal (Spread: its nearest goal). Their mean is :meth:`reward`
+        for the Target envs (Spread's reward is per goal, so only approximately)."""
+        d = (self.states[..., :2] - self.agent_goals()).norm(dim=-1)
+        return -0.01 * d - 0.001 * (d > self.cfg.goal_tolerance).to(d.dtype) - 0.0001 * (u * u).sum(-1)
+
     def _cached(self, key, fn):
         if key not in self._cache:
             self._cache[key] = fn()
