@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from .config import load_config
+from .config import load_config, to_dict
 from .train import build, evaluate_agent, latest_checkpoint, load_checkpoint
 
 
@@ -29,11 +29,14 @@ def evaluate_run(run_dir: str | Path, episodes: int | None = None, env_overrides
         path = latest_checkpoint(run_dir)
     if path is None or not path.exists():
         raise FileNotFoundError(f"{run_dir} has no checkpoint yet")
+    train_cfg = load_config(run_dir / "config.yaml")
     cfg.num_envs = 1
     _, _, _, agent = build(cfg)
-    load_checkpoint(path, agent, cfg)
+    payload = load_checkpoint(path, agent, cfg)
     result = evaluate_agent(agent, cfg, episodes or cfg.eval_episodes, keep_trajectories=keep_trajectories)
     result.info["checkpoint"] = str(path)
+    result.info["run"] = {"dir": str(run_dir), "config": to_dict(train_cfg), "iterations": payload["iteration"],
+                          "env_steps": payload["env_steps"], "env_overrides": dict(env_overrides or {})}
     return result
 
 

@@ -80,10 +80,23 @@ class SafetyDiagnostics:
         return float(sum(self.solve_ms) / max(1, len(self.solve_ms)))
 
 
-def covered_violations(env, clearances: dict[str, torch.Tensor], feasible: torch.Tensor) -> torch.Tensor:
-    """``[B, N]``: the unsafe states that the CBF guarantee covers — an obstacle violation of an
-    agent whose QP was feasible, or a collision of two agents that were both feasible (the
-    reciprocal agent CBF needs both to take their share)."""
+def covered_violations(env, clearances: dict[str, torch.Tensor], feasible: torch.Tensor,
+                       safe_before: torch.Tensor) -> torch.Tensor:
+    """``[B, N]``: the unsafe states that the CBF guarantee (forward invariance) covers — the
+    state before was safe for every agent involved and their QPs were feasible: an obstacle
+    violation of such an agent, or a collision of two such agents (the reciprocal agent CBF
+    needs both to take their share). ``safe_before [B, N]``: the agent was safe (all families)
+    in the previous state; an overlap that began under an infeasible QP is not covered while
+    the agents separate."""
+    ok = feasible & safe_before
     pair = env.pairwise_distances() < 2 * env.cfg.agent_radius  # [B, N, N]
-    both = feasible.unsqueeze(2) & feasible.unsqueeze(1)
-    return ((clearances["obstacle"] < 0) & feasible) | (pair & both).any(-1)
+    both = ok.unsqueeze(2) & ok.unsqueeze(1)
+    return ((clearances["obstacle"] < 0) & ok) | (pair & both).any(-1)
+
+
+def all_safe(clearances: dict[str, torch.Tensor]) -> torch.Tensor:
+    """``[B, N]``: every barrier family's clearance is ``≥ 0``."""
+    out = None
+    for c in clearances.values():
+        out = (c >= 0) if out is None else out & (c >= 0)
+    return out

@@ -13,7 +13,7 @@ from __future__ import annotations
 import torch
 
 from ..algos.smdp import gae, revised_low_reward, segment_values, smdp_gae
-from ..metrics import LidarEpisodeMetrics, SafetyDiagnostics, covered_violations
+from ..metrics import LidarEpisodeMetrics, SafetyDiagnostics, all_safe, covered_violations
 
 
 def spatial_groups(positions: torch.Tensor, area_size: float, group_size: int) -> torch.Tensor:
@@ -70,6 +70,7 @@ def collect(env, skills, layer, agent, cfg, generator: torch.Generator, keep_ste
             goal_before = (env.states[..., :2] - env.agent_goals()).norm(dim=-1)
             u, info = layer(env.safety_inputs(skills.clf_targets()), phi)
             r_agents = env.agent_rewards(u.clamp(-env.cfg.control_limit, env.cfg.control_limit)) if grouping else None
+            safe_before = all_safe(clear)
             res = env.step(u)
             obs = res.obs
             clear = _clearances(env)
@@ -90,7 +91,7 @@ def collect(env, skills, layer, agent, cfg, generator: torch.Generator, keep_ste
             buf["r_l"].append(r_l)
             diag.record_qp(info)
             task.record_step(res.reward, res.cost)
-            diag.record_state(clear, covered_violations(env, clear, ~info.infeasible))
+            diag.record_state(clear, covered_violations(env, clear, ~info.infeasible, safe_before))
             task.record_state(clear)
             prev_skill = skills.skill.clone()
             decide = skills.advance(env)

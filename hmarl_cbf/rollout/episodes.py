@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from ..envs import make_env
-from ..metrics import LidarEpisodeMetrics, SafetyDiagnostics, covered_violations
+from ..metrics import LidarEpisodeMetrics, SafetyDiagnostics, all_safe, covered_violations
 from .policies import POLICIES
 
 
@@ -115,12 +115,13 @@ def run_episodes(
                     steps["alive"].append(env.alive)
                     steps["skills"].append(skills.skill.clone())
                     steps["qp_feasible"].append(~info.infeasible)
+                safe_before = all_safe(clear)
                 res = env.step(u)
                 obs = res.obs
                 diag.record_qp(info)
                 task.record_step(res.reward, res.cost)
                 clear = dict(zip(("agent", "obstacle"), env.exact_clearance(), strict=True))
-                diag.record_state(clear, covered_violations(env, clear, ~info.infeasible))
+                diag.record_state(clear, covered_violations(env, clear, ~info.infeasible, safe_before))
                 task.record_state(clear)
                 ended = skills.advance(env)
         wall += time.perf_counter() - start
