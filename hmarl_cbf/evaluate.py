@@ -1,9 +1,10 @@
 """``hmarl eval``: evaluate a run directory's checkpoint on fixed evaluation seeds.
 
 Everything comes from the run directory (``config.yaml`` + ``checkpoints/``); env
-arguments may be overridden for generalisation tests (e.g. another ``n_agents`` — the
-observation size must stay the same, so train with ``obs_neighbors`` below the smaller
-agent count).
+arguments may be overridden for generalisation tests (the paper's: another ``n_agents``, or
+more obstacles). Only the actors are loaded, and the observation size must stay the same:
+train with ``env_args.obs_neighbors`` at most the smaller agent count − 1 (Spread's
+observation holds every goal, so it cannot change ``n_agents``).
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ def evaluate_run(run_dir: str | Path, episodes: int | None = None, env_overrides
     train_cfg = load_config(run_dir / "config.yaml")
     cfg.num_envs = 1
     _, _, _, agent = build(cfg)
-    payload = load_checkpoint(path, agent, cfg)
+    payload = load_checkpoint(path, agent, cfg, actors_only=True)
     result = evaluate_agent(agent, cfg, episodes or cfg.eval_episodes, keep_trajectories=keep_trajectories)
     result.info["checkpoint"] = str(path)
     result.info["run"] = {"dir": str(run_dir), "config": to_dict(train_cfg), "iterations": payload["iteration"],

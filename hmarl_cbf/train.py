@@ -65,18 +65,27 @@ def latest_checkpoint(run_dir: Path) -> Path | None:
     return found[-1] if found else None
 
 
-def load_checkpoint(path: Path, agent, cfg: TrainConfig) -> dict:
+def load_checkpoint(path: Path, agent, cfg: TrainConfig, actors_only: bool = False) -> dict:
+    """Restore a checkpoint into ``agent`` (and its optimisers). ``actors_only``: load just the
+    two actors — enough to act, and their inputs do not depend on the agent count when
+    ``obs_neighbors`` is fixed, so a policy can be evaluated with other ``n_agents``."""
     payload = torch.load(path, map_location=cfg.device, weights_only=False)
     if payload.get("version") != CHECKPOINT_VERSION:
         raise ValueError(f"{path}: checkpoint format {payload.get('version')} is not {CHECKPOINT_VERSION}")
     if payload.get("env") != cfg.env:
         raise ValueError(f"{path} was trained on {payload.get('env')!r}, not {cfg.env!r}; "
                          "evaluate it on its own env (or pass the matching run directory)")
+    state = payload["agent"]
+    if actors_only:
+        state = {k: v for k, v in state.items() if k.startswith(("skill_actor.", "qp_actor."))}
     try:
-        agent.load_state_dict(payload["agent"])
+        agent.load_state_dict(state, strict=not actors_only)
     except RuntimeError as err:
-        raise ValueError(f"{path} does not fit this env/config (network shapes differ: different "
-                         f"n_agents or skills?): {str(err).splitlines()[0]}") from err
+        raise ValueError(f"{path} does not fit this env/config (network shapes differ: a different observation "
+                         f"size? fix env_args.obs_neighbors to evaluate with another n_agents): "
+                         f"{str(err).splitlines()[0]}") from err
+    if actors_only:
+        return payload
     agent.opt_high.load_state_dict(payload["opt_high"])
     agent.opt_low.load_state_dict(payload["opt_low"])
     return payload

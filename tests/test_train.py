@@ -132,3 +132,15 @@ def test_grouping_trains_with_group_critics(tmp_path):
     r = batch["steps"]["r_h"]  # [T, B, N]: agents of one group share their group's reward
     assert not torch.allclose(r[..., 0], r[..., 1]) or not torch.allclose(r[..., 1], r[..., 2])
     assert train(cfg, tmp_path / "run", progress=False)["safety_rate_exact"] >= 0.0
+
+
+def test_eval_with_another_agent_count_when_the_observation_size_is_fixed(tmp_path):
+    from hmarl_cbf.evaluate import evaluate_run
+
+    run = tmp_path / "run"
+    train(tiny(**{"env_args.obs_neighbors": 2}), run, progress=False)
+    res = evaluate_run(run, episodes=2, env_overrides={"n_agents": 6, "n_obstacles": 4})
+    assert res.config["n_agents"] == 6 and 0.0 <= res.metrics["success_rate"] <= 1.0
+    train(tiny(), tmp_path / "run2", progress=False)  # obs_neighbors = min(6, N - 1) grows with N
+    with pytest.raises(ValueError, match="obs_neighbors"):
+        evaluate_run(tmp_path / "run2", episodes=2, env_overrides={"n_agents": 6})
