@@ -3,6 +3,7 @@
 from .barriers import (
     Barrier,
     agent_distance,
+    bicycle_agent_distance,
     circle_obstacle,
     corridor,
     frenet_agent_distance,
@@ -18,6 +19,6 @@ from .params import QPParameterSpec
 __all__ = [
     "CLASS_K", "CLF", "Barrier", "ControlAffineDynamics", "DoubleIntegrator", "FrenetBicycle",
     "QPParameterSpec", "SafetyInfo", "SafetyInputs", "SafetyLayer", "UnicycleBicycle",
-    "agent_distance", "circle_obstacle", "corridor", "frenet_agent_distance", "get_class_k",
+    "agent_distance", "bicycle_agent_distance", "circle_obstacle", "corridor", "frenet_agent_distance", "get_class_k",
     "halfspace", "nearest_neighbors", "state_tracking", "velocity_vector_tracking_bicycle",
 ]

@@ -122,6 +122,59 @@ def _double_integrator_distance_rows(x, y, radius, other_velocity, dyn, gains, c
     return -2.0 * dyn.accel_gain * (dp + dyn.dt * dv), h, b
 
 
+def bicycle_coasting_drift(y: torch.Tensor) -> torch.Tensor:
+    """A neighbour bicycle ``[px, py, cosθ, sinθ, v]`` coasting: ``ṗ = v [cosθ, sinθ]``."""
+    d = torch.zeros_like(y)
+    d[..., 0] = y[..., 4] * y[..., 2]
+    d[..., 1] = y[..., 4] * y[..., 3]
+    return d
+
+
+def _bicycle_rows(w, curvature, bdot, b, x, dyn, gains):
+    """Closed-form HOCBF rows for DGPPO's bicycle and a barrier of the ego position with
+    ``∇_p b = w`` (linear class-K): ``ψ = ḃ + k₁b``; since ``d/dt (v h) = g_a u₁ h + g_θ v² u₀ h⊥``
+    (``h = [cosθ, sinθ]``), ``L_g ψ = [g_θ v² w·h⊥, g_a w·h]`` and ``L_f ψ = ẇ·Δv + k₁ḃ`` with
+    ``curvature = ẇ·Δv`` (``2‖Δv‖²`` for a squared distance, 0 for a half-plane)."""
+    c, s_, v = x[..., 2], x[..., 3], x[..., 4]
+    h = torch.stack([c, s_], -1)
+    h_perp = torch.stack([-s_, c], -1)
+    if w.dim() == h.dim() + 1:  # several rows per state (both walls of a corridor)
+        h, h_perp, v = h.unsqueeze(-2), h_perp.unsqueeze(-2), v.unsqueeze(-1)
+    k1, k2 = gains[..., 0], gains[..., 1]
+    psi = bdot + k1 * b
+    lg0 = dyn.turn_gain * v * v * (w * h_perp).sum(-1)
+    lg1 = dyn.accel_gain * (w * h).sum(-1)
+    return -torch.stack([lg0, lg1], -1), curvature + k1 * bdot + k2 * psi, b
+
+
+def _is_bicycle(dyn) -> bool:
+    from .dynamics import UnicycleBicycle
+
+    return isinstance(dyn, UnicycleBicycle)
+
+
+def bicycle_agent_distance(name: str, min_distance: float, margin_scale: float = 0.1, **kw) -> Barrier:
+    """:func:`agent_distance` between DGPPO bicycles ``[px, py, cosθ, sinθ, v]`` (neighbours coast
+    along their heading), relative degree 2, with closed-form rows for
+    :class:`~hmarl_cbf.safety.dynamics.UnicycleBicycle` (autodiff otherwise)."""
+    class_k = kw.get("class_k", "linear")
+    base = agent_distance(name, min_distance, velocity=None, drift=bicycle_coasting_drift,
+                          margin_scale=margin_scale, **kw)
+
+    def analytic(x, y, shape, dyn, gains):
+        if not _is_bicycle(dyn) or class_k != "linear":
+            return None
+        radius = min_distance * (1.0 + margin_scale * shape[..., 0])
+        dp = x[..., :2] - y[..., :2]
+        dv = x[..., 4:5] * x[..., 2:4] - y[..., 4:5] * y[..., 2:4]
+        b = (dp * dp).sum(-1) - radius * radius
+        bdot = 2.0 * (dp * dv).sum(-1)
+        return _bicycle_rows(2.0 * dp, 2.0 * (dv * dv).sum(-1), bdot, b, x, dyn, gains)
+
+    base.analytic = analytic
+    return base
+
+
 def agent_distance(
     name: str,
     min_distance: float,
@@ -201,10 +254,15 @@ def halfspace(name: str, agent_radius: float, position=(0, 1), relative_degree=2
         def analytic(x, y, shape, dyn, gains):
             from .dynamics import DoubleIntegrator
 
-            if not isinstance(dyn, DoubleIntegrator) or class_k != "linear" or relative_degree != 2:
+            if class_k != "linear" or relative_degree != 2:
                 return None
             n = y[..., :2]
             b = fn(x, y, shape)
+            if _is_bicycle(dyn):
+                bdot = x[..., 4] * (n * x[..., 2:4]).sum(-1)
+                return _bicycle_rows(n, torch.zeros_like(b), bdot, b, x, dyn, gains)
+            if not isinstance(dyn, DoubleIntegrator):
+                return None
             bdot = (n * x[..., 2:4]).sum(-1)
             k1, k2 = gains[..., 0], gains[..., 1]
             return -dyn.accel_gain * n, k1 * bdot + k2 * (bdot + k1 * b), b
@@ -247,13 +305,19 @@ def corridor(name: str, index: int = 1, lower: float | None = None, upper: float
     class_k = kw.get("class_k", "linear")
 
     def analytic(x, y, shape, dyn, gains):
-        """Double integrator, position coordinate: ``b̈ = ∓ g u_k``."""
+        """Position coordinate under the double integrator (``b̈ = ∓ g u_k``) or the bicycle."""
         from .dynamics import DoubleIntegrator
 
-        if not isinstance(dyn, DoubleIntegrator) or index not in (0, 1) or class_k != "linear" \
-                or relative_degree != 2:
+        if index not in (0, 1) or class_k != "linear" or relative_degree != 2:
             return None
         b = fn(x, y, shape)  # [..., 2]
+        if _is_bicycle(dyn):
+            w = x.new_zeros(*b.shape, 2)
+            w[..., 0, index], w[..., 1, index] = -1.0, 1.0
+            vk = x[..., 4] * x[..., 2 + index]
+            return _bicycle_rows(w, torch.zeros_like(b), torch.stack([-vk, vk], -1), b, x, dyn, gains)
+        if not isinstance(dyn, DoubleIntegrator):
+            return None
         v = x[..., 2 + index]
         bdot = torch.stack([-v, v], -1)
         k1, k2 = gains[..., 0], gains[..., 1]

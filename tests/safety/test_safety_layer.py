@@ -265,7 +265,7 @@ def test_closed_form_rows_equal_autodiff_rows_and_gradients(family):
     assert bar.analytic(x, y, shape, UnicycleBicycle(), gains) is None
 
 
-def _analytic_vs_autodiff(bar, x, y, dyn, n_values_shape):
+def _analytic_vs_autodiff(bar, x, y, dyn, n_values_shape, other=None):
     g = torch.Generator().manual_seed(3)
     shape = torch.rand(*n_values_shape, bar.n_shape_params, generator=g, dtype=D64)
     gains = 0.5 + torch.rand(*n_values_shape, 2, generator=g, dtype=D64)
@@ -274,7 +274,26 @@ def _analytic_vs_autodiff(bar, x, y, dyn, n_values_shape):
     G_d, h_d, b_d = cbf_rows(lambda a, o: bar.fn(a, o, shape), x, y, dyn, bar.drift, 2, alphas)
     for a, d in ((G_a, G_d), (h_a, h_d), (b_a, b_d)):
         assert torch.allclose(a, d, rtol=1e-10, atol=1e-12)
-    assert bar.analytic(x, y, shape, UnicycleBicycle(), gains) is None
+    assert bar.analytic(x, y, shape, other or UnicycleBicycle(), gains) is None
+
+
+def test_closed_form_bicycle_rows_equal_autodiff():
+    from hmarl_cbf.safety import bicycle_agent_distance, halfspace
+
+    g = torch.Generator().manual_seed(5)
+    th = 2 * math.pi * torch.rand(3, 4, 5, generator=g, dtype=D64)
+    x = torch.stack([torch.rand(3, 4, 5, generator=g, dtype=D64), torch.rand(3, 4, 5, generator=g, dtype=D64),
+                     torch.cos(th), torch.sin(th), torch.rand(3, 4, 5, generator=g, dtype=D64) - 0.5], -1)
+    th2 = 2 * math.pi * torch.rand(3, 4, 5, generator=g, dtype=D64)
+    y_agent = torch.stack([torch.rand(3, 4, 5, generator=g, dtype=D64), torch.rand(3, 4, 5, generator=g, dtype=D64),
+                           torch.cos(th2), torch.sin(th2), torch.rand(3, 4, 5, generator=g, dtype=D64) - 0.5], -1)
+    angle = 2 * math.pi * torch.rand(3, 4, 5, generator=g, dtype=D64)
+    y_plane = torch.stack([torch.cos(angle), torch.sin(angle), torch.rand(3, 4, 5, generator=g, dtype=D64)], -1)
+    dyn, frenet = UnicycleBicycle(), FrenetBicycle()
+    _analytic_vs_autodiff(bicycle_agent_distance("agents", 0.1), x, y_agent, dyn, (3, 4, 5), other=frenet)
+    _analytic_vs_autodiff(halfspace("obstacles", 0.05), x, y_plane, dyn, (3, 4, 5), other=frenet)
+    for index in (0, 1):
+        _analytic_vs_autodiff(corridor("wall", index, 0.0, 1.5), x[:, :, 0], None, dyn, (3, 4, 1), other=frenet)
 
 
 def test_closed_form_rows_of_half_planes_and_walls_equal_autodiff():
@@ -285,10 +304,11 @@ def test_closed_form_rows_of_half_planes_and_walls_equal_autodiff():
                                                                                      dtype=D64)], -1)
     angle = 2 * math.pi * torch.rand(3, 4, 5, generator=g, dtype=D64)
     y = torch.stack([torch.cos(angle), torch.sin(angle), torch.rand(3, 4, 5, generator=g, dtype=D64)], -1)
-    _analytic_vs_autodiff(halfspace("obstacles", 0.05), x, y, DoubleIntegrator(), (3, 4, 5))
+    _analytic_vs_autodiff(halfspace("obstacles", 0.05), x, y, DoubleIntegrator(), (3, 4, 5), other=FrenetBicycle())
     xs = x[:, :, 0]
     for index in (0, 1):
-        _analytic_vs_autodiff(corridor("wall", index, 0.0, 1.5), xs, None, DoubleIntegrator(), (3, 4, 1))
+        _analytic_vs_autodiff(corridor("wall", index, 0.0, 1.5), xs, None, DoubleIntegrator(), (3, 4, 1),
+                              other=FrenetBicycle())
 
 
 def test_walls_folded_into_bounds_give_the_same_controls_as_wall_rows():

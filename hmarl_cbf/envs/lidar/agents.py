@@ -12,6 +12,7 @@ import torch
 from ...safety import (
     SafetyLayer,
     agent_distance,
+    bicycle_agent_distance,
     corridor,
     halfspace,
     state_tracking,
@@ -32,14 +33,6 @@ BICYCLE_CBF_GAIN = 1.0
 #: since changing them between steps (or between the two agents of a pair) breaks the
 #: guarantee — measured: collisions with feasible QPs during training when they were learned.
 LEARNED = {"learned_orders": (1,), "learn_shape": False}
-
-
-def _bicycle_drift(y: torch.Tensor) -> torch.Tensor:
-    """A neighbour bicycle ``[px, py, cosθ, sinθ, v]`` coasting: ``ṗ = v [cosθ, sinθ]``."""
-    d = torch.zeros_like(y)
-    d[..., 0] = y[..., 4] * y[..., 2]
-    d[..., 1] = y[..., 4] * y[..., 3]
-    return d
 
 
 class DoubleIntegratorAgents(LidarEnv):
@@ -136,14 +129,14 @@ class BicycleAgents(LidarEnv):
 
     def make_safety_layer(self, cbf_gain: float = BICYCLE_CBF_GAIN, **kwargs) -> SafetyLayer:
         """HOCBFs on agent distances (neighbours coast along their heading) and obstacle
-        half-planes, by forward-mode autodiff of the bicycle model; the velocity-vector CLF
+        half-planes, in closed form for the bicycle model; the velocity-vector CLF
         ``½‖v[cosθ, sinθ] − v_des‖²`` (paper: one CLF tracks speed and heading). The arena
         walls are HOCBF rows too, masked beyond ``comm_radius`` like obstacles."""
         r, a = self.cfg.agent_radius, self.cfg.area_size
         k = {"alpha_default": cbf_gain, **LEARNED}
         barriers = [corridor("arena_x", 0, 0.0, a, **k), corridor("arena_y", 1, 0.0, a, **k)]
         if self.k_safe:
-            barriers.append(agent_distance("agents", 2 * r, velocity=None, drift=_bicycle_drift, share=0.5, **k))
+            barriers.append(bicycle_agent_distance("agents", 2 * r, share=0.5, **k))
         if self.cfg.n_obstacles:
             barriers.append(halfspace("obstacles", r, **k))
         return SafetyLayer(self.dynamics(), barriers, [velocity_vector_tracking_bicycle("velocity")], **kwargs)
