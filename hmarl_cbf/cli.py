@@ -47,6 +47,24 @@ def _cmd_bench_qp(args) -> int:
     return 0
 
 
+class _SeedsAction(argparse.Action):
+    """``--seeds 0 1 2 key=value ...``: integers are seeds, ``key=value`` words that follow are
+    config overrides (argparse would otherwise try to read them as seeds)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        seeds, extra = [], []
+        for v in values:
+            if "=" in v:
+                extra.append(v)
+                continue
+            try:
+                seeds.append(int(v))
+            except ValueError:
+                parser.error(f"--seeds expects integers, got {v!r}")
+        setattr(namespace, self.dest, seeds)
+        namespace.seed_overrides = extra
+
+
 def _parse_env_args(pairs: list[str] | None) -> dict:
     out = {}
     for pair in pairs or []:
@@ -100,7 +118,7 @@ def _cmd_train(args) -> int:
         print(f"resumed and finished {args.resume}: reward {metrics['reward']:.4f}, "
               f"success_rate {metrics['success_rate']:.3f}, safety_rate_exact {metrics['safety_rate_exact']:.3f}")
         return 0
-    overrides = list(args.overrides or [])
+    overrides = list(args.overrides or []) + list(getattr(args, "seed_overrides", []))
     if args.env:
         overrides.append(f"env={args.env}")
     if args.algo:
@@ -248,7 +266,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--algo", help="registered algorithm (default hmarl-cbf)")
     p.add_argument("--config", help="YAML config file (defaults <- file <- overrides)")
     p.add_argument("--run-dir", help="run directory (default runs/<env>_<algo>[/seed_S])")
-    p.add_argument("--seeds", type=int, nargs="+", help="train one run per seed")
+    p.add_argument("--seeds", nargs="+", action=_SeedsAction, help="train one run per seed")
     p.add_argument("--env-arg", action="append", metavar="KEY=VALUE", help="env argument (repeatable)")
     p.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR from its last checkpoint")
     p.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="config overrides, e.g. ppo.lr_high=1e-3")

@@ -144,3 +144,12 @@ def test_eval_with_another_agent_count_when_the_observation_size_is_fixed(tmp_pa
     train(tiny(), tmp_path / "run2", progress=False)  # obs_neighbors = min(6, N - 1) grows with N
     with pytest.raises(ValueError, match="obs_neighbors"):
         evaluate_run(tmp_path / "run2", episodes=2, env_overrides={"n_agents": 6})
+
+
+def test_seeds_followed_by_overrides_parse():
+    from hmarl_cbf.cli import build_parser
+
+    a = build_parser().parse_args(["train", "--seeds", "0", "1", "total_env_steps=10", "ppo.epochs=1"])
+    assert a.seeds == [0, 1] and a.seed_overrides == ["total_env_steps=10", "ppo.epochs=1"]
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["train", "--seeds", "zero"])
