@@ -218,6 +218,14 @@ def _cmd_demo(args) -> int:
     return 0
 
 
+def _add_output_args(p: argparse.ArgumentParser) -> None:
+    """The outputs of an episode-running command (written by :func:`_write_media` and ``--json``)."""
+    p.add_argument("--json", help="write the metrics (METRICS.md names) to this JSON file")
+    p.add_argument("--trajectories", help="write the trajectories to this .npz file")
+    p.add_argument("--gif", help="write episode 0 as an animated GIF")
+    p.add_argument("--picture", help="write the trajectory picture of episode 0 (PNG)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hmarl", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -255,10 +263,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--batch", type=int, default=256, help="episodes run in parallel")
     p.add_argument("--env-arg", action="append", metavar="KEY=VALUE", help="env argument (repeatable)")
-    p.add_argument("--json", help="write the metrics (METRICS.md names) to this JSON file")
-    p.add_argument("--trajectories", help="write the trajectories to this .npz file")
-    p.add_argument("--gif", help="write episode 0 as an animated GIF")
-    p.add_argument("--picture", help="write the trajectory picture of episode 0 (PNG)")
+    _add_output_args(p)
     p.set_defaults(fn=_cmd_rollout)
 
     p = sub.add_parser("train", help="train a run (writes a run directory; --resume continues one)")
@@ -277,10 +282,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, help="episodes (default: the run's eval_episodes)")
     p.add_argument("--checkpoint", choices=["best", "last"], default="best")
     p.add_argument("--env-arg", action="append", metavar="KEY=VALUE", help="env override (generalisation tests)")
-    p.add_argument("--json", help="write the metrics to this JSON file")
-    p.add_argument("--trajectories", help="write the trajectories to this .npz file")
-    p.add_argument("--gif", help="write episode 0 as an animated GIF")
-    p.add_argument("--picture", help="write the trajectory picture of episode 0 (PNG)")
+    _add_output_args(p)
     p.set_defaults(fn=_cmd_eval)
 
     p = sub.add_parser("report", help="tables (mean ± std over seeds, Markdown + LaTeX) and plots of runs")

@@ -35,7 +35,7 @@ def build(cfg: TrainConfig):
     env = make_env(cfg.env, num_envs=cfg.num_envs, device=cfg.device, seed=cfg.seed, **cfg.env_args)
     skills, layer = env.make_skills(), env.make_safety_layer()
     algo = get_algorithm(cfg.algo)["cls"]
-    target_dim = 2
+    target_dim = next(c.target_dim for c in layer.clfs if c.name == skills.clf_name)
     agent = algo(env.obs_dim, env.global_state_dim, len(skills), skills.t_max, layer.spec, target_dim, cfg)
     return env, skills, layer, agent.to(cfg.device)
 

@@ -126,11 +126,19 @@ def test_spatial_groups_and_group_rewards():
 
 def test_grouping_trains_with_group_critics(tmp_path):
     cfg = tiny(**{"grouping.enabled": "true", "grouping.group_size": 2})
+    from hmarl_cbf.rollout.collector import spatial_groups
+
     env, skills, layer, agent = build(cfg)
     assert agent.high_critic.net[0].in_features == 2 * env.obs_dim
+    members = spatial_groups(env.states[..., :2], env.cfg.area_size, 2)  # the groups collect() will form
     batch, _ = collect(env, skills, layer, agent, cfg, torch.Generator().manual_seed(0), keep_steps=True)
-    r = batch["steps"]["r_h"]  # [T, B, N]: agents of one group share their group's reward
-    assert not torch.allclose(r[..., 0], r[..., 1]) or not torch.allclose(r[..., 1], r[..., 2])
+    r = batch["steps"]["r_h"]  # [T, B, N]
+    same = members & ~torch.eye(3, dtype=torch.bool)
+    for b, i, k in same.nonzero().tolist():
+        assert torch.equal(r[:, b, i], r[:, b, k])  # members of a group share its reward
+    lone = members.sum(-1) == 1  # 3 agents in groups of 2: one agent per env is alone
+    b, i = lone.nonzero()[0].tolist()
+    assert not torch.allclose(r[:, b, i], r[:, b, (i + 1) % 3])
     assert train(cfg, tmp_path / "run", progress=False)["safety_rate_exact"] >= 0.0
 
 

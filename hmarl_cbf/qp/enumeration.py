@@ -92,13 +92,18 @@ def _solve_2x2(a, b, d, r1, r2, tiny: float):
     return (d * r1 - b * r2) * inv_det, (a * r2 - b * r1) * inv_det, ok
 
 
-def _solve_3x3(a, b, c, d, e, f, r_S):
-    """Symmetric ``[[a,b,c],[b,d,e],[c,e,f]] λ = r_S`` by Cramer's rule (elementwise, much
-    cheaper than batched LAPACK on 3 × 3 blocks): ``(λ [..., 3], ok)``."""
-    tiny = torch.finfo(a.dtype).tiny ** 0.5
+def sym3_cofactors(a, b, c, d, e, f):
+    """Cofactors ``(A00, A01, A02, A11, A12, A22)`` and determinant of the symmetric
+    ``[[a,b,c],[b,d,e],[c,e,f]]`` (elementwise: cheaper than batched LAPACK on 3 × 3 blocks)."""
     A00, A01, A02 = d * f - e * e, c * e - b * f, b * e - c * d
     A11, A12, A22 = a * f - c * c, b * c - a * e, a * d - b * b
-    det = a * A00 + b * A01 + c * A02
+    return (A00, A01, A02, A11, A12, A22), a * A00 + b * A01 + c * A02
+
+
+def _solve_3x3(a, b, c, d, e, f, r_S):
+    """Symmetric ``[[a,b,c],[b,d,e],[c,e,f]] λ = r_S`` by Cramer's rule: ``(λ [..., 3], ok)``."""
+    tiny = torch.finfo(a.dtype).tiny ** 0.5
+    (A00, A01, A02, A11, A12, A22), det = sym3_cofactors(a, b, c, d, e, f)
     ok = (a > tiny) & (d > tiny) & (f > tiny) & (det > SINGULAR_PIVOT * a * d * f)
     inv = 1.0 / torch.where(ok, det, torch.ones_like(det))
     r0, r1, r2 = r_S[..., 0], r_S[..., 1], r_S[..., 2]
@@ -192,12 +197,10 @@ def _factor(H, F, G, h):
                          (a.unsqueeze(-1) * G1 - b.unsqueeze(-1) * G0) * inv_det], -1)
         r = G0 * a0[:, :1] + G1 * a0[:, 1:] - h
     else:
-        if H.shape[-1] == 3:  # symmetric cofactor inverse, elementwise (cheaper than LAPACK)
-            a, b, c = H[:, 0, 0], H[:, 0, 1], H[:, 0, 2]
-            d, e, f = H[:, 1, 1], H[:, 1, 2], H[:, 2, 2]
-            A00, A01, A02 = d * f - e * e, c * e - b * f, b * e - c * d
-            A11, A12, A22 = a * f - c * c, b * c - a * e, a * d - b * b
-            inv_det = 1.0 / (a * A00 + b * A01 + c * A02)
+        if H.shape[-1] == 3:  # symmetric cofactor inverse
+            (A00, A01, A02, A11, A12, A22), det = sym3_cofactors(
+                H[:, 0, 0], H[:, 0, 1], H[:, 0, 2], H[:, 1, 1], H[:, 1, 2], H[:, 2, 2])
+            inv_det = 1.0 / det
             Hinv = torch.stack([A00, A01, A02, A01, A11, A12, A02, A12, A22], -1).reshape(-1, 3, 3)
             Hinv = Hinv * inv_det[:, None, None]
         else:

@@ -14,7 +14,7 @@ from typing import Literal
 
 import torch
 
-from .enumeration import n_candidates, n_structural_candidates, row_supports, solve_enumeration
+from .enumeration import n_candidates, n_structural_candidates, row_supports, solve_enumeration, sym3_cofactors
 from .interior_point import polish, solve_interior_point
 from .kkt import kkt_backward
 from .problem import QPLayout, compact_rows, live_rows, prepare
@@ -132,8 +132,7 @@ def _positive_definite(H: torch.Tensor) -> torch.Tensor:
     m2 = a * H[:, 1, 1] - H[:, 0, 1] ** 2
     if n == 2:
         return (a > 0) & (m2 > 0)
-    b, c, d, e, f = H[:, 0, 1], H[:, 0, 2], H[:, 1, 1], H[:, 1, 2], H[:, 2, 2]
-    det = a * (d * f - e * e) - b * (b * f - e * c) + c * (b * e - d * c)
+    _, det = sym3_cofactors(a, H[:, 0, 1], H[:, 0, 2], H[:, 1, 1], H[:, 1, 2], H[:, 2, 2])
     return (a > 0) & (m2 > 0) & (det > 0)
 
 

@@ -27,12 +27,8 @@ def agent_colors(n: int) -> list[tuple[float, float, float]]:
 
 def env_snapshot(env, index: int = 0) -> dict[str, np.ndarray]:
     """One env of a batch as a one-episode, one-step trajectory dict."""
-    import torch
-
     i = index
-    v = env.velocity(env.states[i])
-    heading = (torch.atan2(env.states[i, :, 3], env.states[i, :, 2]) if env.state_dim == 5
-               else torch.atan2(v[:, 1], v[:, 0]))
+    heading = env.headings()[i]
     return {
         "positions": env.states[i, :, :2].cpu().numpy()[None, None],
         "headings": heading.cpu().numpy()[None, None],

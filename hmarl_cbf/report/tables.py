@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -174,8 +175,7 @@ def write_report(run_dirs: list[str], out_dir: str | Path, baselines: dict[str, 
     plot_success_vs_reward(runs, paths["scatter"], points)
     if doc is not None:
         doc = Path(doc)
-        rel = lambda p: Path(p).resolve().relative_to(doc.parent.resolve()) if Path(p).resolve().is_relative_to(  # noqa: E731
-            doc.parent.resolve()) else Path(p)
+        rel = lambda p: os.path.relpath(p, doc.parent)  # noqa: E731 - image links relative to the document
         lines = ["# Results", "", "Produced by `hmarl report` from the runs' own `eval.json` / `progress.csv`",
                  "(evaluation: greedy policy on the fixed evaluation episodes; mean ± std over seeds).", ""]
         if command:

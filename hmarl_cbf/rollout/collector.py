@@ -13,7 +13,7 @@ from __future__ import annotations
 import torch
 
 from ..algos.smdp import gae, revised_low_reward, segment_values, smdp_gae
-from ..metrics import LidarEpisodeMetrics, SafetyDiagnostics, all_safe, covered_violations
+from ..metrics import EpisodeRecorder
 
 
 def spatial_groups(positions: torch.Tensor, area_size: float, group_size: int) -> torch.Tensor:
@@ -27,11 +27,6 @@ def spatial_groups(positions: torch.Tensor, area_size: float, group_size: int) -
     return gid.unsqueeze(-1) == gid.unsqueeze(-2)
 
 
-def _clearances(env):
-    agent, obstacle = env.exact_clearance()
-    return {"agent": agent, "obstacle": obstacle}
-
-
 def collect(env, skills, layer, agent, cfg, generator: torch.Generator, keep_steps: bool = False):
     """Collect one episode of every env; returns ``(batch, stats)`` (``keep_steps``: also the
     per-step ``[T, B, N, ...]`` tensors under ``batch["steps"]``, for inspection).
@@ -41,17 +36,14 @@ def collect(env, skills, layer, agent, cfg, generator: torch.Generator, keep_ste
     """
     rc, pc = cfg.reward, cfg.ppo
     B, N, T = env.num_envs, env.n_agents, env.max_steps
-    v_max, dt, r = env.cfg.velocity_limit, env.cfg.dt, env.cfg.agent_radius
+    v_max, dt = env.cfg.velocity_limit, env.cfg.dt
     keys = ("obs", "avail", "z", "logp_z", "decide", "crit", "v_h", "low_obs", "raw", "logp_phi", "v_l",
             "r_h", "r_l")
     buf: dict[str, list[torch.Tensor]] = {k: [] for k in keys}
-    diag, task = SafetyDiagnostics(B, N, env.device), LidarEpisodeMetrics(B, N, env.device)
+    recorder = EpisodeRecorder(env)
     obs = env.observation()
     decide = torch.ones(B, N, dtype=torch.bool, device=env.device)
     prev_skill = torch.full((B, N), -1, dtype=torch.long, device=env.device)
-    clear = _clearances(env)
-    diag.record_state(clear, None)
-    task.record_state(clear)
     grouping = cfg.grouping.enabled
     members = spatial_groups(env.states[..., :2], env.cfg.area_size, cfg.grouping.group_size) if grouping else None
     with torch.no_grad():
@@ -70,11 +62,10 @@ def collect(env, skills, layer, agent, cfg, generator: torch.Generator, keep_ste
             goal_before = (env.states[..., :2] - env.agent_goals()).norm(dim=-1)
             u, info = layer(env.safety_inputs(skills.clf_targets()), phi)
             r_agents = env.agent_rewards(u.clamp(-env.cfg.control_limit, env.cfg.control_limit)) if grouping else None
-            safe_before = all_safe(clear)
             res = env.step(u)
             obs = res.obs
-            clear = _clearances(env)
-            pen_agents = sum(c.clamp(max=0.0) for c in clear.values())  # [B, N], ≤ 0
+            recorder.record_step(res, info)
+            pen_agents = sum(c.clamp(max=0.0) for c in recorder.clearances.values())  # [B, N], ≤ 0
             switched = (decide & (skills.skill != prev_skill)).to(obs.dtype)
             if grouping:  # the group's reward: the sum over its members (eq. policy_grouping)
                 m = members.to(obs.dtype)
@@ -89,10 +80,6 @@ def collect(env, skills, layer, agent, cfg, generator: torch.Generator, keep_ste
             r_l = -rc.c1 * u.pow(2).sum(-1) - rc.c2 * v_err + rc.c5 * (goal_before - goal_after) / (v_max * dt)
             buf["r_h"].append(r_h)
             buf["r_l"].append(r_l)
-            diag.record_qp(info)
-            task.record_step(res.reward, res.cost)
-            diag.record_state(clear, covered_violations(env, clear, ~info.infeasible, safe_before))
-            task.record_state(clear)
             prev_skill = skills.skill.clone()
             decide = skills.advance(env)
         last_h = agent.high_critic(agent.high_critic_input(obs, env.global_state(), members))
@@ -112,8 +99,7 @@ def collect(env, skills, layer, agent, cfg, generator: torch.Generator, keep_ste
     }
     if keep_steps:
         batch["steps"] = {**S, "hl_adv": adv_h, "seg_adv": seg_adv, "r_rev": r_rev}
-    final_d = (env.states[..., :2] - env.agent_goals()).norm(dim=-1)
-    per_env = {**task.per_env(final_d, r), **diag.per_env()}
+    per_env = recorder.per_env()
     stats = {f"train/{k}": float(v.double().mean()) for k, v in per_env.items()}
     stats["train/violations"] = float(per_env["violations"].sum())
     stats["train/violations_when_feasible"] = float(per_env["violations_when_feasible"].sum())
@@ -121,5 +107,5 @@ def collect(env, skills, layer, agent, cfg, generator: torch.Generator, keep_ste
     stats["train/intrinsic_reward"] = float(S["r_l"].mean())
     stats["train/skill_length"] = float(k_h[d].mean())
     stats["train/decisions"] = int(d.sum())
-    stats["train/qp_solve_ms"] = diag.mean_solve_ms()
+    stats["train/qp_solve_ms"] = recorder.diag.mean_solve_ms()
     return batch, stats

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from ..envs import make_env
-from ..metrics import LidarEpisodeMetrics, SafetyDiagnostics, all_safe, covered_violations
+from ..metrics import EpisodeRecorder
 from .policies import POLICIES
 
 
@@ -44,13 +44,6 @@ class RolloutResult:
         out["config"] = self.config
         out.update(self.info)
         return out
-
-
-def _headings(env, states):
-    if env.state_dim == 5:  # bicycle: explicit heading
-        return torch.atan2(states[..., 3], states[..., 2])
-    v = env.velocity(states)
-    return torch.atan2(v[..., 1], v[..., 0])
 
 
 def run_episodes(
@@ -94,13 +87,10 @@ def run_episodes(
         skills, layer = env.make_skills(), env.make_safety_layer()
         gen = torch.Generator(device=env.device).manual_seed(seed * 1_000_003 + k)
         pol = policy_obj or POLICIES[policy](layer.spec.default(env.dtype).to(env.device), gen)
-        N, T, r = env.n_agents, env.max_steps, env.cfg.agent_radius
-        diag, task = SafetyDiagnostics(B, N, env.device), LidarEpisodeMetrics(B, N, env.device)
+        N, T = env.n_agents, env.max_steps
+        recorder = EpisodeRecorder(env)
         steps: dict[str, list[torch.Tensor]] = {k: [] for k in ("positions", "headings", "alive", "skills",
                                                               "qp_feasible")}
-        clear = dict(zip(("agent", "obstacle"), env.exact_clearance(), strict=True))
-        diag.record_state(clear, None)
-        task.record_state(clear)
         ended = torch.ones(B, N, dtype=torch.bool, device=env.device)
         start = time.perf_counter()
         with torch.no_grad():
@@ -111,25 +101,18 @@ def run_episodes(
                 u, info = layer(env.safety_inputs(skills.clf_targets()), phi)
                 if keep_trajectories:
                     steps["positions"].append(env.states[..., :2].clone())
-                    steps["headings"].append(_headings(env, env.states))
+                    steps["headings"].append(env.headings())
                     steps["alive"].append(env.alive)
                     steps["skills"].append(skills.skill.clone())
                     steps["qp_feasible"].append(~info.infeasible)
-                safe_before = all_safe(clear)
                 res = env.step(u)
                 obs = res.obs
-                diag.record_qp(info)
-                task.record_step(res.reward, res.cost)
-                clear = dict(zip(("agent", "obstacle"), env.exact_clearance(), strict=True))
-                diag.record_state(clear, covered_violations(env, clear, ~info.infeasible, safe_before))
-                task.record_state(clear)
+                recorder.record_step(res, info)
                 ended = skills.advance(env)
         wall += time.perf_counter() - start
         env_steps += B * T
-        solve_ms.append(diag.mean_solve_ms())
-        final_d = (env.states[..., :2] - env.agent_goals()).norm(dim=-1)
-        values = {**task.per_env(final_d, r), **diag.per_env()}
-        for name, v in values.items():
+        solve_ms.append(recorder.diag.mean_solve_ms())
+        for name, v in recorder.per_env().items():
             per_episode.setdefault(name, []).extend(v.double().cpu().tolist())
         if keep_trajectories:
             for name, seq in steps.items():

@@ -113,6 +113,9 @@ class BicycleAgents(LidarEnv):
     def velocity(self, states):
         return states[..., 4:5] * states[..., 2:4]
 
+    def headings(self):
+        return torch.atan2(self.states[..., 3], self.states[..., 2])
+
     def rest_direction(self):
         """The heading (a bicycle cannot start sideways)."""
         return self.states[..., 2:4]

@@ -233,7 +233,6 @@ class LidarEnv(BatchedMultiAgentEnv):
         u = self.check_action(action).clamp(-c.control_limit, c.control_limit)
         reward = self.reward(u)
         cost = self.cost()
-        clearance = self.exact_clearance()
         self.states = self.integrate(self.states, u)
         self._cache.clear()
         self.t = self.t + 1
@@ -241,8 +240,7 @@ class LidarEnv(BatchedMultiAgentEnv):
                                               c.n_rays, c.comm_radius, c.top_k_rays)
         truncated = self.t >= self.max_steps
         done = torch.zeros_like(truncated)
-        info = {"clearance_agent": clearance[0], "clearance_obstacle": clearance[1]}
-        return StepResult(self.observation(), reward, cost, done, truncated, info)
+        return StepResult(self.observation(), reward, cost, done, truncated)
 
     # ------------------------------------------------------ reward and cost
     def reward(self, u: torch.Tensor) -> torch.Tensor:
@@ -300,6 +298,16 @@ class LidarEnv(BatchedMultiAgentEnv):
         else:
             obstacle = torch.full_like(agent, 1e6)
         return agent, obstacle
+
+    def clearances(self) -> dict[str, torch.Tensor]:
+        """:meth:`exact_clearance` by barrier family: ``{"agent": [B, N], "obstacle": [B, N]}``."""
+        agent, obstacle = self.exact_clearance()
+        return {"agent": agent, "obstacle": obstacle}
+
+    def headings(self) -> torch.Tensor:
+        """``[B, N]`` heading angles [rad]: of the velocity (0 at rest) unless the model has its own."""
+        v = self.velocity(self.states)
+        return torch.atan2(v[..., 1], v[..., 0])
 
     # ------------------------------------------------------- observations
     def neighbor_features(self, k: int):
