@@ -68,6 +68,11 @@ def _register_builtin() -> None:
     register_env(EnvEntry("lidar-spread", LidarSpread, "lidar", "double_integrator", tags=("coverage",)))
     register_env(EnvEntry("lidar-bicycle-target", LidarBicycleTarget, "lidar", "bicycle",
                           tags=("assigned_goals",)))
+    from .metadrive import SCENARIO_ENVS
+
+    for name, cls in SCENARIO_ENVS.items():
+        register_env(EnvEntry(f"metadrive-{name}", cls, "metadrive", "frenet_bicycle", requires=("metadrive",),
+                              tags=("respawn",)))
 
 
 _register_builtin()

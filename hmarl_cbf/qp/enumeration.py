@@ -100,6 +100,11 @@ def sym3_cofactors(a, b, c, d, e, f):
     return (A00, A01, A02, A11, A12, A22), a * A00 + b * A01 + c * A02
 
 
+def is_diagonal(H: torch.Tensor) -> bool:
+    """Every matrix of the batch ``[..., n, n]`` is diagonal."""
+    return not bool((H - torch.diag_embed(H.diagonal(dim1=-2, dim2=-1))).any())
+
+
 def _solve_3x3(a, b, c, d, e, f, r_S):
     """Symmetric ``[[a,b,c],[b,d,e],[c,e,f]] λ = r_S`` by Cramer's rule: ``(λ [..., 3], ok)``."""
     tiny = torch.finfo(a.dtype).tiny ** 0.5
@@ -203,6 +208,8 @@ def _factor(H, F, G, h):
             inv_det = 1.0 / det
             Hinv = torch.stack([A00, A01, A02, A01, A11, A12, A02, A12, A22], -1).reshape(-1, 3, 3)
             Hinv = Hinv * inv_det[:, None, None]
+        elif is_diagonal(H):  # e.g. the safety layer's diag(φ_H, φ_e): no factorisation needed
+            Hinv = torch.diag_embed(1.0 / H.diagonal(dim1=-2, dim2=-1))
         else:
             L, _ = torch.linalg.cholesky_ex(H)
             Hinv = torch.cholesky_inverse(L)

@@ -14,7 +14,14 @@ from typing import Literal
 
 import torch
 
-from .enumeration import n_candidates, n_structural_candidates, row_supports, solve_enumeration, sym3_cofactors
+from .enumeration import (
+    is_diagonal,
+    n_candidates,
+    n_structural_candidates,
+    row_supports,
+    solve_enumeration,
+    sym3_cofactors,
+)
 from .interior_point import polish, solve_interior_point
 from .kkt import kkt_backward
 from .problem import QPLayout, compact_rows, live_rows, prepare
@@ -122,9 +129,12 @@ def _sanitize(H, F, G, h, checked: bool):
 
 
 def _positive_definite(H: torch.Tensor) -> torch.Tensor:
-    """``[B]`` bool: symmetric ``H`` is positive definite (leading minors for n ≤ 3, else Cholesky)."""
+    """``[B]`` bool: symmetric ``H`` is positive definite (leading minors for n ≤ 3, diagonal batches
+    by their diagonal, else Cholesky)."""
     n = H.shape[-1]
     if n > 3:
+        if is_diagonal(H):
+            return (H.diagonal(dim1=-2, dim2=-1) > 0).all(-1)
         return torch.linalg.cholesky_ex(H)[1] == 0
     a = H[:, 0, 0]
     if n == 1:

@@ -7,10 +7,11 @@ from .barriers import (
     circle_obstacle,
     corridor,
     frenet_agent_distance,
+    frenet_ellipse_distance,
     halfspace,
 )
 from .class_k import CLASS_K, get_class_k
-from .clf import CLF, state_tracking, velocity_vector_tracking_bicycle
+from .clf import CLF, lateral_heading_tracking, state_tracking, velocity_vector_tracking_bicycle
 from .dynamics import ControlAffineDynamics, DoubleIntegrator, FrenetBicycle, UnicycleBicycle
 from .layer import SafetyInfo, SafetyInputs, SafetyLayer
 from .neighbors import nearest_neighbors
@@ -19,6 +20,7 @@ from .params import QPParameterSpec
 __all__ = [
     "CLASS_K", "CLF", "Barrier", "ControlAffineDynamics", "DoubleIntegrator", "FrenetBicycle",
     "QPParameterSpec", "SafetyInfo", "SafetyInputs", "SafetyLayer", "UnicycleBicycle",
-    "agent_distance", "bicycle_agent_distance", "circle_obstacle", "corridor", "frenet_agent_distance", "get_class_k",
-    "halfspace", "nearest_neighbors", "state_tracking", "velocity_vector_tracking_bicycle",
+    "agent_distance", "bicycle_agent_distance", "circle_obstacle", "corridor", "frenet_agent_distance",
+    "frenet_ellipse_distance", "get_class_k", "halfspace", "lateral_heading_tracking", "nearest_neighbors",
+    "state_tracking", "velocity_vector_tracking_bicycle",
 ]

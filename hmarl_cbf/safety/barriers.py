@@ -287,6 +287,60 @@ def frenet_agent_distance(name: str, base_radius: float, **kw) -> Barrier:
                    shape_default=[kw.pop("radius_growth_default", 0.5)], **kw)
 
 
+def _frenet_rates(x, dyn):
+    """``(ṗ, ḋ)`` of the Frenet bicycle ``[p, d, ψ, v, κ]``."""
+    d, psi, v, kappa = x[..., 1], x[..., 2], x[..., 3], x[..., 4]
+    return v * torch.cos(psi) / (1.0 - d * kappa), v * torch.sin(psi)
+
+
+def _is_frenet(dyn) -> bool:
+    from .dynamics import FrenetBicycle
+
+    return isinstance(dyn, FrenetBicycle)
+
+
+def frenet_ellipse_distance(name: str, ego_half_length: float, ego_half_width: float,
+                            longitudinal_margin: float = 1.0, lateral_margin: float = 0.4, **kw) -> Barrier:
+    """Paper eq. ``road_boundary``'s inter-agent constraint with an elliptic safe set, so that
+    vehicles side by side in adjacent lanes are safe: ``b = (Δp/A)² + (Δd/C)² − 1`` with
+    ``A = ℓ_e + ℓ_j + m_p + τ v`` (grows with the ego speed, ``τ`` [s] the shape parameter, a
+    time headway) and ``C = w_e + w_j + m_d`` (half lengths ``ℓ``, half widths ``w`` [m]).
+
+    Ego ``x = [p, d, ψ, v, κ]``; other ``y = [p_j, d_j, ṗ_j, ḋ_j, ℓ_j, w_j]`` in the ego's
+    Frenet frame, moving at constant ``(ṗ_j, ḋ_j)`` (``0`` for obstacles). The acceleration
+    enters ``ḃ`` through ``A``: relative degree 1, as in paper eq. ``CBF_Constraint``:
+    ``ḃ = 2Δp(ṗ − ṗ_j)/A² + 2Δd(ḋ − ḋ_j)/C² − 2Δp²τ a / A³`` (closed form below, for the
+    Frenet bicycle with linear class-K; autodiff otherwise).
+    """
+
+    def axes(x, y, shape):
+        a = ego_half_length + y[..., 4] + longitudinal_margin + shape[..., 0] * x[..., 3].clamp(min=0.0)
+        return a, ego_half_width + y[..., 5] + lateral_margin
+
+    def fn(x, y, shape):
+        a, c = axes(x, y, shape)
+        dp, dd = x[..., 0] - y[..., 0], x[..., 1] - y[..., 1]
+        return (dp / a) ** 2 + (dd / c) ** 2 - 1.0
+
+    class_k = kw.get("class_k", "linear")
+
+    def analytic(x, y, shape, dyn, gains):
+        if not _is_frenet(dyn) or class_k != "linear":
+            return None
+        a, c = axes(x, y, shape)
+        dp, dd = x[..., 0] - y[..., 0], x[..., 1] - y[..., 1]
+        b = (dp / a) ** 2 + (dd / c) ** 2 - 1.0
+        p_dot, d_dot = _frenet_rates(x, dyn)
+        lf = 2 * dp * (p_dot - y[..., 2]) / a**2 + 2 * dd * (d_dot - y[..., 3]) / c**2
+        growth = shape[..., 0] * (x[..., 3] > 0).to(x.dtype)
+        G = torch.stack([torch.zeros_like(b), 2 * dp**2 * growth / a**3], -1)
+        return G, lf + gains[..., 0] * b, b
+
+    kw.setdefault("learn_shape", False)
+    return Barrier(name, fn, 1, True, 1, _constant_velocity((0, 1), (2, 3)), n_shape_params=1,
+                   shape_default=[kw.pop("headway_default", 0.5)], analytic=analytic, **kw)
+
+
 def corridor(name: str, index: int = 1, lower: float | None = None, upper: float | None = None,
              relative_degree: int = 2, **kw) -> Barrier:
     """Keep one state coordinate inside ``[lower, upper]``: ``b = [upper − x_k, x_k − lower]``.
@@ -311,6 +365,17 @@ def corridor(name: str, index: int = 1, lower: float | None = None, upper: float
         if index not in (0, 1) or class_k != "linear" or relative_degree != 2:
             return None
         b = fn(x, y, shape)  # [..., 2]
+        if _is_frenet(dyn) and index == 1:
+            # b̈ of (hi − d) is −(a sinψ + v cosψ ψ̇), ψ̇ = v ω / L − κ ṗ
+            psi, v, kappa = x[..., 2], x[..., 3], x[..., 4]
+            p_dot, d_dot = _frenet_rates(x, dyn)
+            sign = x.new_tensor([-1.0, 1.0])  # upper, lower
+            bdot = sign * d_dot.unsqueeze(-1)
+            lf = sign * (-(v * torch.cos(psi) * kappa * p_dot)).unsqueeze(-1)
+            lg = sign.unsqueeze(-1) * torch.stack([v * v * torch.cos(psi) / dyn.wheelbase, torch.sin(psi)], -1
+                                                  ).unsqueeze(-2)
+            k1, k2 = gains[..., 0], gains[..., 1]
+            return -lg, lf + k1 * bdot + k2 * (bdot + k1 * b), b
         if _is_bicycle(dyn):
             w = x.new_zeros(*b.shape, 2)
             w[..., 0, index], w[..., 1, index] = -1.0, 1.0

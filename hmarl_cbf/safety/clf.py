@@ -22,6 +22,8 @@ class CLF:
         fn: ``V(x, target) -> [...]``.
         target_dim: size of the target vector the skill provides.
         rate_default, slack_weight_default: defaults of ``φ_v`` and ``φ_e`` in ``(0, φ_max]``.
+        grad: optional closed form ``(x, target) -> (V [...], ∇_x V [..., nx])``; then the Lie
+            derivatives are ``∇V·f`` and ``∇V·g`` without autodiff (tested against it).
     """
 
     name: str
@@ -29,6 +31,7 @@ class CLF:
     target_dim: int
     rate_default: float = 1.0
     slack_weight_default: float = 1.0
+    grad: Callable | None = None
 
 
 def state_tracking(name: str, indices: Sequence[int], **kw) -> CLF:
@@ -41,7 +44,13 @@ def state_tracking(name: str, indices: Sequence[int], **kw) -> CLF:
         e = x[..., idx] - target
         return 0.5 * (e * e).sum(-1)
 
-    return CLF(name, fn, len(idx), **kw)
+    def grad(x, target):
+        e = x[..., idx] - target
+        dv = torch.zeros_like(x)
+        dv[..., idx] = e
+        return 0.5 * (e * e).sum(-1), dv
+
+    return CLF(name, fn, len(idx), grad=grad, **kw)
 
 
 def velocity_vector_tracking_bicycle(name: str, **kw) -> CLF:
@@ -53,3 +62,24 @@ def velocity_vector_tracking_bicycle(name: str, **kw) -> CLF:
         return 0.5 * ((vx - target[..., 0]) ** 2 + (vy - target[..., 1]) ** 2)
 
     return CLF(name, fn, 2, **kw)
+
+
+def lateral_heading_tracking(name: str, gain: float = 0.3, max_heading: float = 0.35, **kw) -> CLF:
+    """Heading CLF of paper eq. ``vpsi`` for the Frenet bicycle ``[p, d, ψ, v, κ]``:
+    ``V = ½ (ψ − ψ_des)²`` with the desired heading a smooth function of the lateral error,
+    ``ψ_des = ψ_max tanh(k (d_T − d) / ψ_max)`` (paper: ``ψ_des = f(e)``); the target is the
+    lateral position ``d_T`` [m] (0: keep the lane centre; ± a lane width: change lanes)."""
+
+    def fn(x, target):
+        psi_des = max_heading * torch.tanh(gain * (target[..., 0] - x[..., 1]) / max_heading)
+        return 0.5 * (x[..., 2] - psi_des) ** 2
+
+    def grad(x, target):
+        t = torch.tanh(gain * (target[..., 0] - x[..., 1]) / max_heading)
+        e = x[..., 2] - max_heading * t
+        dv = torch.zeros_like(x)
+        dv[..., 1] = e * gain * (1.0 - t * t)  # ∂ψ_des/∂d = −k (1 − tanh²)
+        dv[..., 2] = e
+        return 0.5 * e * e, dv
+
+    return CLF(name, fn, 1, grad=grad, **kw)

@@ -262,7 +262,8 @@ class SafetyLayer(torch.nn.Module):
                 if clf.name not in inputs.targets:
                     raise KeyError(f"SafetyInputs.targets lacks {clf.name!r} (CLF target)")
                 rate = p[f"clf/{clf.name}/rate"]
-                lg, r, _ = clf_rows(clf.fn, x, inputs.targets[clf.name], dyn, lambda v, a=rate: a[..., 0] * v)
+                lg, r, _ = clf_rows(clf.fn, x, inputs.targets[clf.name], dyn, lambda v, a=rate: a[..., 0] * v,
+                                    clf.grad)
                 e_col = x.new_zeros(B, N, nc)
                 e_col[..., j] = -1.0
                 rows.append(torch.cat([lg, e_col], -1))

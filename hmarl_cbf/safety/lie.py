@@ -90,15 +90,21 @@ def cbf_rows(
     return -lg, lf + alphas[1](psi), barrier(x, y)
 
 
-def clf_rows(V, x: torch.Tensor, target: torch.Tensor, dyn: ControlAffineDynamics, rate):
+def clf_rows(V, x: torch.Tensor, target: torch.Tensor, dyn: ControlAffineDynamics, rate, grad=None):
     """Row of the soft CLF condition ``L_f V + L_g V u + η(V) ≤ e`` (paper eq. ``CLF``).
 
     Args:
         V: ``V(x, target) -> [...]`` (target held constant).
         rate: ``η`` as a function of ``V`` (e.g. ``φ_v · V``).
+        grad: optional ``(x, target) -> (V, ∇_x V)`` (closed form instead of autodiff).
 
     Returns:
         ``lg [..., nu]`` and ``rhs [...]`` such that the row reads ``lg·u − e ≤ rhs``; and ``V``.
     """
-    value, lf, lg = lie_derivatives(lambda a, _: V(a, target), x, None, dyn, None)
+    if grad is not None:
+        value, dv = grad(x, target)
+        lf = (dv * dyn.f(x)).sum(-1)
+        lg = (dv.unsqueeze(-1) * dyn.g(x)).sum(-2)
+    else:
+        value, lf, lg = lie_derivatives(lambda a, _: V(a, target), x, None, dyn, None)
     return lg, -(lf + rate(value)), value

@@ -268,13 +268,14 @@ def test_closed_form_rows_equal_autodiff_rows_and_gradients(family):
 def _analytic_vs_autodiff(bar, x, y, dyn, n_values_shape, other=None):
     g = torch.Generator().manual_seed(3)
     shape = torch.rand(*n_values_shape, bar.n_shape_params, generator=g, dtype=D64)
-    gains = 0.5 + torch.rand(*n_values_shape, 2, generator=g, dtype=D64)
+    gains = 0.5 + torch.rand(*n_values_shape, bar.relative_degree, generator=g, dtype=D64)
     G_a, h_a, b_a = bar.analytic(x, y, shape, dyn, gains)
-    alphas = [lambda v, k=k: linear(v, gains[..., k]) for k in range(2)]
-    G_d, h_d, b_d = cbf_rows(lambda a, o: bar.fn(a, o, shape), x, y, dyn, bar.drift, 2, alphas)
+    alphas = [lambda v, k=k: linear(v, gains[..., k]) for k in range(bar.relative_degree)]
+    G_d, h_d, b_d = cbf_rows(lambda a, o: bar.fn(a, o, shape), x, y, dyn, bar.drift, bar.relative_degree, alphas)
     for a, d in ((G_a, G_d), (h_a, h_d), (b_a, b_d)):
         assert torch.allclose(a, d, rtol=1e-10, atol=1e-12)
-    assert bar.analytic(x, y, shape, other or UnicycleBicycle(), gains) is None
+    if other is not False:  # not applicable to `other` dynamics: the layer falls back to autodiff
+        assert bar.analytic(x, y, shape, other or UnicycleBicycle(), gains) is None
 
 
 def test_closed_form_bicycle_rows_equal_autodiff():
@@ -293,7 +294,33 @@ def test_closed_form_bicycle_rows_equal_autodiff():
     _analytic_vs_autodiff(bicycle_agent_distance("agents", 0.1), x, y_agent, dyn, (3, 4, 5), other=frenet)
     _analytic_vs_autodiff(halfspace("obstacles", 0.05), x, y_plane, dyn, (3, 4, 5), other=frenet)
     for index in (0, 1):
-        _analytic_vs_autodiff(corridor("wall", index, 0.0, 1.5), x[:, :, 0], None, dyn, (3, 4, 1), other=frenet)
+        _analytic_vs_autodiff(corridor("wall", index, 0.0, 1.5), x[:, :, 0], None, dyn, (3, 4, 1),
+                              other=FrenetBicycle() if index == 0 else False)
+
+
+def test_closed_form_frenet_rows_equal_autodiff():
+    """The driving suite's rows (vehicle ellipse of relative degree 1, road-edge HOCBF, both CLFs)
+    in closed form equal the autodiff ones for random Frenet states, curved lanes included."""
+    from hmarl_cbf.safety import frenet_ellipse_distance, lateral_heading_tracking
+    from hmarl_cbf.safety.lie import clf_rows
+
+    g = torch.Generator().manual_seed(5)
+    u = lambda *s: torch.rand(*s, generator=g, dtype=D64)  # noqa: E731
+    x = torch.stack([20 * u(3, 4, 5), 3 * u(3, 4, 5) - 1.5, u(3, 4, 5) - 0.5, 15 * u(3, 4, 5),
+                     0.05 * (u(3, 4, 5) - 0.5)], -1)
+    y = torch.stack([20 * u(3, 4, 5), 6 * u(3, 4, 5) - 3, 10 * u(3, 4, 5), u(3, 4, 5) - 0.5,
+                     2 + u(3, 4, 5), 1 + u(3, 4, 5)], -1)
+    dyn = FrenetBicycle(wheelbase=2.47)
+    _analytic_vs_autodiff(frenet_ellipse_distance("vehicles", 2.26, 0.93, learn_shape=True), x, y, dyn, (3, 4, 5),
+                          other=UnicycleBicycle())
+    edges = torch.stack([-3 - u(3, 4), 3 + u(3, 4)], -1)
+    _analytic_vs_autodiff(corridor("road", 1), x[:, :, 0], edges, dyn, (3, 4, 1), other=UnicycleBicycle())
+    target = u(3, 4, 5, 1)
+    for clf in (state_tracking("speed", (3,)), lateral_heading_tracking("heading")):
+        closed = clf_rows(clf.fn, x, target, dyn, lambda v: 2 * v, clf.grad)
+        auto = clf_rows(clf.fn, x, target, dyn, lambda v: 2 * v)
+        for a, d in zip(closed, auto, strict=True):
+            assert torch.allclose(a, d, rtol=1e-10, atol=1e-12)
 
 
 def test_closed_form_rows_of_half_planes_and_walls_equal_autodiff():

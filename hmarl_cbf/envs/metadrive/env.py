@@ -1,0 +1,275 @@
+"""The MetaDrive driving suite behind the project's batched multi-agent interface.
+
+``MetaDriveEnv`` holds ``num_envs`` MetaDrive envs (one worker process each, see
+:mod:`.pool`) with ``n_agents`` fixed slots per env. Tensors are ``[B, N, ...]``;
+``alive [B, N]`` masks empty slots and ``respawned [B, N]`` flags slots whose vehicle
+changed on the last step (their skills restart). The agent state for the safety layer is the
+Frenet state ``x = (p, d, ψ, v, κ)`` of the Frenet kinematic bicycle (paper eq.
+``VehicleDynamics``); controls are ``u = (tan δ, a)``, mapped to MetaDrive's normalized action
+by :class:`~.action_map.ActionMap`.
+
+Safety (paper eqs. ``road_boundary``, ``CBF_Constraint``): an elliptic distance barrier to
+every vehicle within ``sensing_radius`` (relative degree 1 through the speed-dependent
+longitudinal radius), the same to tollgate booths, and the road boundary ``d_lo ≤ d ≤ d_hi``
+(drivable road edges, HOCBF of relative degree 2). CLFs: speed (eq. ``vclf``) and heading
+towards the target lane's centre (eq. ``vpsi``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from ...safety import (
+    FrenetBicycle,
+    SafetyInputs,
+    SafetyLayer,
+    corridor,
+    frenet_ellipse_distance,
+    lateral_heading_tracking,
+    state_tracking,
+)
+from ..base import BatchedMultiAgentEnv, EnvArgumentError, StepResult, build_config
+from .action_map import ActionMap
+from .scenarios import SCENARIOS
+from .worker import VEHICLE_LENGTH, VEHICLE_WIDTH
+
+#: The true clearances every rollout measures (barrier families of the driving suite).
+CLEARANCES = ("vehicles", "obstacles", "road")
+
+
+@dataclass
+class MetaDriveEnvConfig:
+    """Arguments of every ``metadrive-*`` env (``--env-arg key=value``).
+
+    Attributes:
+        num_agents: agent slots per env (default: the paper's count for the scenario).
+        lane_width: lane width [m] (MetaDrive's ``map_config.lane_width``; the paper's
+            generalization study varies it).
+        horizon: env steps of an episode (0.1 s each).
+        processes: run each env in its own worker process (``False``: in this process; needs
+            ``num_envs = 1``).
+        sensing_radius: other vehicles / booths within this distance are safety features [m].
+        max_neighbors, max_obstacles: how many of them (nearest first).
+        headway: time headway ``τ`` [s] of the speed-dependent safety radius.
+        longitudinal_margin, lateral_margin: extra clearance of the vehicle barrier [m].
+        road_margin: extra clearance of the body to the road edges [m].
+        cbf_gain: class-K gain of the vehicle/booth barriers; ``road_gain`` of the road's HOCBF.
+        metadrive: extra MetaDrive config entries (advanced; passed through unchecked).
+    """
+
+    num_agents: int = 0
+    lane_width: float = 3.5
+    horizon: int = 1000
+    processes: bool = True
+    sensing_radius: float = 30.0
+    max_neighbors: int = 6
+    max_obstacles: int = 2
+    headway: float = 0.6
+    longitudinal_margin: float = 1.0
+    lateral_margin: float = 0.3
+    road_margin: float = 0.2
+    cbf_gain: float = 2.0
+    road_gain: float = 2.0
+    metadrive: dict[str, Any] = field(default_factory=dict)
+
+    def validate(self) -> None:
+        if self.num_agents < 0:
+            raise EnvArgumentError(f"num_agents must be >= 1, got {self.num_agents}")
+        if not 2.0 <= self.lane_width <= 6.0:
+            raise EnvArgumentError(f"lane_width must be in [2, 6] m, got {self.lane_width}")
+        if self.horizon < 1:
+            raise EnvArgumentError(f"horizon must be >= 1, got {self.horizon}")
+        if self.max_neighbors < 1:
+            raise EnvArgumentError(f"max_neighbors must be >= 1, got {self.max_neighbors}")
+
+
+class MetaDriveEnv(BatchedMultiAgentEnv):
+    """A batch of MetaDrive multi-agent envs of one scenario (see the module docstring)."""
+
+    scenario: str = ""
+    dynamics_name = "frenet_bicycle"
+    action_dim = 2
+    cost_names = CLEARANCES
+
+    def __init__(self, num_envs: int = 1, device="cpu", seed: int = 0, dtype=torch.float32, **kwargs):
+        super().__init__(num_envs, device, dtype)
+        self.name = f"metadrive-{self.scenario}"
+        self.cfg = c = build_config(MetaDriveEnvConfig, kwargs, self.name)
+        self.n_agents = c.num_agents or SCENARIOS[self.scenario].paper_agents
+        self.max_steps = c.horizon
+        self.action_map = ActionMap()
+        self.model = FrenetBicycle(wheelbase=self.action_map.wheelbase, max_steer=self.action_map.max_steer,
+                                   max_accel=self.action_map.accel_gain, max_brake=self.action_map.max_brake)
+        md = {"map_config": {"lane_width": c.lane_width}, **c.metadrive}
+        worker_kwargs = dict(scenario=self.scenario, n_slots=self.n_agents, metadrive_config=md,
+                             sensing_radius=c.sensing_radius, max_neighbors=c.max_neighbors,
+                             max_obstacles=c.max_obstacles, horizon=c.horizon,
+                             action_map=vars(self.action_map))
+        from .pool import WorkerPool
+
+        self.pool = WorkerPool([worker_kwargs] * num_envs, processes=c.processes)
+        self.seed(seed)
+        self._episode_seeds = [seed * 1000 + k for k in range(num_envs)]
+        self._data: list[dict[str, Any]] = [{}] * num_envs
+        self.reset(seed=seed)
+        self.obs_dim = self._t["obs"].shape[-1]
+        self.global_state_dim = 6 * self.n_agents
+
+    # ------------------------------------------------------------------ episode control
+    def reset(self, seed: int | None = None, env_mask: torch.Tensor | None = None) -> torch.Tensor:
+        which = list(range(self.num_envs)) if env_mask is None else torch.nonzero(env_mask).flatten().tolist()
+        if seed is not None:
+            self.seed(seed)
+        seeds = [int(torch.randint(0, 999_999, (1,), generator=self.generator)) for _ in which]
+        for k, data in zip(which, self.pool.call("reset", [(s,) for s in seeds], which), strict=True):
+            self._data[k] = data
+            self._episode_seeds[k] = seeds[which.index(k)]
+        self._stack()
+        self.respawned = self._t["new"].clone()
+        self.finished: list[list[dict[str, Any]]] = [[] for _ in range(self.num_envs)]
+        return self.observation()
+
+    def step(self, action: torch.Tensor) -> StepResult:
+        u = self.check_action(action).detach().cpu().numpy().astype(np.float64)
+        results = self.pool.call("step", [(u[k],) for k in range(self.num_envs)])
+        self._data = results
+        self._stack()
+        self.respawned = self._t["new"]
+        self.finished = [r["finished"] for r in results]
+        agent_reward = self._t["reward"]
+        done = torch.tensor([r["episode_over"] for r in results], device=self.device)
+        return StepResult(self.observation(), agent_reward.sum(-1), self.cost(), done, done.clone(),
+                          info={"agent_reward": agent_reward, "agent_done": self._t["done"],
+                                "finished": self.finished})
+
+    def close(self) -> None:
+        self.pool.close()
+
+    def _stack(self) -> None:
+        keys = [k for k, v in self._data[0].items() if isinstance(v, np.ndarray)]
+        t = {}
+        for k in keys:
+            arr = np.stack([d[k] for d in self._data])
+            t[k] = torch.as_tensor(arr, device=self.device)
+            if t[k].is_floating_point():
+                t[k] = t[k].to(self.dtype)
+        self._t = t
+        self.states = t["x"]
+
+    # ------------------------------------------------------------------ views
+    @property
+    def alive(self) -> torch.Tensor:
+        return self._t["alive"]
+
+    def observation(self) -> torch.Tensor:
+        obs = self._t["obs"]
+        if not torch.isfinite(obs).all():
+            raise ValueError(f"{self.name}: MetaDrive returned a non-finite observation")
+        return obs
+
+    def global_state(self) -> torch.Tensor:
+        """Per slot ``[x/100, y/100, cos θ, sin θ, v/20, alive]``."""
+        p, th = self._t["position"] / 100.0, self._t["heading"]
+        s = torch.stack([p[..., 0], p[..., 1], torch.cos(th), torch.sin(th), self._t["speed"] / 20.0,
+                         self.alive.to(self.dtype)], -1)
+        return (s * self.alive.unsqueeze(-1)).flatten(1)
+
+    def speed(self) -> torch.Tensor:
+        """``[B, N]`` forward speed [m/s]."""
+        return self._t["speed"]
+
+    def lane_index(self) -> torch.Tensor:
+        """``[B, N]`` long: the current lane's index on its road (0 = leftmost)."""
+        return self._t["lane"][..., 0].round().long()
+
+    def lane_count(self) -> torch.Tensor:
+        return self._t["lane"][..., 1].round().long()
+
+    def lane_width(self) -> torch.Tensor:
+        return self._t["lane"][..., 2]
+
+    def odometer(self) -> torch.Tensor:
+        """``[B, N]`` distance driven by the slot's vehicle since it spawned [m]."""
+        return self._t["odometer"]
+
+    def positions(self) -> torch.Tensor:
+        return self._t["position"]
+
+    def headings(self) -> torch.Tensor:
+        return self._t["heading"]
+
+    def clearances(self) -> dict[str, torch.Tensor]:
+        """True clearances ``[B, N]`` [m] from the simulator's geometry (``+inf``: nothing near / empty slot)."""
+        return {k: torch.where(self.alive, self._t[f"clearance_{k}"], torch.inf) for k in CLEARANCES}
+
+    def cost(self) -> torch.Tensor:
+        """``[B, N, 3]`` unsafe iff ``≥ 0``: minus the clearances."""
+        c = self.clearances()
+        return torch.stack([-c[k] for k in CLEARANCES], -1)
+
+    # ------------------------------------------------------------------ safety
+    def control_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``[B, N, 2]`` bounds of ``(tan δ, a)``: steering within the kinematic regime (see
+        :meth:`~.action_map.ActionMap.steer_limit`), no throttle at the speed cap."""
+        am, v = self.action_map, self.speed()
+        w = am.steer_limit(v)
+        lb = torch.stack([-w, torch.full_like(v, -am.max_brake)], -1)
+        ub = torch.stack([w, am.accel_limit(v)], -1)
+        return lb, ub
+
+    def make_safety_layer(self, **kwargs) -> SafetyLayer:
+        c = self.cfg
+        hl, hw = VEHICLE_LENGTH / 2, VEHICLE_WIDTH / 2
+        barriers = [
+            frenet_ellipse_distance("vehicles", hl, hw, c.longitudinal_margin, c.lateral_margin,
+                                    headway_default=c.headway, alpha_default=c.cbf_gain, as_bounds=True),
+            frenet_ellipse_distance("obstacles", hl, hw, c.longitudinal_margin, c.lateral_margin,
+                                    headway_default=c.headway, alpha_default=c.cbf_gain, as_bounds=True),
+            corridor("road", index=1, alpha_default=c.road_gain, learned_orders=(1,)),
+        ]
+        clfs = [state_tracking("speed", (3,), rate_default=1.0), lateral_heading_tracking("heading", rate_default=2.0)]
+        return SafetyLayer(self.model, barriers, clfs, **kwargs)
+
+    def make_skills(self, config=None):
+        from ...skills import driving_skills
+
+        return driving_skills(config)
+
+    def lateral_target(self, target_lane: torch.Tensor) -> torch.Tensor:
+        """``[B, N]`` lateral offset [m] (left-positive, current lane frame) of the centre of lane
+        ``target_lane`` of the current road (clipped to the road's lanes)."""
+        lanes = self.lane_count()
+        tgt = torch.minimum(target_lane.round().long().clamp(min=0), (lanes - 1).clamp(min=0))
+        return (self.lane_index() - tgt).to(self.dtype) * self.lane_width()
+
+    def safety_inputs(self, targets: dict[str, torch.Tensor] | None = None) -> SafetyInputs:
+        """Frenet states, neighbours / booths in each ego's frame, road edges, CLF targets.
+
+        ``targets["drive"] [B, N, 3]`` (the driving skills' ``[v_des, lane, odometer_end]``)
+        becomes the ``speed`` and ``heading`` CLF targets."""
+        t, alive = self._t, self.alive
+        body = 0.5 * VEHICLE_WIDTH + self.cfg.road_margin
+        edges = torch.stack([t["edges"][..., 0] + body, t["edges"][..., 1] - body], -1)
+        others = {"vehicles": t["others"], "obstacles": t["obstacles"]}
+        masks = {"vehicles": t["others_mask"] & alive.unsqueeze(-1),
+                 "obstacles": t["obstacles_mask"] & alive.unsqueeze(-1),
+                 "road": alive.unsqueeze(-1).expand(*alive.shape, 2)}
+        clf_targets = {}
+        if targets and "drive" in targets:
+            drive = targets["drive"]
+            clf_targets = {"speed": drive[..., :1], "heading": self.lateral_target(drive[..., 1]).unsqueeze(-1)}
+        else:
+            clf_targets = {"speed": self.speed().unsqueeze(-1), "heading": torch.zeros_like(self.speed()).unsqueeze(-1)}
+        lb, ub = self.control_bounds()
+        return SafetyInputs(self.states, others, masks, context={"road": edges}, targets=clf_targets, u_lb=lb, u_ub=ub)
+
+
+def _scenario_env(name: str) -> type:
+    return type(f"MetaDrive{name.title()}", (MetaDriveEnv,), {"scenario": name})
+
+
+SCENARIO_ENVS = {name: _scenario_env(name) for name in SCENARIOS}

@@ -1,0 +1,268 @@
+"""One MetaDrive multi-agent env behind fixed agent slots, with the safety features of every
+vehicle (runs inside a worker process; numpy in, numpy out).
+
+MetaDrive's agents come and go: a vehicle that terminates is replaced by a new one with a
+new id. :class:`SlotWorker` gives the trainer ``n_slots`` fixed slots: a new vehicle takes
+the lowest free slot (``new[slot]`` is then true, and the slot's skill state must restart),
+``alive[slot]`` says whether the slot holds a vehicle. Every finished vehicle is reported
+once, with MetaDrive's own termination flags, ``episode_length`` and ``episode_energy``.
+
+Per step it returns (``N`` slots, ``K`` neighbours, ``O`` obstacles):
+
+- ``obs [N, obs_dim]``: MetaDrive's ``LidarStateObservation`` (zeros for empty slots);
+- ``x [N, 5]``: Frenet state ``(p, d, ψ, v, κ)`` on the current lane (:mod:`.frenet`);
+- ``lane [N, 4]``: lane index (0 = leftmost), lanes of the road, lane width [m], road id;
+- ``edges [N, 2]``: lateral offsets ``(d_lo, d_hi)`` of the drivable road's right and left edges;
+- ``others [N, K, 6]`` + ``others_mask``: vehicles within ``sensing_radius`` (crashed ones
+  still standing included), ``(p_j, d_j, ṗ_j, ḋ_j, half_length_j, half_width_j)`` in the
+  ego's lane frame; ``obstacles [N, O, 6]`` + mask: the same for tollgate booths;
+- ``clearance_*  [N]``: true clearances from the simulator's geometry [m] (``< 0`` unsafe):
+  rectangle distance to the nearest vehicle / booth, margin of the body to the road edges;
+- ``reward``, ``done`` (the slot's vehicle terminated on this step), ``position``,
+  ``heading``, ``speed``, ``odometer``, ``episode_over``, and ``timing`` (seconds inside
+  MetaDrive's ``step`` and in the whole worker step, for the overhead benchmark).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+import numpy as np
+
+from . import frenet
+from .action_map import ActionMap
+from .scenarios import SCENARIOS, scenario_class
+
+#: MetaDrive's per-vehicle termination flags, in the order of ``finished[...]["flags"]``.
+DONE_FLAGS = ("arrive_dest", "crash_vehicle", "crash_object", "crash_building", "out_of_road", "max_step")
+VEHICLE_LENGTH, VEHICLE_WIDTH = 4.515, 1.852  # MetaDrive's static_default vehicle [m]
+
+
+class SlotWorker:
+    """A MetaDrive env of scenario ``scenario`` with ``n_slots`` agent slots.
+
+    Args:
+        scenario: a key of :data:`~.scenarios.SCENARIOS`.
+        metadrive_config: extra MetaDrive config (``num_agents`` is set to ``n_slots``).
+        sensing_radius: neighbours within this distance [m] are safety features.
+        max_neighbors, max_obstacles: ``K`` and ``O`` (nearest first).
+        horizon: env steps of an episode.
+        action_map: parameters of :class:`~.action_map.ActionMap`.
+    """
+
+    def __init__(self, scenario: str, n_slots: int, metadrive_config: dict[str, Any] | None = None,
+                 sensing_radius: float = 30.0, max_neighbors: int = 8, max_obstacles: int = 4,
+                 horizon: int = 1000, action_map: dict[str, float] | None = None):
+        from .assets import require_assets
+
+        require_assets()
+        cfg = {"num_agents": n_slots, "use_render": False, "log_level": 50, "horizon": horizon,
+               "force_seed_spawn_manager": True, "num_scenarios": 1_000_000, "start_seed": 0}
+        cfg.update(metadrive_config or {})
+        self.scenario, self.n_slots, self.horizon = SCENARIOS[scenario], n_slots, horizon
+        self.env = scenario_class(scenario)(cfg)
+        self.sensing_radius, self.K, self.O = sensing_radius, max_neighbors, max_obstacles
+        self.action_map = ActionMap(**(action_map or {}))
+        self.slot_of: dict[str, int] = {}
+        self.vehicle_in: list[str | None] = [None] * n_slots
+        self.odometer = np.zeros(n_slots)
+        self.booths = np.zeros((0, 5))
+        self.obs_dim = 0
+
+    # ------------------------------------------------------------------ episode control
+    def reset(self, seed: int) -> dict[str, Any]:
+        self.env.seed_respawns(seed)
+        obs, info = self.env.reset(seed=int(seed))
+        self.slot_of, self.vehicle_in = {}, [None] * self.n_slots
+        self.odometer[:] = 0.0
+        self.spawned = 0
+        new = self._assign(obs)
+        self.booths = self._booths()
+        out = self._features(obs, new)
+        out.update(reward=np.zeros(self.n_slots), done=np.zeros(self.n_slots, bool), finished=[],
+                   episode_over=False, episode_step=0)
+        return out
+
+    def raw_step(self, normalized: np.ndarray) -> None:
+        """Step MetaDrive with normalized actions ``[N, 2]`` and nothing else (benchmark baseline)."""
+        actions = {aid: normalized[s] for aid, s in self.slot_of.items()}
+        obs, rew, term, trunc, info = self.env.step(actions)
+        self._last = (obs, rew, term, trunc, info)
+        if term.get("__all__") or self.env.episode_step >= self.horizon:
+            self.reset(int(self.env.episode_step) + 1)
+        else:
+            self._release_done(term, trunc, info)
+            self._assign(obs)
+
+    def step(self, controls: np.ndarray) -> dict[str, Any]:
+        """Apply QP controls ``[N, 2]`` = ``(tan δ, a)`` (empty slots ignored) for one env step."""
+        speed = np.array([self._speed(self.env.agents[a]) if a in self.env.agents else 0.0
+                          for a in self.vehicle_in])
+        normalized = self.action_map.to_metadrive(controls, speed)
+        actions = {aid: normalized[s] for aid, s in self.slot_of.items()}
+        start = time.perf_counter()
+        obs, rew, term, trunc, info = self.env.step(actions)
+        metadrive_s = time.perf_counter() - start
+        reward, done = np.zeros(self.n_slots), np.zeros(self.n_slots, bool)
+        for aid, s in self.slot_of.items():
+            reward[s] = float(rew.get(aid, 0.0))
+            self.odometer[s] += float(info.get(aid, {}).get("velocity", 0.0)) * 0.1
+        finished = self._release_done(term, trunc, info, done)
+        episode_over = bool(term.get("__all__", False)) or self.env.episode_step >= self.horizon
+        if episode_over:  # vehicles still driving count as not successful
+            for aid, s in list(self.slot_of.items()):
+                finished.append(self._record(aid, info.get(aid, {}), ended_by_horizon=True))
+                done[s] = True
+        new = self._assign(obs) if not episode_over else np.zeros(self.n_slots, bool)
+        out = self._features(obs, new)
+        out.update(reward=reward, done=done, finished=finished, episode_over=episode_over,
+                   episode_step=int(self.env.episode_step),
+                   timing={"metadrive_s": metadrive_s, "worker_s": time.perf_counter() - start})
+        return out
+
+    def close(self) -> None:
+        self.env.close()
+
+    # ------------------------------------------------------------------ slots
+    def _assign(self, obs: dict) -> np.ndarray:
+        new = np.zeros(self.n_slots, bool)
+        for aid in obs:
+            if aid in self.slot_of or aid not in self.env.agents:
+                continue
+            free = [s for s, v in enumerate(self.vehicle_in) if v is None]
+            if not free:
+                raise RuntimeError(f"MetaDrive has more active vehicles than the {self.n_slots} agent slots")
+            s = free[0]
+            self.slot_of[aid], self.vehicle_in[s] = s, aid
+            self.odometer[s] = 0.0
+            self.spawned += 1
+            new[s] = True
+        return new
+
+    def _record(self, aid: str, info: dict, ended_by_horizon: bool = False) -> dict[str, Any]:
+        flags = [bool(info.get(f, False)) and not ended_by_horizon for f in DONE_FLAGS]
+        return {"slot": self.slot_of.get(aid, -1), "flags": flags, "episode_length": int(info.get("episode_length", 0)),
+                "episode_energy": float(info.get("episode_energy", 0.0)), "still_driving": ended_by_horizon}
+
+    def _release_done(self, term, trunc, info, done: np.ndarray | None = None) -> list[dict[str, Any]]:
+        finished = []
+        for aid in list(self.slot_of):
+            if term.get(aid, False) or trunc.get(aid, False):
+                finished.append(self._record(aid, info.get(aid, {})))
+                s = self.slot_of.pop(aid)
+                self.vehicle_in[s] = None
+                if done is not None:
+                    done[s] = True
+        return finished
+
+    # ------------------------------------------------------------------ features
+    @staticmethod
+    def _speed(vehicle) -> float:
+        """Forward speed [m/s] (negative when reversing)."""
+        v = np.asarray(vehicle.velocity, dtype=float)
+        th = vehicle.heading_theta
+        return float(v[0] * math.cos(th) + v[1] * math.sin(th))
+
+    def _booths(self) -> np.ndarray:
+        """``[O, 5]`` tollgate booths: centre, heading, length, width."""
+        rows = []
+        for obj in self.env.engine.get_objects().values():
+            if type(obj).__name__ == "TollGateBuilding":
+                rows.append([obj.position[0], obj.position[1], obj.heading_theta, obj.BUILDING_LENGTH, obj.lane_width])
+        return np.array(rows, dtype=float).reshape(-1, 5)
+
+    def _scene_vehicles(self):
+        from metadrive.component.vehicle.base_vehicle import BaseVehicle
+
+        vehicles = [o for o in self.env.engine.get_objects().values() if isinstance(o, BaseVehicle)]
+        pos = np.array([v.position for v in vehicles], dtype=float).reshape(-1, 2)
+        vel = np.array([v.velocity for v in vehicles], dtype=float).reshape(-1, 2)
+        head = np.array([v.heading_theta for v in vehicles], dtype=float)
+        return vehicles, pos, vel, head
+
+    def _features(self, obs: dict, new: np.ndarray) -> dict[str, Any]:
+        N, K, O = self.n_slots, self.K, self.O
+        net = self.env.current_map.road_network
+        vehicles, pos, vel, head = self._scene_vehicles()
+        index_of = {id(v): i for i, v in enumerate(vehicles)}
+        obs_dim = self.obs_dim = len(next(iter(obs.values()))) if obs else self.obs_dim
+        out = {
+            "obs": np.zeros((N, obs_dim), np.float32), "alive": np.zeros(N, bool), "new": new,
+            "x": np.zeros((N, 5)), "lane": np.zeros((N, 4)), "edges": np.zeros((N, 2)),
+            "position": np.zeros((N, 2)), "heading": np.zeros(N), "speed": np.zeros(N),
+            "others": np.zeros((N, K, 6)), "others_mask": np.zeros((N, K), bool),
+            "obstacles": np.zeros((N, O, 6)), "obstacles_mask": np.zeros((N, O), bool),
+            "clearance_vehicles": np.full(N, np.inf), "clearance_road": np.full(N, np.inf),
+            "clearance_obstacles": np.full(N, np.inf), "odometer": self.odometer.copy(),
+        }
+        slots = [(s, aid, self.env.agents[aid]) for s, aid in enumerate(self.vehicle_in)
+                 if aid is not None and aid in self.env.agents]
+        if not slots:
+            return out
+        idx = np.array([s for s, _, _ in slots])
+        frames = np.zeros((len(slots), 8))
+        for r, (s, aid, veh) in enumerate(slots):
+            lane = veh.lane
+            frames[r] = frenet.lane_frame(lane)
+            p, lat = lane.local_coordinates(veh.position)
+            psi = frenet.wrap_angle(veh.heading_theta - lane.heading_theta_at(p))
+            out["x"][s, :4] = (p, -lat, psi, self._speed(veh))
+            start, end, lane_idx = veh.lane_index
+            lanes = net.graph[start][end] if start in net.graph and end in net.graph[start] else [lane]
+            out["lane"][s] = (lane_idx, len(lanes), lane.width, hash((start, end)) % 1_000_003)
+            out["edges"][s] = self._edges(lane, lanes, veh.position)
+            if aid in obs:
+                out["obs"][s] = obs[aid]
+            out["alive"][s] = True
+        out["x"][idx, 4] = frenet.curvature(frames)
+        ego = pos[[index_of[id(v)] for _, _, v in slots]]
+        out["position"][idx], out["heading"][idx] = ego, head[[index_of[id(v)] for _, _, v in slots]]
+        out["speed"][idx] = out["x"][idx, 3]
+        x = out["x"][idx]
+        # road margin of the body: lateral half-extent of the rotated rectangle
+        half = 0.5 * (VEHICLE_WIDTH * np.abs(np.cos(x[:, 2])) + VEHICLE_LENGTH * np.abs(np.sin(x[:, 2])))
+        out["clearance_road"][idx] = np.minimum(out["edges"][idx, 1] - x[:, 1], x[:, 1] - out["edges"][idx, 0]) - half
+        # neighbouring vehicles
+        self_index = np.array([index_of[id(v)] for _, _, v in slots])
+        dist = np.linalg.norm(ego[:, None] - pos[None], axis=-1)  # [n, M]
+        dist[np.arange(len(slots)), self_index] = np.inf
+        self._fill_objects(out, "others", "clearance_vehicles", idx, frames, x, ego, out["heading"][idx], dist,
+                           pos, vel, head, np.full(len(pos), VEHICLE_LENGTH), np.full(len(pos), VEHICLE_WIDTH))
+        if len(self.booths):
+            b = self.booths
+            bd = np.linalg.norm(ego[:, None] - b[None, :, :2], axis=-1)
+            self._fill_objects(out, "obstacles", "clearance_obstacles", idx, frames, x, ego, out["heading"][idx], bd,
+                               b[:, :2], np.zeros_like(b[:, :2]), b[:, 2], b[:, 3], b[:, 4])
+        return out
+
+    def _fill_objects(self, out, key, clear_key, idx, frames, x, ego, ego_head, dist, pos, vel, head, length, width):
+        """Nearest objects within the sensing radius into ``out[key]`` (+ mask), and the true
+        rectangle clearance to the nearest ones into ``out[clear_key]``."""
+        cap = out[key].shape[1]
+        if dist.shape[1] == 0 or cap == 0:
+            return
+        k = min(cap, dist.shape[1])
+        order = np.argsort(dist, axis=1)[:, :k]  # [n, k]
+        near = np.take_along_axis(dist, order, 1)
+        mask = near <= self.sensing_radius
+        dp, d, pd, dd = frenet.relative_frenet(frames, ego, pos[order], vel[order])
+        feats = np.stack([x[:, :1] + dp, d, pd, dd, 0.5 * length[order], 0.5 * width[order]], -1)
+        out[key][idx, :k] = np.where(mask[..., None], feats, 0.0)
+        out[key + "_mask"][idx, :k] = mask
+        sep = frenet.rect_separation(ego[:, None], ego_head[:, None], VEHICLE_LENGTH, VEHICLE_WIDTH,
+                                     pos[order], head[order], length[order], width[order])
+        sep = np.where(near < VEHICLE_LENGTH + length[order] + 1.0, sep, near)  # far ones: centre distance bounds it
+        out[clear_key][idx] = sep.min(1)
+
+    @staticmethod
+    def _edges(lane, lanes, position) -> tuple[float, float]:
+        """``(d_lo, d_hi)``: right and left edges of the road's drivable lanes, as lateral
+        offsets (left-positive) in ``lane``'s frame at the vehicle's position."""
+        def offset(other, side):  # side +1 left edge, −1 right edge
+            long_o, _ = other.local_coordinates(position)
+            point = other.position(long_o, -side * other.width_at(long_o) / 2)  # MetaDrive lateral: right-positive
+            return -lane.local_coordinates(point)[1]
+
+        return offset(lanes[-1], -1), offset(lanes[0], +1)

@@ -1,0 +1,79 @@
+"""The five driving skills of the MetaDrive suite (paper appendix "Skills description").
+
+Every skill's target, fixed at initiation, is ``[v_des, lane, odometer_end]``: the desired
+speed [m/s] (velocity CLF, eq. ``vclf``), the index of the lane to drive in (its centre is the
+heading CLF's lateral target, eq. ``vpsi``) and, for cruising, the odometer reading [m] at
+which it ends. With ``v₀`` the speed and ``ℓ₀`` the lane at initiation:
+
+- cruise:      ``v_des = v₀`` (keep the speed), lane ``ℓ₀``, ends after ``cruise_distance`` m
+  (the paper writes ``v_des = 0`` for a *change* of zero: it keeps the speed);
+- accelerate:  ``v_des = min(v₀ + Δv, v_max)``, ends when ``v ≥ v_des − tol``;
+- yield:       ``v_des = max(v₀ − Δv, 0)``, ends when ``v ≤ v_des + tol``;
+- left / right lane change: lane ``ℓ₀ ∓ 1`` (lane 0 is the leftmost), ``v_des = v₀``; ends
+  when the vehicle is in the target lane within ``lane_tolerance`` of its centre; only
+  available when that lane exists (the mask).
+
+Every skill also ends after ``t_max`` steps, and when the slot's vehicle changes (respawn).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .base import Skill, SkillSet
+
+
+@dataclass
+class DrivingSkillConfig:
+    """Driving skill parameters (speeds in m/s, distances in m, durations in env steps of 0.1 s).
+
+    Attributes:
+        delta_v: speed change ``dv`` of accelerate / yield.
+        v_max: speed cap of accelerate (MetaDrive's vehicles top out at 80 km/h ≈ 22 m/s).
+        cruise_distance: distance a cruise lasts.
+        tolerance: speed tolerance of the termination sets.
+        lane_tolerance: lateral tolerance of a finished lane change.
+        t_max: timeout of every skill.
+    """
+
+    delta_v: float = 3.0
+    v_max: float = 16.0
+    cruise_distance: float = 15.0
+    tolerance: float = 0.5
+    lane_tolerance: float = 0.5
+    t_max: int = 30
+
+
+def driving_skills(config: DrivingSkillConfig | None = None) -> SkillSet:
+    """The skill set of every MetaDrive env (its CLF targets feed ``speed`` and ``heading``)."""
+    c = config or DrivingSkillConfig()
+
+    def target(v_des, lane_shift, distance):
+        def fn(env):
+            v, lane, odo = env.speed(), env.lane_index().to(env.dtype), env.odometer()
+            return torch.stack([v_des(v).clamp(0.0, c.v_max), lane + lane_shift, odo + distance], -1)
+        return fn
+
+    keep = target(lambda v: v.clamp(min=0.0), 0.0, c.cruise_distance)
+    faster = target(lambda v: v.clamp(min=0.0) + c.delta_v, 0.0, 0.0)
+    slower = target(lambda v: v - c.delta_v, 0.0, 0.0)
+    left, right = target(lambda v: v.clamp(min=0.0), -1.0, 0.0), target(lambda v: v.clamp(min=0.0), 1.0, 0.0)
+
+    def lane_reached(env, tgt):
+        in_lane = env.lane_index().to(env.dtype) == tgt[..., 1]
+        return in_lane & (env.states[..., 1].abs() <= c.lane_tolerance)
+
+    always = lambda env: env.alive  # noqa: E731
+    skills = [
+        Skill("cruise", always, keep, lambda env, t: env.odometer() >= t[..., 2]),
+        Skill("accelerate", lambda env: env.alive & (env.speed() < c.v_max - c.tolerance), faster,
+              lambda env, t: env.speed() >= t[..., 0] - c.tolerance),
+        Skill("yield", lambda env: env.alive & (env.speed() > c.tolerance), slower,
+              lambda env, t: env.speed() <= t[..., 0] + c.tolerance),
+        Skill("left_lane_change", lambda env: env.alive & (env.lane_index() > 0), left, lane_reached),
+        Skill("right_lane_change", lambda env: env.alive & (env.lane_index() < env.lane_count() - 1), right,
+              lane_reached),
+    ]
+    return SkillSet(skills, "drive", c.t_max)
