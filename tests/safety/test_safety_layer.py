@@ -314,7 +314,7 @@ def test_closed_form_frenet_rows_equal_autodiff():
     _analytic_vs_autodiff(frenet_ellipse_distance("vehicles", 2.26, 0.93, learn_shape=True), x, y, dyn, (3, 4, 5),
                           other=UnicycleBicycle())
     edges = torch.stack([-3 - u(3, 4), 3 + u(3, 4)], -1)
-    _analytic_vs_autodiff(corridor("road", 1), x[:, :, 0], edges, dyn, (3, 4, 1), other=UnicycleBicycle())
+    _analytic_vs_autodiff(corridor("road", 1), x[:, :, 0], edges, dyn, (3, 4, 1), other=False)
     target = u(3, 4, 5, 1)
     for clf in (state_tracking("speed", (3,)), lateral_heading_tracking("heading")):
         closed = clf_rows(clf.fn, x, target, dyn, lambda v: 2 * v, clf.grad)
