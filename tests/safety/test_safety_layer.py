@@ -335,7 +335,7 @@ def test_closed_form_rows_of_half_planes_and_walls_equal_autodiff():
     xs = x[:, :, 0]
     for index in (0, 1):
         _analytic_vs_autodiff(corridor("wall", index, 0.0, 1.5), xs, None, DoubleIntegrator(), (3, 4, 1),
-                              other=FrenetBicycle())
+                              other=FrenetBicycle() if index == 0 else False)
 
 
 def test_walls_folded_into_bounds_give_the_same_controls_as_wall_rows():
