@@ -76,10 +76,31 @@ def _parse_env_args(pairs: list[str] | None) -> dict:
 
 
 def _cmd_bench_env(args) -> int:
-    from .benchmarks.env import run_env_benchmark
+    from .benchmarks.env import run_env_benchmark, run_metadrive_benchmark
+    from .envs import get_env_entry
 
-    run_env_benchmark(args.env, batches=args.batches, modes=args.modes, n_steps=args.steps, json_path=args.json,
+    if get_env_entry(args.env).suite == "metadrive":
+        run_metadrive_benchmark(args.env, processes=args.processes, modes=args.modes, n_steps=args.steps or 100,
+                                json_path=args.json, env_args=_parse_env_args(args.env_arg))
+        return 0
+    run_env_benchmark(args.env, batches=args.batches, modes=args.modes, n_steps=args.steps or 20, json_path=args.json,
                       env_args=_parse_env_args(args.env_arg), repeats=args.repeats)
+    return 0
+
+
+#: metrics summed over episodes (no ± std)
+_TOTALS = ("violations", "violations_when_feasible", "spawned", "crashes_infeasible_qp", "crashes_spawn",
+           "crashes_model_mismatch")
+
+
+def _cmd_metadrive_setup(args) -> int:
+    from .envs.metadrive.assets import MetaDriveMissingError, prepare_assets
+
+    try:
+        prepare_assets(download=not args.no_download, timeout_s=args.timeout)
+    except MetaDriveMissingError as err:
+        print(f"hmarl: error: {err}", file=sys.stderr)
+        return 2
     return 0
 
 
@@ -91,16 +112,19 @@ def _cmd_rollout(args) -> int:
 
     keep = bool(args.trajectories or args.gif or args.picture)
     result = run_episodes(args.env, policy=args.policy, episodes=args.episodes, seed=args.seed,
-                          env_args=_parse_env_args(args.env_arg), batch=args.batch, keep_trajectories=keep)
+                          env_args=_parse_env_args(args.env_arg), batch=args.batch, keep_trajectories=keep,
+                          video=bool(args.gif))
     m = result.metrics
-    keys = ["safety_rate", "safety_rate_exact", "success_rate", "success_rate_exact", "reward", "min_barrier",
-            "violations", "violations_when_feasible", "qp_infeasible_rate", "qp_relaxed_rate",
-            "qp_fallback_rate", "mean_slack", "qp_solve_ms", "sps", "agent_sps"]
+    task = (["success_rate", "crash_rate", "out_of_road_rate", "timeout_rate", "success_weighted_time",
+             "success_weighted_energy", "spawned", "crashes_infeasible_qp", "crashes_spawn", "crashes_model_mismatch"]
+            if "crash_rate" in m else
+            ["safety_rate", "safety_rate_exact", "success_rate", "success_rate_exact", "reward"])
+    keys = task + ["min_barrier", "violations", "violations_when_feasible", "qp_infeasible_rate", "qp_relaxed_rate",
+                   "qp_fallback_rate", "mean_slack", "qp_solve_ms", "sps", "agent_sps"]
     print(f"{args.env}, {args.episodes} episodes, policy {args.policy}, seed {args.seed}")
     for k in keys:
         std = result.std.get(k)
-        print(f"  {k:<26} {m[k]:>12.4f}" + (f" ± {std:.4f}" if std is not None and k not in
-                                               ("violations", "violations_when_feasible") else ""))
+        print(f"  {k:<26} {m[k]:>12.4f}" + (f" ± {std:.4f}" if std is not None and k not in _TOTALS else ""))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(result.to_json(), indent=2))
@@ -164,7 +188,13 @@ def _write_media(result, args) -> None:
         from .report.render import render_episode_gif, trajectory_picture
 
         if args.gif:
-            render_episode_gif(result.trajectories, args.gif, episode=0)
+            frames = result.trajectories.get("frames")
+            if frames is not None and len(frames):  # the simulator's own renderer (MetaDrive top-down)
+                from .report.render import save_frames
+
+                save_frames(frames, args.gif)
+            else:
+                render_episode_gif(result.trajectories, args.gif, episode=0)
             print(f"wrote {args.gif}")
         if args.picture:
             trajectory_picture(result.trajectories, args.picture, episode=0)
@@ -251,10 +281,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", help="write the records to this JSON file")
     p.add_argument("--batches", type=int, nargs="+", default=[1, 64, 1024], help="batch sizes")
     p.add_argument("--modes", nargs="+", default=["raw", "safety"], choices=["raw", "safety"])
-    p.add_argument("--steps", type=int, default=20, help="timed steps per block")
+    p.add_argument("--steps", type=int, help="timed steps per block (default 20; MetaDrive: 100)")
+    p.add_argument("--processes", type=int, nargs="+", default=[1, 2],
+                   help="MetaDrive only: worker processes (one env each) to measure")
     p.add_argument("--repeats", type=int, default=3, help="timed blocks per configuration (the best is kept)")
     p.add_argument("--env-arg", action="append", metavar="KEY=VALUE", help="env argument (repeatable)")
     p.set_defaults(fn=_cmd_bench_env)
+
+    p = sub.add_parser("metadrive-setup", help="prepare MetaDrive: its real assets, or else the physics-only mode")
+    p.add_argument("--no-download", action="store_true", help="do not try to download; prepare physics-only mode")
+    p.add_argument("--timeout", type=float, default=20.0, help="network timeout of the download [s]")
+    p.set_defaults(fn=_cmd_metadrive_setup)
 
     p = sub.add_parser("rollout", help="episodes without learning: metrics, trajectories, pictures")
     p.add_argument("--env", required=True, help="registered env name")

@@ -87,3 +87,97 @@ def run_env_benchmark(env_name: str, batches=(1, 64, 1024), modes=("raw", "safet
         Path(json_path).write_text(json.dumps(result, indent=2))
         print(f"wrote {json_path}")
     return result
+
+
+def bench_metadrive(env_name: str, processes: int, mode: str, n_steps: int = 100, warmup: int = 10, seed: int = 0,
+                    env_args: dict | None = None) -> dict:
+    """One record of a MetaDrive env with ``processes`` worker processes (one env each).
+
+    *raw*: MetaDrive's own ``step`` with a constant action for every vehicle, in the workers,
+    nothing else. *safety*: our whole step (adapter, features, skills, the CBF-QP layer). The
+    safety record also splits its time: ``metadrive_share`` is the fraction spent inside
+    MetaDrive's ``step`` on the same steps, so ``overhead = 1 / metadrive_share − 1`` is the
+    extra time per env step measured side by side, independent of traffic differences."""
+    env_args = dict(env_args or {})
+    if mode == "raw":
+        env = make_env(env_name, num_envs=processes, seed=seed, **env_args)
+        pool, N = env.pool, env.n_agents
+        action = [((torch.tensor([0.0, 0.3]).expand(N, 2).numpy().copy()),)] * processes
+        dt = _time_steps(lambda: pool.call("raw_step", action), n_steps, warmup, 1)
+        env.close()
+        return {"env": env_name, "processes": processes, "n_agents": N, "mode": mode,
+                "env_steps_per_s": processes / dt, "agent_steps_per_s": processes * N / dt}
+    if mode != "safety":
+        raise ValueError(f"mode must be 'raw' or 'safety', got {mode!r}")
+    env = make_env(env_name, num_envs=processes, seed=seed, **env_args)
+    gen = torch.Generator().manual_seed(seed)
+    skills, layer = env.make_skills(), env.make_safety_layer()
+    policy = UniformSkillPolicy(layer.spec.default(env.dtype), gen)
+    state = {"obs": env.observation(), "ended": torch.ones(processes, env.n_agents, dtype=torch.bool),
+             "metadrive_s": 0.0, "layer_s": 0.0}
+
+    def step():
+        skills.start(env, policy.select_skills(state["obs"], skills.availability(env)), state["ended"])
+        start = time.perf_counter()
+        u, _ = layer(env.safety_inputs(skills.clf_targets()), policy.qp_parameters(state["obs"], skills))
+        state["layer_s"] += time.perf_counter() - start
+        res = env.step(u)
+        state["metadrive_s"] += max(d["timing"]["metadrive_s"] for d in env._data)
+        state["obs"], state["ended"] = res.obs, skills.advance(env) | env.respawned
+        if bool(res.done.any()):
+            env.reset(env_mask=res.done)
+            state["ended"][res.done] = True
+
+    with torch.no_grad():
+        for _ in range(warmup):
+            step()
+        state["metadrive_s"] = state["layer_s"] = 0.0
+        start = time.perf_counter()
+        for _ in range(n_steps):
+            step()
+        total = time.perf_counter() - start
+    env.close()
+    share = state["metadrive_s"] / total
+    return {"env": env_name, "processes": processes, "n_agents": env.n_agents, "mode": mode,
+            "env_steps_per_s": processes * n_steps / total,
+            "agent_steps_per_s": processes * env.n_agents * n_steps / total,
+            "metadrive_share": share, "overhead": 1.0 / share - 1.0, "layer_ms": 1000 * state["layer_s"] / n_steps}
+
+
+def run_metadrive_benchmark(env_name: str, processes=(1, 2), modes=("raw", "safety"), n_steps: int = 100,
+                            json_path: str | None = None, env_args: dict | None = None) -> dict:
+    """Raw MetaDrive vs adapter + safety layer, with 1 and 2 processes, side by side in one run;
+    prints the ratios the issue's targets are stated in and optionally writes JSON."""
+    records = []
+    print(f"{'env':<26} {'proc':>4} {'agents':>6} {'mode':>7} {'env steps/s':>12} {'agent-steps/s':>14} "
+          f"{'overhead':>9}")
+    for mode in modes:
+        for p in processes:
+            rec = bench_metadrive(env_name, p, mode, n_steps=n_steps, env_args=env_args)
+            records.append(rec)
+            over = f"{rec['overhead']:>8.1%}" if "overhead" in rec else ""
+            print(f"{env_name:<26} {p:>4} {rec['n_agents']:>6} {mode:>7} {rec['env_steps_per_s']:>12.1f} "
+                  f"{rec['agent_steps_per_s']:>14.0f} {over:>9}")
+    by = {(r["mode"], r["processes"]): r["env_steps_per_s"] for r in records}
+    ratios = {}
+    for mode in modes:
+        if (mode, 1) in by and (mode, 2) in by:
+            ratios[f"{mode}_speedup_2_processes"] = by[(mode, 2)] / by[(mode, 1)]
+    for p in processes:
+        if ("raw", p) in by and ("safety", p) in by:
+            ratios[f"raw_over_safety_sps_{p}_processes"] = by[("raw", p)] / by[("safety", p)]
+    for key, value in ratios.items():
+        print(f"  {key:<40} {value:.2f}")
+    from ..envs.metadrive.assets import asset_mode, metadrive_version
+
+    result = {"records": records, "ratios": ratios,
+              "timing": f"{n_steps} steps after 10 warm-up steps; overhead = time per step outside MetaDrive's "
+                        "step / time inside it, on the same steps",
+              "machine": {"platform": platform.platform(), "processor": platform.processor(),
+                          "torch": torch.__version__, "metadrive": metadrive_version(),
+                          "metadrive_assets": asset_mode(), "threads": torch.get_num_threads()}}
+    if json_path:
+        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
+        Path(json_path).write_text(json.dumps(result, indent=2))
+        print(f"wrote {json_path}")
+    return result

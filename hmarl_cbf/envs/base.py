@@ -133,6 +133,31 @@ class BatchedMultiAgentEnv(ABC):
         """``[B, N]`` bool: which agent slots hold an agent (all, for fixed-size envs)."""
         return torch.ones(self.num_envs, self.n_agents, dtype=torch.bool, device=self.device)
 
+    @property
+    def respawned(self) -> torch.Tensor:
+        """``[B, N]`` bool: the slot got a new agent on the last step or reset (its skill must
+        restart); never, for fixed-size envs."""
+        flags = getattr(self, "_respawned", None)
+        if flags is None:
+            return torch.zeros(self.num_envs, self.n_agents, dtype=torch.bool, device=self.device)
+        return flags
+
+    def make_recorder(self):
+        """The metrics recorder of this env's suite (:mod:`hmarl_cbf.metrics`)."""
+        raise NotImplementedError
+
+    def trajectory_frame(self) -> dict[str, torch.Tensor]:
+        """Per-step tensors ``[B, N, ...]`` kept by rollouts with trajectories (positions, headings)."""
+        raise NotImplementedError
+
+    def trajectory_static(self) -> dict[str, Any]:
+        """Per-episode data kept with trajectories (goals, obstacles, map, sizes)."""
+        return {}
+
+    def close(self) -> None:
+        """Release worker processes or simulators (nothing for native envs)."""
+        return None
+
     def check_action(self, action: torch.Tensor) -> torch.Tensor:
         shape = (self.num_envs, self.n_agents, self.action_dim)
         if tuple(action.shape) != shape:

@@ -26,16 +26,18 @@ class SafetyDiagnostics:
         self.states = z()
         self._N = N
 
-    def record_qp(self, info: SafetyInfo) -> None:
-        """One safety-layer call (one env step of every env)."""
-        self.agent_steps += info.infeasible.shape[1]
-        self.infeasible += info.infeasible.sum(1)
-        self.relaxed += info.relaxed.sum(1)
-        self.fallback += info.fallback.sum(1)
-        self.relaxation_sum += info.relaxation.sum(1).double()
+    def record_qp(self, info: SafetyInfo, alive: torch.Tensor | None = None) -> None:
+        """One safety-layer call (one env step of every env); ``alive [B, N]``: the slots that
+        hold an agent (default: all)."""
+        m = torch.ones_like(info.infeasible) if alive is None else alive.to(info.infeasible.device)
+        self.agent_steps += m.sum(1)
+        self.infeasible += (info.infeasible & m).sum(1)
+        self.relaxed += (info.relaxed & m).sum(1)
+        self.fallback += (info.fallback & m).sum(1)
+        self.relaxation_sum += (info.relaxation * m).sum(1).double()
         if info.clf_slack.numel():
-            self.slack_sum += info.clf_slack.abs().sum((1, 2)).double()
-            self.slack_count += info.clf_slack[0].numel()
+            self.slack_sum += (info.clf_slack.abs() * m.unsqueeze(-1)).sum((1, 2)).double()
+            self.slack_count += m.sum(1) * info.clf_slack.shape[-1]
         self.solve_ms.append(info.solve_ms)
 
     def record_state(self, clearances: dict[str, torch.Tensor], covered: torch.Tensor | None) -> None:

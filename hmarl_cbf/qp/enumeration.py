@@ -6,7 +6,9 @@ of size ``0..n`` of the ``M`` stacked rows) the reduced system ``P_SS λ_S = r_S
 ``P = Ḡ H⁻¹ Ḡᵀ``, ``r = Ḡ a₀ − h̄`` and ``a₀ = −H⁻¹F``, gives its multipliers, its point
 ``a = a₀ − H⁻¹ G_Sᵀ λ_S`` and its cost ``½F·a₀ + ½ λ_S·r_S``.
 
-1. *Screens* (float32): first the empty set and the single rows, accepted when their KKT
+1. *Screens*: small batches (one env's agents) check every candidate at once in one padded
+   batched solve (:func:`_dense_choice`, float64); larger ones screen in float32: first the
+   empty set and the single rows, accepted when their KKT
    point is primal and dual feasible (most CBF-QPs: few rows bind); for the rest, by weak
    duality every dual-feasible candidate (``λ_S ≥ 0``) costs at most the optimum and the
    optimal set is one of them, so the dual-feasible candidate of largest cost is the answer —
@@ -33,6 +35,12 @@ from .status import QPStatus
 SINGULAR_PIVOT = 1e-12
 #: Largest number of elements of one [chunk, candidates, rows] work tensor.
 MAX_WORK_ELEMENTS = 1 << 24
+#: Batches with at most this many (problem, candidate) pairs take the one-shot dense screen
+#: (:func:`_dense_choice`): every candidate of every size in one padded batched solve — few
+#: tensor operations, which is what small batches (one env's agents per step) are bound by.
+DENSE_MAX_PAIRS = 1 << 16
+#: ... for at most this many variables (its factorisation is unrolled over the entries).
+DENSE_MAX_VARIABLES = 6
 
 
 def n_candidates(n_rows: int, n: int) -> int:
@@ -336,6 +344,74 @@ def _any_feasible_chunk(H, F, G, h, tol, supports=None):
     return found
 
 
+@lru_cache(maxsize=64)
+def _padded_subsets_cpu(supports: tuple[int, ...], n: int) -> torch.Tensor:
+    """Every structurally nonsingular subset of size ``1..n`` of the rows, padded to ``n``
+    with the index ``M`` (a dummy row): ``[C, n]`` long."""
+    M = len(supports)
+    parts = [torch.full((1, n), M, dtype=torch.long)]  # the empty set
+    for k in range(1, min(n, M) + 1):
+        sub = _subsets_cpu(M, k) if k == 1 else _structural_subsets_cpu(supports, k)
+        parts.append(torch.cat([sub, torch.full((sub.shape[0], n - k), M, dtype=torch.long)], 1))
+    return torch.cat(parts)
+
+
+def _unrolled_cholesky_solve(A: torch.Tensor, b: torch.Tensor):
+    """``A x = b`` for SPD ``A [..., n, n]`` with unit diagonal (pre-scaled), by a Cholesky
+    factorisation unrolled over the ``n ≤ 6`` entries (elementwise ops on the whole batch:
+    much cheaper than batched LAPACK on thousands of tiny matrices). Returns ``(x, ok)``;
+    ``ok`` False where a pivot falls below :data:`SINGULAR_PIVOT`."""
+    n = A.shape[-1]
+    L = [[None] * n for _ in range(n)]
+    ok = torch.ones(A.shape[:-2], dtype=torch.bool, device=A.device)
+    one = torch.ones_like(A[..., 0, 0])
+    for j in range(n):
+        d = A[..., j, j] - sum((L[j][k] * L[j][k] for k in range(j)), torch.zeros_like(one))
+        good = d > SINGULAR_PIVOT
+        ok = ok & good
+        L[j][j] = torch.where(good, d, one).sqrt()
+        for i in range(j + 1, n):
+            L[i][j] = (A[..., i, j] - sum((L[i][k] * L[j][k] for k in range(j)), torch.zeros_like(one))) / L[j][j]
+    y = []
+    for i in range(n):  # L y = b
+        y.append((b[..., i] - sum((L[i][k] * y[k] for k in range(i)), torch.zeros_like(one))) / L[i][i])
+    x = [None] * n
+    for i in reversed(range(n)):  # Lᵀ x = y
+        x[i] = (y[i] - sum((L[k][i] * x[k] for k in range(i + 1, n)), torch.zeros_like(one))) / L[i][i]
+    return torch.stack(x, -1), ok
+
+
+def _dense_choice(H, F, G, h, tol, supports):
+    """One-shot screen over every candidate: ``(idx [B, n] (−1 padded), found [B], feasible [B])``.
+
+    All ``C`` candidates of every size are padded to ``n`` rows (padding rows: identity, zero
+    right-hand side, so their multipliers are 0) and solved in one batched call; a candidate
+    is the answer when it is nonsingular, primal and dual feasible. ``feasible`` is False
+    when no candidate point is primal feasible (then the problem is infeasible)."""
+    B, M, n = G.shape
+    S = _padded_subsets_cpu(supports, n).to(G.device)  # [C, n]
+    real = S < M
+    a0, W, P, r, _ = _factor(H, F, G, h)
+    Pp = torch.nn.functional.pad(P, (0, 1, 0, 1))
+    P_SS = Pp[:, S.unsqueeze(-1), S.unsqueeze(-2)]  # [B, C, n, n]
+    both = real.unsqueeze(-1) & real.unsqueeze(-2)
+    eye = torch.eye(n, dtype=P.dtype, device=P.device)
+    P_SS = torch.where(both, P_SS, eye)
+    r_S = torch.where(real, torch.nn.functional.pad(r, (0, 1))[:, S], 0.0)  # [B, C, n]
+    diag = P_SS.diagonal(dim1=-2, dim2=-1)
+    scale = diag.clamp(min=torch.finfo(P.dtype).tiny ** 0.5).rsqrt()
+    y, ok = _unrolled_cholesky_solve(P_SS * scale.unsqueeze(-1) * scale.unsqueeze(-2), r_S * scale)
+    lam = y * scale  # [B, C, n]
+    Wp = torch.nn.functional.pad(W, (0, 0, 0, 1))  # a zero row for the padding index
+    a = a0.unsqueeze(1) - (lam.unsqueeze(-1) * Wp[:, S]).sum(-2)  # [B, C, n]
+    Gt_scaled, h_scaled, _ = _scaled_rows(G, h, a0, r, tol)
+    primal = ok & (torch.baddbmm(-h_scaled, a, Gt_scaled).amax(-1) <= tol)
+    valid = primal & dual_feasible(lam, tol)
+    pick = valid.to(torch.int8).argmax(-1)  # first valid candidate
+    idx = torch.where(real[pick], S[pick], -1)
+    return idx, valid.any(-1), primal.any(-1)
+
+
 def _chunked(fn, H, F, G, h, tol, per_problem: int, supports):
     B = G.shape[0]
     if B == 0:
@@ -361,15 +437,24 @@ def solve_enumeration(H, F, G, h, tol: float = 1e-9):
     B, M, n = G.shape
     supports = row_supports(G)
     C = n_structural_candidates(supports, n)
-    choice = torch.cat(_chunked(_small_sets_chunk, H, F, G, h, tol, M * M + M * n, supports))
-    rest = (choice[:, 0] < 0).nonzero().squeeze(-1)
-    if rest.numel():
-        choice[rest] = torch.cat(_chunked(_dual_chunk, H[rest], F[rest], G[rest], h[rest], tol, C * n * n, supports))
-    idx = _to_rows(choice, M, n, G.device, supports)
+    status = torch.full((B,), QPStatus.OPTIMAL, dtype=torch.int8, device=G.device)
+    proven_infeasible = None
+    if B * C <= DENSE_MAX_PAIRS and n <= DENSE_MAX_VARIABLES:
+        idx, _, any_primal = _dense_choice(H, F, G, h, tol, supports)
+        proven_infeasible = ~any_primal
+    else:
+        choice = torch.cat(_chunked(_small_sets_chunk, H, F, G, h, tol, M * M + M * n, supports))
+        rest = (choice[:, 0] < 0).nonzero().squeeze(-1)
+        if rest.numel():
+            choice[rest] = torch.cat(_chunked(_dual_chunk, H[rest], F[rest], G[rest], h[rest], tol, C * n * n,
+                                              supports))
+        idx = _to_rows(choice, M, n, G.device, supports)
     x, lam, ok = solve_active_set(H, F, G, h, idx, idx >= 0)
     viol = ((G @ x.unsqueeze(-1)).squeeze(-1) - h) / row_scale(G, h, x)
     good = ok & (viol <= tol).all(-1) & dual_feasible(lam, tol)
-    status = torch.full((B,), QPStatus.OPTIMAL, dtype=torch.int8, device=G.device)
+    if proven_infeasible is not None:
+        status = torch.where(proven_infeasible & ~good, torch.full_like(status, QPStatus.INFEASIBLE), status)
+        good = good | proven_infeasible
     if good.all():
         return idx, status, x, lam, ok
     rest = (~good).nonzero().squeeze(-1)

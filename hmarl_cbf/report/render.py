@@ -1,7 +1,10 @@
-"""Pictures and videos of LiDAR-suite episodes (matplotlib, no display needed).
+"""Pictures and videos of episodes (matplotlib, no display needed).
 
 Everything draws from a trajectory dict (:mod:`hmarl_cbf.report.trajectories`); use
-:func:`env_snapshot` to draw one env of a live batch.
+:func:`env_snapshot` to draw one env of a live LiDAR batch. Driving-suite trajectories
+(they hold ``lane_polylines``) are drawn over the map's lane edges, vehicles as rectangles;
+their videos prefer MetaDrive's own top-down frames when the rollout recorded them
+(:func:`save_frames`).
 """
 
 from __future__ import annotations
@@ -45,6 +48,27 @@ def env_snapshot(env, index: int = 0) -> dict[str, np.ndarray]:
     }
 
 
+def _driving_scene(ax, traj):
+    lanes = traj["lane_polylines"]
+    ax.plot(lanes[:, 0], lanes[:, 1], color="0.6", lw=0.6)
+    lo, hi = np.nanmin(lanes, 0), np.nanmax(lanes, 0)
+    pad = 5.0
+    ax.set_xlim(lo[0] - pad, hi[0] + pad)
+    ax.set_ylim(lo[1] - pad, hi[1] + pad)
+    ax.set_aspect("equal")
+    ax.set_xticks([])
+    ax.set_yticks([])
+    return agent_colors(traj["positions"].shape[2])
+
+
+def _vehicle(ax, pos, heading, traj, **kw):
+    from ..envs.metadrive.frenet import rect_corners
+
+    poly = rect_corners(np.asarray(pos), np.asarray(heading), float(traj["vehicle_length"]),
+                        float(traj["vehicle_width"]))
+    return ax.add_patch(Polygon(poly, closed=True, **kw))
+
+
 def _scene(ax, traj, episode: int):
     import torch
 
@@ -68,7 +92,16 @@ def _scene(ax, traj, episode: int):
 
 def render_frame(ax, traj, episode: int = 0, t: int = 0):
     """Draw step ``t`` of an episode: obstacles, goals (dashed), agents (discs with heading;
-    a red edge marks an agent whose QP was infeasible at that step)."""
+    a red edge marks an agent whose QP was infeasible at that step). Driving trajectories:
+    lane edges and the alive vehicles."""
+    if "lane_polylines" in traj:
+        colors = _driving_scene(ax, traj)
+        alive, feasible = traj["alive"][episode, t], traj["qp_feasible"][episode, t]
+        artists = [_vehicle(ax, traj["positions"][episode, t, i], traj["headings"][episode, t, i], traj, color=c,
+                            ec="red" if not feasible[i] else "k", lw=1.0)
+                   for i, c in enumerate(colors) if alive[i]]
+        ax.set_title(f"t = {t}")
+        return artists
     colors, r = _scene(ax, traj, episode)
     pos, head = traj["positions"][episode, t], traj["headings"][episode, t]
     feasible = traj["qp_feasible"][episode, t]
@@ -104,6 +137,9 @@ def trajectory_picture(traj, path: str | Path, episode: int = 0, t: int | None =
     the last) in its own hue, fading from light (earlier) to dark (later)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    if "lane_polylines" in traj:
+        _driving_trails(traj, path, episode, t, history, dpi)
+        return
     pos = np.concatenate([traj["positions"][episode], traj["final_positions"][episode][None]], 0)
     t = pos.shape[0] - 1 if t is None else t
     fig, ax = plt.subplots(figsize=(5, 5), dpi=dpi)
@@ -117,4 +153,47 @@ def trajectory_picture(traj, path: str | Path, episode: int = 0, t: int | None =
             ax.add_patch(Circle(pos[k, i], r, color=shade, lw=0))
     ax.set_title(f"last {len(steps)} positions up to t = {t}")
     fig.savefig(path, bbox_inches="tight")
+    plt.close(fig)
+
+
+def _driving_trails(traj, path: Path, episode: int, t: int | None, history: int, dpi: int) -> None:
+    """Fading trails of the vehicles alive at ``t`` over the lane edges (a slot that got a new
+    vehicle is drawn from its spawn on)."""
+    pos, head, alive = traj["positions"][episode], traj["headings"][episode], traj["alive"][episode]
+    t = pos.shape[0] - 1 if t is None else t
+    fig, ax = plt.subplots(figsize=(6, 6), dpi=dpi)
+    colors = _driving_scene(ax, traj)
+    steps = list(range(max(0, t - history + 1), t + 1))
+    for i, c in enumerate(colors):
+        if not alive[t, i]:
+            continue
+        h, _, s = colorsys.rgb_to_hls(*c)
+        for j, k in enumerate(steps):
+            if not alive[k, i] or np.linalg.norm(pos[k, i] - pos[t, i]) > 2 * history:  # another vehicle
+                continue
+            w = (j + 1) / len(steps)
+            _vehicle(ax, pos[k, i], head[k, i], traj, color=colorsys.hls_to_rgb(h, 0.85 - 0.55 * w, s), lw=0)
+    ax.set_title(f"last {len(steps)} steps up to t = {t}")
+    fig.savefig(path, bbox_inches="tight")
+    plt.close(fig)
+
+
+def save_frames(frames: np.ndarray, path: str | Path, fps: int = 10) -> None:
+    """Write ``[F, H, W, 3]`` uint8 frames (e.g. MetaDrive's top-down view) as a GIF (Pillow)
+    or MP4 (needs ffmpeg)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if len(frames) == 0:
+        raise ValueError("no frames were recorded")
+    if path.suffix.lower() == ".gif":
+        from PIL import Image
+
+        images = [Image.fromarray(f) for f in frames]
+        images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
+        return
+    fig, ax = plt.subplots(figsize=(frames.shape[2] / 100, frames.shape[1] / 100), dpi=100)
+    ax.axis("off")
+    im = ax.imshow(frames[0])
+    anim = FuncAnimation(fig, lambda k: [im.set_data(frames[k])], frames=len(frames), interval=1000 / fps)
+    anim.save(str(path), writer="ffmpeg")
     plt.close(fig)

@@ -10,6 +10,7 @@ are kept for plots, videos and ``.npz`` export.
 from __future__ import annotations
 
 import math
+import os
 import platform
 import time
 from dataclasses import dataclass, field
@@ -18,9 +19,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..envs import make_env
-from ..metrics import EpisodeRecorder
+from ..envs import get_env_entry, make_env
+from ..metrics import CRASH_CAUSES
 from .policies import POLICIES
+
+#: trajectory entries that are the same for every episode (kept once)
+_PER_ENV_STATIC = ("lane_polylines", "vehicle_length", "vehicle_width", "frames")
 
 
 @dataclass
@@ -56,6 +60,7 @@ def run_episodes(
     keep_trajectories: bool = False,
     device: str = "cpu",
     policy_obj=None,
+    video: bool = False,
 ) -> RolloutResult:
     """Run ``episodes`` episodes of ``env_name`` and measure them.
 
@@ -69,13 +74,18 @@ def run_episodes(
         keep_trajectories: also return ``positions [E, T, N, 2]``, ``headings [E, T, N]``,
             ``alive``, ``skills``, ``qp_feasible [E, T, N]`` (pre-step states ``s_0..s_{T−1}``),
             ``final_positions [E, N, 2]``, ``goals [E, N, 2]``, ``obstacle_centers / _sizes /
-            _angles`` and ``agent_radius``.
+            _angles`` and ``agent_radius`` (LiDAR suite; see each env's ``trajectory_frame`` and
+            ``trajectory_static``), ``lane_polylines``, ``vehicle_length / _width`` (driving suite).
+        video: also record the first episode with the simulator's own renderer where the env
+            has one (MetaDrive's top-down view): ``trajectories["frames"] [F, H, W, 3]``.
     """
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     if policy_obj is None and policy not in POLICIES:
         raise ValueError(f"unknown policy {policy!r}; available: {', '.join(POLICIES)}")
     env_args = dict(env_args or {})
+    if get_env_entry(env_name).suite == "metadrive":  # one MetaDrive process per parallel episode
+        batch = min(batch, max(1, os.cpu_count() or 1))
     per_episode: dict[str, list[float]] = {}
     traj: dict[str, list[np.ndarray]] = {}
     solve_ms, wall, env_steps = [], 0.0, 0
@@ -83,50 +93,57 @@ def run_episodes(
     for k in range(n_batches):
         B = min(batch, episodes - k * batch)
         env = make_env(env_name, num_envs=B, device=device, seed=seed + k, **env_args)
-        obs = env.reset(seed=seed + k)
-        skills, layer = env.make_skills(), env.make_safety_layer()
-        gen = torch.Generator(device=env.device).manual_seed(seed * 1_000_003 + k)
-        pol = policy_obj or POLICIES[policy](layer.spec.default(env.dtype).to(env.device), gen)
-        N, T = env.n_agents, env.max_steps
-        recorder = EpisodeRecorder(env)
-        steps: dict[str, list[torch.Tensor]] = {k: [] for k in ("positions", "headings", "alive", "skills",
-                                                              "qp_feasible")}
-        ended = torch.ones(B, N, dtype=torch.bool, device=env.device)
-        start = time.perf_counter()
-        with torch.no_grad():
-            for _ in range(T):
-                avail = skills.availability(env)
-                skills.start(env, pol.select_skills(obs, avail), ended)
-                phi = pol.qp_parameters(obs, skills)
-                u, info = layer(env.safety_inputs(skills.clf_targets()), phi)
-                if keep_trajectories:
-                    steps["positions"].append(env.states[..., :2].clone())
-                    steps["headings"].append(env.headings())
-                    steps["alive"].append(env.alive)
-                    steps["skills"].append(skills.skill.clone())
-                    steps["qp_feasible"].append(~info.infeasible)
-                res = env.step(u)
-                obs = res.obs
-                recorder.record_step(res, info)
-                ended = skills.advance(env)
-        wall += time.perf_counter() - start
-        env_steps += B * T
-        solve_ms.append(recorder.diag.mean_solve_ms())
-        for name, v in recorder.per_env().items():
-            per_episode.setdefault(name, []).extend(v.double().cpu().tolist())
-        if keep_trajectories:
-            for name, seq in steps.items():
-                traj.setdefault(name, []).append(torch.stack(seq, 1).cpu().numpy())
-            for name, t in (("final_positions", env.states[..., :2]), ("goals", env.goals),
-                            ("obstacle_centers", env.centers), ("obstacle_sizes", env.sizes),
-                            ("obstacle_angles", env.angles)):
-                traj.setdefault(name, []).append(t.cpu().numpy())
+        try:
+            obs = env.reset(seed=seed + k)
+            skills, layer = env.make_skills(), env.make_safety_layer()
+            gen = torch.Generator(device=env.device).manual_seed(seed * 1_000_003 + k)
+            pol = policy_obj or POLICIES[policy](layer.spec.default(env.dtype).to(env.device), gen)
+            N, T = env.n_agents, env.max_steps
+            recorder = env.make_recorder()
+            if video and k == 0 and hasattr(env, "start_recording"):
+                env.start_recording()
+            steps: dict[str, list[torch.Tensor]] = {}
+            ended = torch.ones(B, N, dtype=torch.bool, device=env.device)
+            start = time.perf_counter()
+            with torch.no_grad():
+                for _ in range(T):
+                    avail = skills.availability(env)
+                    skills.start(env, pol.select_skills(obs, avail), ended)
+                    phi = pol.qp_parameters(obs, skills)
+                    u, info = layer(env.safety_inputs(skills.clf_targets()), phi)
+                    if keep_trajectories:
+                        frame = {**env.trajectory_frame(), "skills": skills.skill.clone(),
+                                 "qp_feasible": ~info.infeasible}
+                        for name, t in frame.items():
+                            steps.setdefault(name, []).append(t)
+                    res = env.step(u)
+                    obs = res.obs
+                    recorder.record_step(res, info)
+                    ended = skills.advance(env) | env.respawned
+                    if bool(res.done.all()):
+                        break
+            wall += time.perf_counter() - start
+            env_steps += B * len(recorder.diag.solve_ms)
+            solve_ms.append(recorder.diag.mean_solve_ms())
+            for name, v in recorder.per_env().items():
+                per_episode.setdefault(name, []).extend(v.double().cpu().tolist())
+            if keep_trajectories:
+                for name, seq in steps.items():
+                    traj.setdefault(name, []).append(torch.stack(seq, 1).cpu().numpy())
+                for name, t in env.trajectory_static().items():
+                    value = t.cpu().numpy() if isinstance(t, torch.Tensor) else np.asarray(t)
+                    traj.setdefault(name, []).append(value)
+                if video and k == 0 and hasattr(env, "recorded_frames"):
+                    traj["frames"] = [env.recorded_frames()]
+        finally:
+            env.close()
 
     metrics = {name: float(np.mean(v)) for name, v in per_episode.items()}
     std = {name: float(np.std(v)) for name, v in per_episode.items()}
     # totals are more telling than per-episode means for counts
-    for name in ("violations", "violations_when_feasible"):
-        metrics[name] = float(np.sum(per_episode[name]))
+    for name in ("violations", "violations_when_feasible", "spawned", *(f"crashes_{c}" for c in CRASH_CAUSES)):
+        if name in per_episode:
+            metrics[name] = float(np.sum(per_episode[name]))
     metrics["qp_solve_ms"] = float(np.mean(solve_ms))
     metrics["sps"] = env_steps / wall
     metrics["agent_sps"] = env_steps * env.n_agents / wall
@@ -137,7 +154,9 @@ def run_episodes(
                         "torch": torch.__version__, "threads": torch.get_num_threads(), "device": str(device)}}
     trajectories = None
     if keep_trajectories:
-        trajectories = {name: np.concatenate(parts) for name, parts in traj.items()}
-        trajectories["agent_radius"] = np.array(env.cfg.agent_radius)
-        trajectories["area_size"] = np.array(env.cfg.area_size)
+        trajectories = {name: np.concatenate(parts) if parts[0].ndim >= 1 and name not in _PER_ENV_STATIC
+                        else parts[0] for name, parts in traj.items()}
+        for name in ("agent_radius", "area_size"):
+            if hasattr(env.cfg, name):
+                trajectories[name] = np.array(getattr(env.cfg, name))
     return RolloutResult(metrics, std, per_episode, config, trajectories, info)

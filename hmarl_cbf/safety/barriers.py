@@ -299,7 +299,7 @@ def _is_frenet(dyn) -> bool:
     return isinstance(dyn, FrenetBicycle)
 
 
-def frenet_ellipse_distance(name: str, ego_half_length: float, ego_half_width: float,
+def frenet_ellipse_distance(name: str, ego_half_length: float = 0.0, ego_half_width: float = 0.0,
                             longitudinal_margin: float = 1.0, lateral_margin: float = 0.4, **kw) -> Barrier:
     """Paper eq. ``road_boundary``'s inter-agent constraint with an elliptic safe set, so that
     vehicles side by side in adjacent lanes are safe: ``b = (Δp/A)² + (Δd/C)² − 1`` with
@@ -307,10 +307,11 @@ def frenet_ellipse_distance(name: str, ego_half_length: float, ego_half_width: f
     time headway) and ``C = w_e + w_j + m_d`` (half lengths ``ℓ``, half widths ``w`` [m]).
 
     Ego ``x = [p, d, ψ, v, κ]``; other ``y = [p_j, d_j, ṗ_j, ḋ_j, ℓ_j, w_j]`` in the ego's
-    Frenet frame, moving at constant ``(ṗ_j, ḋ_j)`` (``0`` for obstacles). The acceleration
-    enters ``ḃ`` through ``A``: relative degree 1, as in paper eq. ``CBF_Constraint``:
-    ``ḃ = 2Δp(ṗ − ṗ_j)/A² + 2Δd(ḋ − ḋ_j)/C² − 2Δp²τ a / A³`` (closed form below, for the
-    Frenet bicycle with linear class-K; autodiff otherwise).
+    Frenet frame, moving at constant ``(ṗ_j, ḋ_j)`` (``0`` for obstacles); ``ℓ_j, w_j`` may
+    already hold both bodies' extents along / across the lane (then ``ℓ_e = w_e = 0``). The
+    acceleration enters ``ḃ`` through ``A``: relative degree 1, as in paper eq.
+    ``CBF_Constraint``: ``ḃ = 2Δp(ṗ − ṗ_j)/A² + 2Δd(ḋ − ḋ_j)/C² − 2Δp²τ a / A³`` (closed form
+    below, for the Frenet bicycle with linear class-K; autodiff otherwise).
     """
 
     def axes(x, y, shape):

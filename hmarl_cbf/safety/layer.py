@@ -203,7 +203,8 @@ class SafetyLayer(torch.nn.Module):
         """Tighten ``lb, ub [B, N, nu]`` by rows ``G u ≤ h`` that involve one control each.
 
         Returns ``(lb', ub', crossed [B, N])``; ``crossed`` marks agents whose bounds became
-        empty (their hard QP is infeasible). Differentiable through the min / max.
+        empty, or with a row that no control changes and that is violated (``G = 0``, ``h < 0``):
+        their hard QP is infeasible. Differentiable through the min / max.
         """
         if G.shape[2] == 0:
             return lb, ub, torch.zeros(lb.shape[:2], dtype=torch.bool, device=lb.device)
@@ -215,7 +216,9 @@ class SafetyLayer(torch.nn.Module):
         inf = torch.full_like(ratio, torch.inf)
         ub = torch.minimum(ub, torch.where(G > 0, ratio, inf).amin(2))
         lb = torch.maximum(lb, torch.where(G < 0, ratio, -inf).amax(2))
-        return lb, ub, (lb > ub).any(-1)
+        # a row no control can change (G = 0) is infeasible when it asks 0 ≤ h < 0
+        stuck = (~nonzero.any(-1) & (h < 0)).any(-1)
+        return lb, ub, (lb > ub).any(-1) | stuck
 
     # --------------------------------------------------------------- forward
     def forward(self, inputs: SafetyInputs, phi: torch.Tensor):

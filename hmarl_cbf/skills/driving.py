@@ -11,7 +11,7 @@ which it ends. With ``v₀`` the speed and ``ℓ₀`` the lane at initiation:
 - yield:       ``v_des = max(v₀ − Δv, 0)``, ends when ``v ≤ v_des + tol``;
 - left / right lane change: lane ``ℓ₀ ∓ 1`` (lane 0 is the leftmost), ``v_des = v₀``; ends
   when the vehicle is in the target lane within ``lane_tolerance`` of its centre; only
-  available when that lane exists (the mask).
+  available when that lane exists, and not inside junctions (the mask).
 
 Every skill also ends after ``t_max`` steps, and when the slot's vehicle changes (respawn).
 """
@@ -72,8 +72,8 @@ def driving_skills(config: DrivingSkillConfig | None = None) -> SkillSet:
               lambda env, t: env.speed() >= t[..., 0] - c.tolerance),
         Skill("yield", lambda env: env.alive & (env.speed() > c.tolerance), slower,
               lambda env, t: env.speed() <= t[..., 0] + c.tolerance),
-        Skill("left_lane_change", lambda env: env.alive & (env.lane_index() > 0), left, lane_reached),
-        Skill("right_lane_change", lambda env: env.alive & (env.lane_index() < env.lane_count() - 1), right,
-              lane_reached),
+        Skill("left_lane_change", lambda env: env.on_marked_road() & (env.lane_index() > 0), left, lane_reached),
+        Skill("right_lane_change", lambda env: env.on_marked_road() & (env.lane_index() < env.lane_count() - 1),
+              right, lane_reached),
     ]
     return SkillSet(skills, "drive", c.t_max)

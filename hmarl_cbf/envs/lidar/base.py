@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from abc import abstractmethod
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 
@@ -298,6 +299,18 @@ class LidarEnv(BatchedMultiAgentEnv):
         else:
             obstacle = torch.full_like(agent, 1e6)
         return agent, obstacle
+
+    def make_recorder(self):
+        from ...metrics import EpisodeRecorder
+
+        return EpisodeRecorder(self)
+
+    def trajectory_frame(self) -> dict[str, torch.Tensor]:
+        return {"positions": self.states[..., :2].clone(), "headings": self.headings(), "alive": self.alive}
+
+    def trajectory_static(self) -> dict[str, Any]:
+        return {"final_positions": self.states[..., :2].clone(), "goals": self.goals, "obstacle_centers": self.centers,
+                "obstacle_sizes": self.sizes, "obstacle_angles": self.angles}
 
     def clearances(self) -> dict[str, torch.Tensor]:
         """:meth:`exact_clearance` by barrier family: ``{"agent": [B, N], "obstacle": [B, N]}``."""

@@ -82,7 +82,7 @@ def require_render_assets(what: str = "this rendering") -> None:
     if asset_mode() != "full":
         raise MetaDriveMissingError(
             f"{what} needs MetaDrive's real assets, but only the physics-only mode is prepared; "
-            "run `hmarl metadrive-setup --download` with internet access, or use the top-down renderer")
+            "run `hmarl metadrive-setup` with internet access to download them, or use the top-down renderer")
 
 
 def _download(timeout_s: float) -> None:
@@ -103,7 +103,7 @@ def _write_physics_only(assets: Path) -> None:
     (assets / "version.txt").write_text(metadrive_version() + "\n")
     (assets / PHYSICS_ONLY_MARKER).write_text(
         "Prepared by `hmarl metadrive-setup`: placeholders for MetaDrive's asset checks only. Physics and the\n"
-        "top-down renderer work; 3D rendering needs the real assets (`hmarl metadrive-setup --download`).\n")
+        "top-down renderer work; 3D rendering needs the real assets (`hmarl metadrive-setup` with internet access).\n")
 
 
 def prepare_assets(download: bool = True, timeout_s: float = 20.0, log=print) -> str:

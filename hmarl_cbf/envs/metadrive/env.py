@@ -8,6 +8,9 @@ Frenet state ``x = (p, d, ψ, v, κ)`` of the Frenet kinematic bicycle (paper eq
 ``VehicleDynamics``); controls are ``u = (tan δ, a)``, mapped to MetaDrive's normalized action
 by :class:`~.action_map.ActionMap`.
 
+The workers are started with ``multiprocessing``'s ``spawn`` method: a script that builds a
+MetaDrive env must guard its top level with ``if __name__ == "__main__":``.
+
 Safety (paper eqs. ``road_boundary``, ``CBF_Constraint``): an elliptic distance barrier to
 every vehicle within ``sensing_radius`` (relative degree 1 through the speed-dependent
 longitudinal radius), the same to tollgate booths, and the road boundary ``d_lo ≤ d ≤ d_hi``
@@ -58,7 +61,10 @@ class MetaDriveEnvConfig:
         longitudinal_margin, lateral_margin: extra clearance of the vehicle barrier [m].
         road_margin: extra clearance of the body to the road edges [m].
         cbf_gain: class-K gain of the vehicle/booth barriers; ``road_gain`` of the road's HOCBF.
-        metadrive: extra MetaDrive config entries (advanced; passed through unchecked).
+        torch_threads: torch threads of this (the main) process while the env exists; the
+            workers use the other cores, and the per-step tensors are tiny (``0``: leave as is).
+        metadrive: extra MetaDrive config entries (advanced; passed through unchecked; 3D
+            rendering needs the real assets).
     """
 
     num_agents: int = 0
@@ -74,6 +80,7 @@ class MetaDriveEnvConfig:
     road_margin: float = 0.2
     cbf_gain: float = 2.0
     road_gain: float = 2.0
+    torch_threads: int = 1
     metadrive: dict[str, Any] = field(default_factory=dict)
 
     def validate(self) -> None:
@@ -111,6 +118,8 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
                              action_map=vars(self.action_map))
         from .pool import WorkerPool
 
+        if c.torch_threads > 0:
+            torch.set_num_threads(c.torch_threads)
         self.pool = WorkerPool([worker_kwargs] * num_envs, processes=c.processes)
         self.seed(seed)
         self._episode_seeds = [seed * 1000 + k for k in range(num_envs)]
@@ -129,7 +138,7 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
             self._data[k] = data
             self._episode_seeds[k] = seeds[which.index(k)]
         self._stack()
-        self.respawned = self._t["new"].clone()
+        self._respawned = self._t["new"].clone()
         self.finished: list[list[dict[str, Any]]] = [[] for _ in range(self.num_envs)]
         return self.observation()
 
@@ -138,7 +147,7 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         results = self.pool.call("step", [(u[k],) for k in range(self.num_envs)])
         self._data = results
         self._stack()
-        self.respawned = self._t["new"]
+        self._respawned = self._t["new"]
         self.finished = [r["finished"] for r in results]
         agent_reward = self._t["reward"]
         done = torch.tensor([r["episode_over"] for r in results], device=self.device)
@@ -148,6 +157,26 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
 
     def close(self) -> None:
         self.pool.close()
+
+    def start_recording(self, every: int = 2, max_frames: int = 200, size: int = 400) -> None:
+        """Record env 0's episode with MetaDrive's top-down renderer (see :meth:`recorded_frames`)."""
+        self.pool.call("start_recording", [(every, max_frames, size)], which=[0])
+
+    def recorded_frames(self) -> np.ndarray:
+        """``[F, H, W, 3]`` uint8 top-down frames of env 0 since :meth:`start_recording`."""
+        return self.pool.call("recorded_frames", which=[0])[0]
+
+    def make_recorder(self):
+        from ...metrics import DrivingRecorder
+
+        return DrivingRecorder(self)
+
+    def trajectory_frame(self) -> dict[str, torch.Tensor]:
+        return {"positions": self.positions().clone(), "headings": self.headings().clone(), "alive": self.alive.clone()}
+
+    def trajectory_static(self) -> dict[str, Any]:
+        lanes = self.pool.call("lane_polylines", which=[0])[0]
+        return {"lane_polylines": lanes, "vehicle_length": VEHICLE_LENGTH, "vehicle_width": VEHICLE_WIDTH}
 
     def _stack(self) -> None:
         keys = [k for k, v in self._data[0].items() if isinstance(v, np.ndarray)]
@@ -192,6 +221,10 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
     def lane_width(self) -> torch.Tensor:
         return self._t["lane"][..., 2]
 
+    def on_marked_road(self) -> torch.Tensor:
+        """``[B, N]`` bool: both sides of the current road are marked (not inside a junction)."""
+        return torch.isfinite(self._t["edges"]).all(-1) & self.alive
+
     def odometer(self) -> torch.Tensor:
         """``[B, N]`` distance driven by the slot's vehicle since it spawned [m]."""
         return self._t["odometer"]
@@ -223,15 +256,16 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
 
     def make_safety_layer(self, **kwargs) -> SafetyLayer:
         c = self.cfg
-        hl, hw = VEHICLE_LENGTH / 2, VEHICLE_WIDTH / 2
-        barriers = [
-            frenet_ellipse_distance("vehicles", hl, hw, c.longitudinal_margin, c.lateral_margin,
+        barriers = [  # the worker's features hold both bodies' extents: no ego extents here
+            frenet_ellipse_distance("vehicles", 0.0, 0.0, c.longitudinal_margin, c.lateral_margin,
                                     headway_default=c.headway, alpha_default=c.cbf_gain, as_bounds=True),
-            frenet_ellipse_distance("obstacles", hl, hw, c.longitudinal_margin, c.lateral_margin,
+            frenet_ellipse_distance("obstacles", 0.0, 0.0, c.longitudinal_margin, c.lateral_margin,
                                     headway_default=c.headway, alpha_default=c.cbf_gain, as_bounds=True),
             corridor("road", index=1, alpha_default=c.road_gain, learned_orders=(1,)),
         ]
-        clfs = [state_tracking("speed", (3,), rate_default=1.0), lateral_heading_tracking("heading", rate_default=2.0)]
+        clfs = [state_tracking("speed", (3,), rate_default=3.0, slack_weight_default=10.0),
+                lateral_heading_tracking("heading", rate_default=2.0,
+                                                                                           slack_weight_default=10.0)]
         return SafetyLayer(self.model, barriers, clfs, **kwargs)
 
     def make_skills(self, config=None):
@@ -252,12 +286,15 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         ``targets["drive"] [B, N, 3]`` (the driving skills' ``[v_des, lane, odometer_end]``)
         becomes the ``speed`` and ``heading`` CLF targets."""
         t, alive = self._t, self.alive
-        body = 0.5 * VEHICLE_WIDTH + self.cfg.road_margin
+        psi = self.states[..., 2]  # the body's extent across the lane at the current heading
+        body = 0.5 * (VEHICLE_WIDTH * psi.cos().abs() + VEHICLE_LENGTH * psi.sin().abs()) + self.cfg.road_margin
         edges = torch.stack([t["edges"][..., 0] + body, t["edges"][..., 1] - body], -1)
+        bounded = torch.isfinite(edges) & alive.unsqueeze(-1)
+        edges = torch.where(bounded, edges, torch.zeros_like(edges))
         others = {"vehicles": t["others"], "obstacles": t["obstacles"]}
         masks = {"vehicles": t["others_mask"] & alive.unsqueeze(-1),
                  "obstacles": t["obstacles_mask"] & alive.unsqueeze(-1),
-                 "road": alive.unsqueeze(-1).expand(*alive.shape, 2)}
+                 "road": bounded.flip(-1)}  # corridor rows are (upper, lower)
         clf_targets = {}
         if targets and "drive" in targets:
             drive = targets["drive"]

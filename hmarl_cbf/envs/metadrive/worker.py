@@ -12,10 +12,13 @@ Per step it returns (``N`` slots, ``K`` neighbours, ``O`` obstacles):
 - ``obs [N, obs_dim]``: MetaDrive's ``LidarStateObservation`` (zeros for empty slots);
 - ``x [N, 5]``: Frenet state ``(p, d, ψ, v, κ)`` on the current lane (:mod:`.frenet`);
 - ``lane [N, 4]``: lane index (0 = leftmost), lanes of the road, lane width [m], road id;
-- ``edges [N, 2]``: lateral offsets ``(d_lo, d_hi)`` of the drivable road's right and left edges;
+- ``edges [N, 2]``: lateral offsets ``(d_lo, d_hi)`` of the drivable road's right and left edges
+  (``∓inf`` where a side has no line, e.g. inside a junction);
 - ``others [N, K, 6]`` + ``others_mask``: vehicles within ``sensing_radius`` (crashed ones
-  still standing included), ``(p_j, d_j, ṗ_j, ḋ_j, half_length_j, half_width_j)`` in the
-  ego's lane frame; ``obstacles [N, O, 6]`` + mask: the same for tollgate booths;
+  still standing included), ``(p_j, d_j, ṗ_j, ḋ_j, ℓ, w)`` in the ego's lane frame, with
+  ``ℓ, w`` the summed half extents of both bodies along and across the lane (each rectangle
+  projected with its heading relative to the lane); ``obstacles [N, O, 6]`` + mask: the
+  same for tollgate booths;
 - ``clearance_*  [N]``: true clearances from the simulator's geometry [m] (``< 0`` unsafe):
   rectangle distance to the nearest vehicle / booth, margin of the body to the road edges;
 - ``reward``, ``done`` (the slot's vehicle terminated on this step), ``position``,
@@ -55,12 +58,15 @@ class SlotWorker:
     def __init__(self, scenario: str, n_slots: int, metadrive_config: dict[str, Any] | None = None,
                  sensing_radius: float = 30.0, max_neighbors: int = 8, max_obstacles: int = 4,
                  horizon: int = 1000, action_map: dict[str, float] | None = None):
-        from .assets import require_assets
+        from .assets import require_assets, require_render_assets
 
         require_assets()
+        extra = metadrive_config or {}
+        if extra.get("use_render") or extra.get("image_observation"):
+            require_render_assets("MetaDrive's 3D rendering (use_render / image_observation)")
         cfg = {"num_agents": n_slots, "use_render": False, "log_level": 50, "horizon": horizon,
                "force_seed_spawn_manager": True, "num_scenarios": 1_000_000, "start_seed": 0}
-        cfg.update(metadrive_config or {})
+        cfg.update(extra)
         self.scenario, self.n_slots, self.horizon = SCENARIOS[scenario], n_slots, horizon
         self.env = scenario_class(scenario)(cfg)
         self.sensing_radius, self.K, self.O = sensing_radius, max_neighbors, max_obstacles
@@ -98,8 +104,8 @@ class SlotWorker:
 
     def step(self, controls: np.ndarray) -> dict[str, Any]:
         """Apply QP controls ``[N, 2]`` = ``(tan δ, a)`` (empty slots ignored) for one env step."""
-        speed = np.array([self._speed(self.env.agents[a]) if a in self.env.agents else 0.0
-                          for a in self.vehicle_in])
+        agents = self.env.agents  # (a property that builds a new dict on every access)
+        speed = np.array([self._speed(agents[a]) if a in agents else 0.0 for a in self.vehicle_in])
         normalized = self.action_map.to_metadrive(controls, speed)
         actions = {aid: normalized[s] for aid, s in self.slot_of.items()}
         start = time.perf_counter()
@@ -116,6 +122,7 @@ class SlotWorker:
                 finished.append(self._record(aid, info.get(aid, {}), ended_by_horizon=True))
                 done[s] = True
         new = self._assign(obs) if not episode_over else np.zeros(self.n_slots, bool)
+        self._record_frame()
         out = self._features(obs, new)
         out.update(reward=reward, done=done, finished=finished, episode_over=episode_over,
                    episode_step=int(self.env.episode_step),
@@ -125,11 +132,51 @@ class SlotWorker:
     def close(self) -> None:
         self.env.close()
 
+    # ------------------------------------------------------------------ top-down video
+    def start_recording(self, every: int = 2, max_frames: int = 200, size: int = 400) -> None:
+        """Record MetaDrive's top-down view (works in the physics-only mode) every ``every``
+        steps, at most ``max_frames`` frames of ``size × size`` pixels, centred on the map."""
+        import os
+
+        os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+        pts = self.lane_polylines()
+        lo, hi = np.nanmin(pts, 0), np.nanmax(pts, 0)
+        scaling = 0.9 * size / max(float((hi - lo).max()), 1.0)
+        film = int(max(float((hi - lo).max()), 1.0) * scaling * 1.5) + size
+        self._video = {"every": every, "max": max_frames, "frames": [], "kw": dict(
+            window=False, screen_size=(size, size), scaling=scaling, film_size=(film, film),
+            camera_position=tuple(float(v) for v in (lo + hi) / 2))}
+        self._record_frame()
+
+    def _record_frame(self) -> None:
+        video = getattr(self, "_video", None)
+        if video is None or len(video["frames"]) >= video["max"]:
+            return
+        if int(self.env.episode_step) % video["every"] == 0:
+            video["frames"].append(np.asarray(self.env.render(mode="topdown", **video["kw"]), dtype=np.uint8))
+
+    def recorded_frames(self) -> np.ndarray:
+        """``[F, H, W, 3]`` uint8 frames recorded since :meth:`start_recording`."""
+        frames = getattr(self, "_video", {"frames": []})["frames"]
+        return np.stack(frames) if frames else np.zeros((0, 1, 1, 3), np.uint8)
+
+    def lane_polylines(self, spacing: float = 2.0) -> np.ndarray:
+        """``[P, 2]`` both edges of every lane of the map, polylines separated by NaN rows (for plots)."""
+        parts = []
+        for lanes in (lanes for ends in self.env.current_map.road_network.graph.values() for lanes in ends.values()):
+            for lane in lanes:
+                s = np.linspace(0.0, lane.length, max(2, int(lane.length / spacing) + 1))
+                for side in (-0.5, 0.5):
+                    parts.append(np.array([lane.position(x, side * lane.width_at(x)) for x in s], dtype=float))
+                    parts.append(np.full((1, 2), np.nan))
+        return np.concatenate(parts) if parts else np.zeros((0, 2))
+
     # ------------------------------------------------------------------ slots
     def _assign(self, obs: dict) -> np.ndarray:
         new = np.zeros(self.n_slots, bool)
+        agents = self.env.agents
         for aid in obs:
-            if aid in self.slot_of or aid not in self.env.agents:
+            if aid in self.slot_of or aid not in agents:
                 continue
             free = [s for s, v in enumerate(self.vehicle_in) if v is None]
             if not free:
@@ -197,8 +244,8 @@ class SlotWorker:
             "clearance_vehicles": np.full(N, np.inf), "clearance_road": np.full(N, np.inf),
             "clearance_obstacles": np.full(N, np.inf), "odometer": self.odometer.copy(),
         }
-        slots = [(s, aid, self.env.agents[aid]) for s, aid in enumerate(self.vehicle_in)
-                 if aid is not None and aid in self.env.agents]
+        agents = self.env.agents
+        slots = [(s, aid, agents[aid]) for s, aid in enumerate(self.vehicle_in) if aid is not None and aid in agents]
         if not slots:
             return out
         idx = np.array([s for s, _, _ in slots])
@@ -248,7 +295,14 @@ class SlotWorker:
         near = np.take_along_axis(dist, order, 1)
         mask = near <= self.sensing_radius
         dp, d, pd, dd = frenet.relative_frenet(frames, ego, pos[order], vel[order])
-        feats = np.stack([x[:, :1] + dp, d, pd, dd, 0.5 * length[order], 0.5 * width[order]], -1)
+        # half extents of both bodies along / across the ego's lane (rotated rectangles)
+        lane_heading = ego_head - x[:, 2]
+        rel = head[order] - lane_heading[:, None]
+        c_o, s_o = np.abs(np.cos(rel)), np.abs(np.sin(rel))
+        c_e, s_e = np.abs(np.cos(x[:, 2]))[:, None], np.abs(np.sin(x[:, 2]))[:, None]
+        ext_p = 0.5 * (c_o * length[order] + s_o * width[order] + c_e * VEHICLE_LENGTH + s_e * VEHICLE_WIDTH)
+        ext_d = 0.5 * (s_o * length[order] + c_o * width[order] + s_e * VEHICLE_LENGTH + c_e * VEHICLE_WIDTH)
+        feats = np.stack([x[:, :1] + dp, d, pd, dd, ext_p, ext_d], -1)
         out[key][idx, :k] = np.where(mask[..., None], feats, 0.0)
         out[key + "_mask"][idx, :k] = mask
         sep = frenet.rect_separation(ego[:, None], ego_head[:, None], VEHICLE_LENGTH, VEHICLE_WIDTH,
@@ -259,8 +313,12 @@ class SlotWorker:
     @staticmethod
     def _edges(lane, lanes, position) -> tuple[float, float]:
         """``(d_lo, d_hi)``: right and left edges of the road's drivable lanes, as lateral
-        offsets (left-positive) in ``lane``'s frame at the vehicle's position."""
+        offsets (left-positive) in ``lane``'s frame at the vehicle's position; ``∓inf`` on a
+        side without a line (inside junctions the whole area is drivable)."""
         def offset(other, side):  # side +1 left edge, −1 right edge
+            line = other.line_types[0 if side > 0 else 1] if getattr(other, "line_types", None) else None
+            if line is None or "UNKNOWN" in str(line) or "NONE" in str(line).upper():
+                return side * np.inf
             long_o, _ = other.local_coordinates(position)
             point = other.position(long_o, -side * other.width_at(long_o) / 2)  # MetaDrive lateral: right-positive
             return -lane.local_coordinates(point)[1]

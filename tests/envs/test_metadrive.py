@@ -1,0 +1,237 @@
+"""The driving suite on the real MetaDrive 0.4.3 (physics-only mode in CI): every scenario,
+slots across respawns, Frenet features against MetaDrive's own lane geometry, the identified
+action map, skill termination, metrics against hand-counted flags, clear errors."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from hmarl_cbf.envs import EnvArgumentError, env_names, make_env
+from hmarl_cbf.envs.metadrive.assets import MetaDriveMissingError, asset_mode, require_render_assets
+from hmarl_cbf.envs.metadrive.frenet import wrap_angle
+from hmarl_cbf.envs.metadrive.worker import DONE_FLAGS, SlotWorker
+from hmarl_cbf.metrics import driving_rates
+from hmarl_cbf.rollout import UniformSkillPolicy
+
+METADRIVE_ENVS = env_names("metadrive")
+
+
+def test_all_five_scenarios_are_registered():
+    assert METADRIVE_ENVS == [f"metadrive-{n}" for n in
+                              ("bottleneck", "intersection", "merging", "roundabout", "tollgate")]
+
+
+def test_assets_are_prepared_and_3d_rendering_fails_clearly_without_them():
+    mode = asset_mode()
+    assert mode in ("full", "physics-only")
+    if mode == "physics-only":
+        with pytest.raises(MetaDriveMissingError, match="real assets"):
+            require_render_assets()
+        with pytest.raises(MetaDriveMissingError, match="real assets"):
+            make_env("metadrive-intersection", processes=False, metadrive={"use_render": True})
+    else:
+        require_render_assets()
+
+
+def test_unknown_argument_is_rejected_before_metadrive_starts():
+    with pytest.raises(EnvArgumentError, match="did you mean 'horizon'"):
+        make_env("metadrive-intersection", horizn=10)
+
+
+def _uniform_steps(env, steps: int, seed: int = 0):
+    skills, layer = env.make_skills(), env.make_safety_layer()
+    policy = UniformSkillPolicy(layer.spec.default(env.dtype), torch.Generator().manual_seed(seed))
+    obs, ended = env.observation(), torch.ones(env.num_envs, env.n_agents, dtype=torch.bool)
+    infos = []
+    with torch.no_grad():
+        for _ in range(steps):
+            skills.start(env, policy.select_skills(obs, skills.availability(env)), ended)
+            u, info = layer(env.safety_inputs(skills.clf_targets()), policy.qp_parameters(obs, skills))
+            assert torch.isfinite(u).all()
+            res = env.step(u)
+            obs, ended = res.obs, skills.advance(env) | env.respawned
+            infos.append((res, info))
+    return skills, infos
+
+
+@pytest.mark.parametrize("name", METADRIVE_ENVS)
+def test_every_scenario_runs_a_short_episode_with_the_safety_layer(name):
+    env = make_env(name, processes=False, num_agents=6, horizon=40)
+    try:
+        assert env.obs_dim == {"metadrive-tollgate": 156, "metadrive-bottleneck": 96}.get(name, 91)
+        skills, infos = _uniform_steps(env, 40)
+        res = infos[-1][0]
+        assert res.obs.shape == (1, 6, env.obs_dim) and torch.isfinite(res.obs).all()
+        assert bool(res.done.all())  # the horizon ended the episode
+        assert env.states.shape == (1, 6, 5)
+        x = env.states[env.alive]
+        assert (x[:, 3] > -1).all() and (x[:, 1].abs() < 20).all()  # sane speeds / lateral offsets
+        assert len(skills) == 5
+    finally:
+        env.close()
+
+
+def test_slots_follow_vehicles_across_respawns():
+    w = SlotWorker("intersection", 10, horizon=400)
+    try:
+        out = w.reset(3)
+        held = {s: a for s, a in enumerate(w.vehicle_in)}
+        seen, finished_ids = set(a for a in held.values() if a), 0
+        full = np.tile([0.0, 1.0], (10, 1))  # full throttle, no steering: crashes and arrivals
+        for _ in range(300):
+            before = list(w.vehicle_in)
+            out = w.step(full)
+            for rec in out["finished"]:
+                if not rec["still_driving"]:
+                    assert before[rec["slot"]] is not None  # the slot held that vehicle
+                    finished_ids += 1
+            now = list(w.vehicle_in)
+            for s in range(10):
+                changed = now[s] is not None and now[s] != before[s]
+                assert bool(out["new"][s]) == changed
+                assert bool(out["alive"][s]) == (now[s] is not None)
+                if now[s] is not None:
+                    assert now[s] in w.env.agents
+            live = [a for a in now if a]
+            assert len(live) == len(set(live))  # one slot per vehicle
+            seen.update(live)
+            if out["episode_over"]:
+                break
+        assert finished_ids > 0 and w.spawned == len(seen) > 10  # vehicles respawned into slots
+    finally:
+        w.close()
+
+
+@pytest.mark.parametrize("scenario", ["roundabout", "intersection"])
+def test_frenet_features_match_metadrive_lane_geometry(scenario):
+    w = SlotWorker(scenario, 12)
+    try:
+        w.reset(0)
+        for _ in range(60):
+            out = w.step(np.tile([0.0, 0.8], (12, 1)))
+        agents = w.env.agents
+        checked = 0
+        for s, aid in enumerate(w.vehicle_in):
+            if aid is None or aid not in agents:
+                continue
+            v = agents[aid]
+            lane = v.lane
+            p, lat = lane.local_coordinates(v.position)
+            assert out["x"][s, 0] == pytest.approx(p, abs=1e-6)
+            assert out["x"][s, 1] == pytest.approx(-lat, abs=1e-6)  # left-positive
+            assert out["x"][s, 2] == pytest.approx(float(wrap_angle(v.heading_theta - lane.heading_theta_at(p))),
+                                                   abs=1e-6)
+            kappa = lane.direction / lane.radius if type(lane).__name__ == "CircularLane" else 0.0
+            assert out["x"][s, 4] == pytest.approx(kappa, abs=1e-9)
+            # neighbours: positions in the ego's lane frame as MetaDrive computes them (near the ego)
+            by_pos = {tuple(np.round(o.position, 6)): o for o in w.env.engine.get_objects().values()
+                      if hasattr(o, "velocity") and o is not v}
+            for k in np.flatnonzero(out["others_mask"][s]):
+                pj, dj = out["others"][s, k, :2]
+                if abs(pj - p) > 15:  # long way round a curved lane: the arc and MetaDrive's projection differ
+                    continue
+                # the neighbour whose projection matches
+                cands = [o for o in by_pos.values() if np.linalg.norm(np.asarray(o.position) - v.position) < 31]
+                coords = [lane.local_coordinates(o.position) for o in cands]
+                err = min(abs(c[0] - pj) + abs(-c[1] - dj) for c in coords)
+                assert err < 0.05 * (1 + abs(pj - p)), (scenario, err)
+                checked += 1
+            lo, hi = out["edges"][s]
+            assert lo < out["x"][s, 1] + 1.0 and out["x"][s, 1] - 1.0 < hi
+        assert checked > 5
+    finally:
+        w.close()
+
+
+def test_action_map_matches_the_simulator():
+    """Commanded vs realised acceleration and yaw rate (the map identified from MetaDrive)."""
+    w = SlotWorker("merging", 1, horizon=400)
+    try:
+        out = w.reset(0)
+        am = w.action_map
+        for _ in range(40):  # speed up to about 10 m/s
+            out = w.step(np.array([[0.0, 2.5]]))
+        for a in (1.5, -3.0):
+            v0 = out["speed"][0]
+            for _ in range(5):
+                out = w.step(np.array([[0.0, a]]))
+            realised = (out["speed"][0] - v0) / 0.5
+            assert realised == pytest.approx(a, rel=0.15), (a, realised)
+        omega = 0.02  # tan δ: a gentle curve, inside the kinematic regime
+        for _ in range(3):
+            out = w.step(np.array([[omega, 0.0]]))
+        h0, v = out["heading"][0], out["speed"][0]
+        for _ in range(5):
+            out = w.step(np.array([[omega, 0.0]]))
+        yaw_rate = float(wrap_angle(out["heading"][0] - h0)) / 0.5
+        assert yaw_rate == pytest.approx(v * omega / am.wheelbase, rel=0.15), (yaw_rate, v)
+        assert am.steer_limit(np.array([20.0]))[0] * 400 / am.wheelbase <= am.max_lateral_accel * 1.001
+    finally:
+        w.close()
+
+
+def test_driving_skills_terminate_on_their_sets():
+    env = make_env("metadrive-bottleneck", processes=False, num_agents=8, horizon=200)
+    try:
+        skills = env.make_skills()
+        layer = env.make_safety_layer()
+        phi = layer.spec.default(env.dtype)
+        avail = skills.availability(env)
+        lane = env.lane_index()
+        names = skills.names
+        assert (avail[..., names.index("left_lane_change")] <= (lane > 0)).all()  # the mask
+        assert (avail[..., names.index("right_lane_change")] <= (lane < env.lane_count() - 1)).all()
+        accel = torch.full_like(lane, names.index("accelerate"))
+        skills.start(env, accel)
+        target = skills.target[..., 0].clone()
+        done_any = torch.zeros_like(lane, dtype=torch.bool)
+        with torch.no_grad():
+            for _ in range(skills.t_max):
+                u, _ = layer(env.safety_inputs(skills.clf_targets()), phi)
+                env.step(u)
+                ended = skills.advance(env)
+                reached = ended & (skills.elapsed < skills.t_max) & ~env.respawned
+                assert (env.speed()[reached] >= target[reached] - 0.5 - 1e-6).all()
+                done_any |= reached
+                skills.start(env, accel, ended)
+                target = torch.where(ended, skills.target[..., 0], target)
+        assert done_any.any()  # some vehicle reached v0 + dv before t_max
+    finally:
+        env.close()
+
+
+def test_driving_rates_match_hand_counts():
+    def rec(flags, length, energy):
+        return {"flags": [f in flags for f in DONE_FLAGS], "episode_length": length, "episode_energy": energy,
+                "slot": 0, "still_driving": False}
+
+    records = [rec({"arrive_dest"}, 100, 2.0), rec({"arrive_dest"}, 300, 4.0), rec({"crash_vehicle"}, 50, 1.0),
+               rec({"out_of_road"}, 150, 1.0), rec(set(), 400, 2.0)]
+    m = driving_rates(records)
+    assert m["success_rate"] == pytest.approx(2 / 5)
+    assert m["crash_rate"] == pytest.approx(1 / 5) and m["out_of_road_rate"] == pytest.approx(1 / 5)
+    assert m["time"] == pytest.approx(200.0) and m["energy"] == pytest.approx(2.0)
+    assert m["success_weighted_time"] == pytest.approx(500.0)
+    assert m["success_weighted_energy"] == pytest.approx(5.0)
+    assert math.isnan(driving_rates([])["success_rate"])
+
+
+def test_recorder_counts_metadrive_flags():
+    env = make_env("metadrive-intersection", processes=False, num_agents=10, horizon=150)
+    try:
+        recorder = env.make_recorder()
+        _, infos = _uniform_steps(env, 150)
+        for res, info in infos:
+            recorder.record_step(res, info)
+        records = [r for res, _ in infos for r in res.info["finished"][0]]
+        per_env = recorder.per_env()
+        assert per_env["spawned"][0] == len(records) >= 10
+        arrived = sum(r["flags"][0] for r in records)
+        assert per_env["success_rate"][0] == pytest.approx(arrived / len(records))
+        crashes = sum(any(r["flags"][1:4]) for r in records)
+        assert sum(per_env[f"crashes_{c}"][0] for c in ("infeasible_qp", "spawn", "model_mismatch")) == crashes
+        assert 0 <= per_env["qp_infeasible_rate"][0] <= 1 and torch.isfinite(per_env["min_barrier"]).all()
+    finally:
+        env.close()
