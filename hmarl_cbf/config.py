@@ -60,9 +60,13 @@ class RewardConfig:
         skill_switch_cost: skill regularisation: ``r_H −= c`` per agent that switched to a
             different skill this step (divided by the number of agents).
         revised_lambda: ``λ`` of eq. ``revised_low_reward``: ``r̃_L = λ A_H / N + (1 − λ) r_L``.
-        c1, c2: intrinsic reward ``r_L = −c1 ‖u‖² − c2 ‖v − v_des‖² / v_max² + c5 · progress``
-            (the appendix's control effort and reference-tracking terms for the LiDAR suite).
-        c5: progress bonus: decrease of the goal distance per step, in units of ``v_max·dt``.
+        c1, c2: intrinsic reward, LiDAR suite: ``r_L = −c1 ‖u‖² − c2 ‖v − v_des‖² / v_max² + c5 ·
+            progress`` (the appendix's control effort and reference-tracking terms); driving
+            suite (the appendix's equation): ``r_L = −c1 ‖u‖² − c2 ((v − v_des)/v_des)²
+            − c3 ((ψ − ψ_des)/π)² − c4 d²``.
+        c3, c4: heading-tracking and lane-centring weights (driving suite).
+        c5: progress bonus: decrease of the goal distance per step, in units of ``v_max·dt``
+            (LiDAR suite).
     """
 
     cbf_penalty: float = 1.0
@@ -70,6 +74,8 @@ class RewardConfig:
     revised_lambda: float = 0.5
     c1: float = 0.01
     c2: float = 0.1
+    c3: float = 0.1
+    c4: float = 0.01
     c5: float = 0.05
 
 

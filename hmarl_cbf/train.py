@@ -35,7 +35,7 @@ def build(cfg: TrainConfig):
     env = make_env(cfg.env, num_envs=cfg.num_envs, device=cfg.device, seed=cfg.seed, **cfg.env_args)
     skills, layer = env.make_skills(), env.make_safety_layer()
     algo = get_algorithm(cfg.algo)["cls"]
-    target_dim = next(c.target_dim for c in layer.clfs if c.name == skills.clf_name)
+    target_dim = skills.skills[0].target(env).shape[-1]  # the skills' target vector (low-level input)
     agent = algo(env.obs_dim, env.global_state_dim, len(skills), skills.t_max, layer.spec, target_dim, cfg)
     return env, skills, layer, agent.to(cfg.device)
 
@@ -206,6 +206,7 @@ def train(cfg: TrainConfig | None = None, run_dir: str | Path = "runs/run", resu
         if bar is not None:
             bar.close()
         logger.close()
+        env.close()
     final = evaluate_agent(agent, cfg, cfg.eval_episodes)
     out = final.to_json()
     out["run"] = {"dir": str(run_dir), "config": to_dict(cfg), "iterations": state["iteration"],

@@ -15,7 +15,7 @@ from __future__ import annotations
 import torch
 
 
-def smdp_gae(rewards, decide, values, last_value, gamma: float, lam: float):
+def smdp_gae(rewards, decide, values, last_value, gamma: float, lam: float, terminal=None):
     """High-level advantages and returns at decision steps.
 
     Args:
@@ -23,6 +23,9 @@ def smdp_gae(rewards, decide, values, last_value, gamma: float, lam: float):
         decide: ``[T, B, N]`` bool, a new skill starts at step ``t`` (must be true at ``t = 0``).
         values: ``[T, B, N]`` critic values (only read at decision steps).
         last_value: ``[B, N]`` value of the state after the last step (bootstrap; 0 if terminal).
+        terminal: optional ``[T, B, N]`` bool, the agent's episode ended with step ``t`` (a
+            vehicle that arrived or crashed; its slot's next decision belongs to a new agent):
+            nothing after it is bootstrapped.
 
     Returns:
         ``adv, ret, k`` — ``[T, B, N]``, nonzero only at decision steps: the advantage, the
@@ -37,6 +40,11 @@ def smdp_gae(rewards, decide, values, last_value, gamma: float, lam: float):
     next_v, next_adv = last_value.to(rewards.dtype), torch.zeros_like(rewards[0])
     for t in reversed(range(T)):
         cont = decide[t + 1].logical_not().to(rewards.dtype) if t + 1 < T else torch.zeros_like(seg_ret)
+        if terminal is not None:
+            end = terminal[t]
+            cont = cont * end.logical_not().to(rewards.dtype)
+            next_v = torch.where(end, torch.zeros_like(next_v), next_v)
+            next_adv = torch.where(end, torch.zeros_like(next_adv), next_adv)
         seg_ret = rewards[t] + gamma * seg_ret * cont
         seg_len = 1.0 + seg_len * cont
         gk = gamma ** seg_len
@@ -60,15 +68,17 @@ def segment_values(x, decide):
     return out
 
 
-def gae(rewards, values, last_value, gamma: float, lam: float):
-    """Per-step GAE ``[T, ...]`` (no terminal inside the window; bootstrap ``last_value``)."""
+def gae(rewards, values, last_value, gamma: float, lam: float, terminal=None):
+    """Per-step GAE ``[T, ...]``, bootstrapping ``last_value``; ``terminal [T, ...]`` (optional)
+    marks steps after which the agent's episode ended (no bootstrap across them)."""
     T = rewards.shape[0]
     adv = torch.zeros_like(rewards)
     next_adv = torch.zeros_like(rewards[0])
     next_v = last_value
     for t in reversed(range(T)):
-        delta = rewards[t] + gamma * next_v - values[t]
-        next_adv = delta + gamma * lam * next_adv
+        keep = 1.0 if terminal is None else terminal[t].logical_not().to(rewards.dtype)
+        delta = rewards[t] + gamma * next_v * keep - values[t]
+        next_adv = delta + gamma * lam * next_adv * keep
         adv[t] = next_adv
         next_v = values[t]
     return adv, adv + values

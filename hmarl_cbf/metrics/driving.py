@@ -8,7 +8,10 @@ the episode ends while it is still driving (then it is not successful):
   ``crash_vehicle``, ``crash_object``, ``crash_building``), ``out_of_road_rate``,
   ``timeout_rate`` (``max_step``) likewise; ``time`` = mean ``episode_length`` [env steps],
   ``energy`` = mean ``episode_energy``; ``success_weighted_time = time / success_rate`` and
-  ``success_weighted_energy = energy / success_rate`` (the paper's Table 1 columns).
+  ``success_weighted_energy = energy / success_rate`` (the paper's Table 1 columns);
+``reward`` = mean MetaDrive ``episode_reward`` per vehicle; ``safety_rate_exact`` = fraction of
+vehicles whose true clearances (simulator geometry) never went negative while they drove
+(the LiDAR suite's definition, per vehicle).
 
 Every crash is also given a cause (``crashes_<cause>``): ``infeasible_qp`` — the vehicle's
 CBF-QP was infeasible (relaxed or fallback control) within ``cause_window`` steps before it;
@@ -36,8 +39,8 @@ def driving_rates(records: list[dict]) -> dict[str, float]:
     n = len(records)
     if n == 0:
         return {k: float("nan") for k in ("success_rate", "crash_rate", "out_of_road_rate", "timeout_rate", "time",
-                                          "energy", "success_weighted_time", "success_weighted_energy")} | \
-            {"spawned": 0.0}
+                                          "energy", "success_weighted_time", "success_weighted_energy", "reward",
+                                          "safety_rate_exact")} | {"spawned": 0.0}
 
     def frac(pred):
         return sum(1 for r in records if pred(r["flags"])) / n
@@ -54,6 +57,8 @@ def driving_rates(records: list[dict]) -> dict[str, float]:
         "energy": energy,
         "success_weighted_time": time / success if success > 0 else float("inf"),
         "success_weighted_energy": energy / success if success > 0 else float("inf"),
+        "reward": sum(r.get("episode_reward", 0.0) for r in records) / n,
+        "safety_rate_exact": sum(1 for r in records if not r.get("unsafe", False)) / n,
         "spawned": float(n),
     }
 
@@ -70,6 +75,7 @@ class DrivingRecorder:
         self.causes = torch.zeros(B, len(CRASH_CAUSES), dtype=torch.float64)
         self.age = torch.zeros(B, N, dtype=torch.long)  # steps since the slot's vehicle spawned
         self.since_infeasible = torch.full((B, N), 10**6, dtype=torch.long)
+        self.unsafe = torch.zeros(B, N, dtype=torch.bool)  # the slot's vehicle was ever unsafe
         self.clearances = env.clearances()
         self.diag.record_state(self.clearances, None)
         self._alive = env.alive.clone()
@@ -78,6 +84,7 @@ class DrivingRecorder:
         env = self.env
         alive = self._alive  # the slots the safety layer certified (pre-step)
         safe_before = all_safe(self.clearances)
+        self.unsafe |= (~safe_before).cpu() & alive.cpu()
         self.diag.record_qp(info, alive)
         bad = (info.infeasible | info.fallback).cpu() & alive.cpu()
         self.since_infeasible = torch.where(bad, 0, self.since_infeasible + 1)
@@ -85,7 +92,7 @@ class DrivingRecorder:
         for k, finished in enumerate(res.info["finished"]):
             for rec in finished:
                 s = rec["slot"]
-                self.records[k].append(rec)
+                self.records[k].append({**rec, "unsafe": bool(self.unsafe[k, s])})
                 if any(rec["flags"][1:4]):
                     if int(self.since_infeasible[k, s]) < self.window:
                         cause = 0
@@ -100,6 +107,7 @@ class DrivingRecorder:
         new = env.respawned.cpu()
         self.age = torch.where(new, 0, self.age)
         self.since_infeasible = torch.where(new, 10**6, self.since_infeasible)
+        self.unsafe = self.unsafe & ~new
         self._alive = env.alive.clone()
 
     def per_env(self) -> dict[str, torch.Tensor]:

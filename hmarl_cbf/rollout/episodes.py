@@ -138,8 +138,9 @@ def run_episodes(
         finally:
             env.close()
 
-    metrics = {name: float(np.mean(v)) for name, v in per_episode.items()}
-    std = {name: float(np.std(v)) for name, v in per_episode.items()}
+    with np.errstate(invalid="ignore"):  # inf / nan values (e.g. success-weighted time without a success)
+        metrics = {name: float(np.mean(v)) for name, v in per_episode.items()}
+        std = {name: float(np.std(v)) for name, v in per_episode.items()}
     # totals are more telling than per-episode means for counts
     for name in ("violations", "violations_when_feasible", "spawned", *(f"crashes_{c}" for c in CRASH_CAUSES)):
         if name in per_episode:

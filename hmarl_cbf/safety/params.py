@@ -67,5 +67,5 @@ class QPParameterSpec:
 
     def unsquash(self, phi: torch.Tensor) -> torch.Tensor:
         """Inverse of :meth:`squash` (e.g. to initialise a policy at the defaults)."""
-        p = ((phi - self.phi_min) / (self.phi_max - self.phi_min)).clamp(1e-9, 1 - 1e-9)
+        p = ((phi - self.phi_min) / (self.phi_max - self.phi_min)).clamp(1e-6, 1 - 1e-6)  # finite in float32
         return torch.log(p) - torch.log1p(-p)

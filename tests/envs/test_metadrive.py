@@ -36,8 +36,8 @@ def test_assets_are_prepared_and_3d_rendering_fails_clearly_without_them():
 
 
 def test_unknown_argument_is_rejected_before_metadrive_starts():
-    with pytest.raises(EnvArgumentError, match="did you mean 'horizon'"):
-        make_env("metadrive-intersection", horizn=10)
+    with pytest.raises(EnvArgumentError, match="did you mean 'max_steps'"):
+        make_env("metadrive-intersection", max_step=10)
 
 
 def _uniform_steps(env, steps: int, seed: int = 0):
@@ -58,7 +58,7 @@ def _uniform_steps(env, steps: int, seed: int = 0):
 
 @pytest.mark.parametrize("name", METADRIVE_ENVS)
 def test_every_scenario_runs_a_short_episode_with_the_safety_layer(name):
-    env = make_env(name, processes=False, num_agents=6, horizon=40)
+    env = make_env(name, processes=False, n_agents=6, max_steps=40)
     try:
         assert env.obs_dim == {"metadrive-tollgate": 156, "metadrive-bottleneck": 96}.get(name, 91)
         skills, infos = _uniform_steps(env, 40)
@@ -173,7 +173,7 @@ def test_action_map_matches_the_simulator():
 
 
 def test_driving_skills_terminate_on_their_sets():
-    env = make_env("metadrive-bottleneck", processes=False, num_agents=8, horizon=200)
+    env = make_env("metadrive-bottleneck", processes=False, n_agents=8, max_steps=200)
     try:
         skills = env.make_skills()
         layer = env.make_safety_layer()
@@ -219,7 +219,7 @@ def test_driving_rates_match_hand_counts():
 
 
 def test_recorder_counts_metadrive_flags():
-    env = make_env("metadrive-intersection", processes=False, num_agents=10, horizon=150)
+    env = make_env("metadrive-intersection", processes=False, n_agents=10, max_steps=150)
     try:
         recorder = env.make_recorder()
         _, infos = _uniform_steps(env, 150)

@@ -300,6 +300,23 @@ class LidarEnv(BatchedMultiAgentEnv):
             obstacle = torch.full_like(agent, 1e6)
         return agent, obstacle
 
+    def intrinsic_pre(self) -> torch.Tensor:
+        """What :meth:`intrinsic_reward` needs from the pre-step state: the goal distances ``[B, N]``."""
+        return (self.states[..., :2] - self.agent_goals()).norm(dim=-1)
+
+    def intrinsic_reward(self, u: torch.Tensor, target: torch.Tensor, pre: torch.Tensor, rc) -> torch.Tensor:
+        """``[B, N]`` low-level reward of the step just taken (see :class:`~hmarl_cbf.config.RewardConfig`)."""
+        v_max, dt = self.cfg.velocity_limit, self.cfg.dt
+        after = (self.states[..., :2] - self.agent_goals()).norm(dim=-1)
+        v_err = (self.velocity(self.states) - target).pow(2).sum(-1) / v_max**2
+        return -rc.c1 * u.pow(2).sum(-1) - rc.c2 * v_err + rc.c5 * (pre - after) / (v_max * dt)
+
+    def group_members(self, group_size: int) -> torch.Tensor:
+        """``[B, N, N]`` grouping (:func:`~hmarl_cbf.rollout.collector.spatial_groups` around the arena centre)."""
+        from ...rollout.collector import spatial_groups
+
+        return spatial_groups(self.states[..., :2], self.cfg.area_size, group_size)
+
     def make_recorder(self):
         from ...metrics import EpisodeRecorder
 

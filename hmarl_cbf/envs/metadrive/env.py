@@ -42,6 +42,8 @@ from .worker import VEHICLE_LENGTH, VEHICLE_WIDTH
 
 #: The true clearances every rollout measures (barrier families of the driving suite).
 CLEARANCES = ("vehicles", "obstacles", "road")
+#: Heading CLF: desired heading ``ψ_max tanh(k (d_T − d) / ψ_max)`` (gain ``k`` [rad/m], ``ψ_max`` [rad]).
+HEADING_GAIN, HEADING_MAX = 0.3, 0.35
 
 
 @dataclass
@@ -49,10 +51,10 @@ class MetaDriveEnvConfig:
     """Arguments of every ``metadrive-*`` env (``--env-arg key=value``).
 
     Attributes:
-        num_agents: agent slots per env (default: the paper's count for the scenario).
+        n_agents: agent slots per env, MetaDrive's ``num_agents`` (default: the paper's count).
         lane_width: lane width [m] (MetaDrive's ``map_config.lane_width``; the paper's
             generalization study varies it).
-        horizon: env steps of an episode (0.1 s each).
+        max_steps: env steps of an episode (0.1 s each), MetaDrive's ``horizon``.
         processes: run each env in its own worker process (``False``: in this process; needs
             ``num_envs = 1``).
         sensing_radius: other vehicles / booths within this distance are safety features [m].
@@ -67,9 +69,9 @@ class MetaDriveEnvConfig:
             rendering needs the real assets).
     """
 
-    num_agents: int = 0
+    n_agents: int = 0
     lane_width: float = 3.5
-    horizon: int = 1000
+    max_steps: int = 1000
     processes: bool = True
     sensing_radius: float = 30.0
     max_neighbors: int = 6
@@ -84,12 +86,12 @@ class MetaDriveEnvConfig:
     metadrive: dict[str, Any] = field(default_factory=dict)
 
     def validate(self) -> None:
-        if self.num_agents < 0:
-            raise EnvArgumentError(f"num_agents must be >= 1, got {self.num_agents}")
+        if self.n_agents < 0:
+            raise EnvArgumentError(f"n_agents must be >= 1, got {self.n_agents}")
         if not 2.0 <= self.lane_width <= 6.0:
             raise EnvArgumentError(f"lane_width must be in [2, 6] m, got {self.lane_width}")
-        if self.horizon < 1:
-            raise EnvArgumentError(f"horizon must be >= 1, got {self.horizon}")
+        if self.max_steps < 1:
+            raise EnvArgumentError(f"max_steps must be >= 1, got {self.max_steps}")
         if self.max_neighbors < 1:
             raise EnvArgumentError(f"max_neighbors must be >= 1, got {self.max_neighbors}")
 
@@ -106,15 +108,15 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         super().__init__(num_envs, device, dtype)
         self.name = f"metadrive-{self.scenario}"
         self.cfg = c = build_config(MetaDriveEnvConfig, kwargs, self.name)
-        self.n_agents = c.num_agents or SCENARIOS[self.scenario].paper_agents
-        self.max_steps = c.horizon
+        self.n_agents = c.n_agents or SCENARIOS[self.scenario].paper_agents
+        self.max_steps = c.max_steps
         self.action_map = ActionMap()
         self.model = FrenetBicycle(wheelbase=self.action_map.wheelbase, max_steer=self.action_map.max_steer,
                                    max_accel=self.action_map.accel_gain, max_brake=self.action_map.max_brake)
         md = {"map_config": {"lane_width": c.lane_width}, **c.metadrive}
         worker_kwargs = dict(scenario=self.scenario, n_slots=self.n_agents, metadrive_config=md,
                              sensing_radius=c.sensing_radius, max_neighbors=c.max_neighbors,
-                             max_obstacles=c.max_obstacles, horizon=c.horizon,
+                             max_obstacles=c.max_obstacles, horizon=c.max_steps,
                              action_map=vars(self.action_map))
         from .pool import WorkerPool
 
@@ -165,6 +167,28 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
     def recorded_frames(self) -> np.ndarray:
         """``[F, H, W, 3]`` uint8 top-down frames of env 0 since :meth:`start_recording`."""
         return self.pool.call("recorded_frames", which=[0])[0]
+
+    def intrinsic_pre(self) -> None:
+        return None
+
+    def intrinsic_reward(self, u: torch.Tensor, target: torch.Tensor, pre, rc) -> torch.Tensor:
+        """``[B, N]`` low-level reward of the paper's appendix, on the post-step state (see
+        :class:`~hmarl_cbf.config.RewardConfig`): control effort, speed and heading tracking
+        (the heading CLF's desired heading), lane centring."""
+        x = self.states
+        v_des = target[..., 0]
+        d_t = self.lateral_target(target[..., 1])
+        psi_des = HEADING_MAX * torch.tanh(HEADING_GAIN * (d_t - x[..., 1]) / HEADING_MAX)
+        return (-rc.c1 * u.pow(2).sum(-1) - rc.c2 * ((x[..., 3] - v_des) / v_des.clamp(min=1.0)) ** 2
+                - rc.c3 * ((x[..., 2] - psi_des) / torch.pi) ** 2 - rc.c4 * x[..., 1] ** 2)
+
+    def group_members(self, group_size: int) -> torch.Tensor:
+        """``[B, N, N]`` grouping by the angle of each vehicle around the map centre."""
+        from ...rollout.collector import spatial_groups
+
+        p = self.positions()
+        centre = torch.where(self.alive.unsqueeze(-1), p, torch.nan).nanmean(1, keepdim=True).nan_to_num(0.0)
+        return spatial_groups(p - centre, 0.0, group_size)
 
     def make_recorder(self):
         from ...metrics import DrivingRecorder
@@ -263,9 +287,9 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
                                     headway_default=c.headway, alpha_default=c.cbf_gain, as_bounds=True),
             corridor("road", index=1, alpha_default=c.road_gain, learned_orders=(1,)),
         ]
-        clfs = [state_tracking("speed", (3,), rate_default=3.0, slack_weight_default=10.0),
-                lateral_heading_tracking("heading", rate_default=2.0,
-                                                                                           slack_weight_default=10.0)]
+        clfs = [state_tracking("speed", (3,), rate_default=3.0, slack_weight_default=8.0),
+                lateral_heading_tracking("heading", HEADING_GAIN, HEADING_MAX, rate_default=2.0,
+                                                                                           slack_weight_default=8.0)]
         return SafetyLayer(self.model, barriers, clfs, **kwargs)
 
     def make_skills(self, config=None):

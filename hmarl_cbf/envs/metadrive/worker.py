@@ -191,7 +191,8 @@ class SlotWorker:
     def _record(self, aid: str, info: dict, ended_by_horizon: bool = False) -> dict[str, Any]:
         flags = [bool(info.get(f, False)) and not ended_by_horizon for f in DONE_FLAGS]
         return {"slot": self.slot_of.get(aid, -1), "flags": flags, "episode_length": int(info.get("episode_length", 0)),
-                "episode_energy": float(info.get("episode_energy", 0.0)), "still_driving": ended_by_horizon}
+                "episode_energy": float(info.get("episode_energy", 0.0)),
+                "episode_reward": float(info.get("episode_reward", 0.0)), "still_driving": ended_by_horizon}
 
     def _release_done(self, term, trunc, info, done: np.ndarray | None = None) -> list[dict[str, Any]]:
         finished = []
