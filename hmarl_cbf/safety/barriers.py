@@ -299,27 +299,29 @@ def _is_frenet(dyn) -> bool:
     return isinstance(dyn, FrenetBicycle)
 
 
-def frenet_ellipse_distance(name: str, ego_half_length: float = 0.0, ego_half_width: float = 0.0,
-                            longitudinal_margin: float = 1.0, lateral_margin: float = 0.4, **kw) -> Barrier:
+def frenet_ellipse_distance(name: str, longitudinal_margin: float = 1.0, lateral_margin: float = 0.3,
+                            **kw) -> Barrier:
     """Paper eq. ``road_boundary``'s inter-agent constraint with an elliptic safe set, so that
-    vehicles side by side in adjacent lanes are safe: ``b = (Δp/A)² + (Δd/C)² − 1`` with
-    ``A = ℓ_e + ℓ_j + m_p + τ v`` (grows with the ego speed, ``τ`` [s] the shape parameter, a
-    time headway) and ``C = w_e + w_j + m_d`` (half lengths ``ℓ``, half widths ``w`` [m]).
+    vehicles side by side in adjacent lanes are safe: ``b = (Δp/A)² + (Δd/C)² − 1``.
 
-    Ego ``x = [p, d, ψ, v, κ]``; other ``y = [p_j, d_j, ṗ_j, ḋ_j, ℓ_j, w_j]`` in the ego's
-    Frenet frame, moving at constant ``(ṗ_j, ḋ_j)`` (``0`` for obstacles); ``ℓ_j, w_j`` may
-    already hold both bodies' extents along / across the lane (then ``ℓ_e = w_e = 0``). The
-    acceleration enters ``ḃ`` through ``A``: relative degree 1, as in paper eq.
-    ``CBF_Constraint``: ``ḃ = 2Δp(ṗ − ṗ_j)/A² + 2Δd(ḋ − ḋ_j)/C² − 2Δp²τ a / A³`` (closed form
-    below, for the Frenet bicycle with linear class-K; autodiff otherwise).
+    Ego ``x = [p, d, ψ, v, κ]`` (Frenet bicycle); other ``y = [p_j, d_j, ṗ_j, ḋ_j, a_j, c_j]``
+    in the ego's Frenet frame, moving at constant ``(ṗ_j, ḋ_j)`` (``0`` for obstacles), with
+    ``A = a_j + m_p`` and ``C = c_j + m_d``: the caller puts both bodies' half extents along /
+    across the lane into ``a_j, c_j`` and the speed-dependent part of the radius (the paper's
+    ``r(v)``, e.g. a time headway ``τ v``) into ``a_j``, held constant over the step.
+
+    A HOCBF of relative degree 2 (paper eq. ``HOCBF``): ``b̈`` holds both controls through
+    ``p̈`` and ``d̈``, so braking *and* steering can keep the ellipse clear (a car drifting
+    sideways into its neighbour cannot be stopped by braking alone). Closed form for the
+    Frenet bicycle with linear class-K (tested against autodiff):
+
+        ``ḃ = 2Δp Δṗ/A² + 2Δd Δḋ/C²``,  ``b̈ = 2Δṗ²/A² + 2Δḋ²/C² + 2Δp p̈/A² + 2Δd d̈/C²``,
+        ``p̈ = (a cosψ − v sinψ ψ̇)/(1 − dκ) + v cosψ κ ḋ/(1 − dκ)²``, ``d̈ = a sinψ + v cosψ ψ̇``,
+        ``ψ̇ = v ω / L − κ ṗ``.
     """
 
-    def axes(x, y, shape):
-        a = ego_half_length + y[..., 4] + longitudinal_margin + shape[..., 0] * x[..., 3].clamp(min=0.0)
-        return a, ego_half_width + y[..., 5] + lateral_margin
-
     def fn(x, y, shape):
-        a, c = axes(x, y, shape)
+        a, c = y[..., 4] + longitudinal_margin, y[..., 5] + lateral_margin
         dp, dd = x[..., 0] - y[..., 0], x[..., 1] - y[..., 1]
         return (dp / a) ** 2 + (dd / c) ** 2 - 1.0
 
@@ -328,18 +330,28 @@ def frenet_ellipse_distance(name: str, ego_half_length: float = 0.0, ego_half_wi
     def analytic(x, y, shape, dyn, gains):
         if not _is_frenet(dyn) or class_k != "linear":
             return None
-        a, c = axes(x, y, shape)
+        a, c = y[..., 4] + longitudinal_margin, y[..., 5] + lateral_margin
+        ia, ic = 1.0 / (a * a), 1.0 / (c * c)
         dp, dd = x[..., 0] - y[..., 0], x[..., 1] - y[..., 1]
-        b = (dp / a) ** 2 + (dd / c) ** 2 - 1.0
+        d, psi, v, kappa = x[..., 1], x[..., 2], x[..., 3], x[..., 4]
+        cos, sin = torch.cos(psi), torch.sin(psi)
+        s = 1.0 - d * kappa
         p_dot, d_dot = _frenet_rates(x, dyn)
-        lf = 2 * dp * (p_dot - y[..., 2]) / a**2 + 2 * dd * (d_dot - y[..., 3]) / c**2
-        growth = shape[..., 0] * (x[..., 3] > 0).to(x.dtype)
-        G = torch.stack([torch.zeros_like(b), 2 * dp**2 * growth / a**3], -1)
-        return G, lf + gains[..., 0] * b, b
+        dpd, ddd = p_dot - y[..., 2], d_dot - y[..., 3]
+        b = dp * dp * ia + dd * dd * ic - 1.0
+        bdot = 2 * dp * dpd * ia + 2 * dd * ddd * ic
+        # p̈, d̈ = drift + coefficients of (ω, a)
+        p_dd0 = v * sin * kappa * p_dot / s + v * cos * kappa * d_dot / (s * s)
+        d_dd0 = -v * cos * kappa * p_dot
+        vv_l = v * v / dyn.wheelbase
+        lf = 2 * dpd * dpd * ia + 2 * ddd * ddd * ic + 2 * dp * ia * p_dd0 + 2 * dd * ic * d_dd0
+        lg = torch.stack([2 * dp * ia * (-vv_l * sin / s) + 2 * dd * ic * vv_l * cos,
+                          2 * dp * ia * cos / s + 2 * dd * ic * sin], -1)
+        k1, k2 = gains[..., 0], gains[..., 1]
+        return -lg, lf + k1 * bdot + k2 * (bdot + k1 * b), b
 
-    kw.setdefault("learn_shape", False)
-    return Barrier(name, fn, 1, True, 1, _constant_velocity((0, 1), (2, 3)), n_shape_params=1,
-                   shape_default=[kw.pop("headway_default", 0.5)], analytic=analytic, **kw)
+    kw.setdefault("learned_orders", (1,))
+    return Barrier(name, fn, 2, True, 1, _constant_velocity((0, 1), (2, 3)), analytic=analytic, **kw)
 
 
 def corridor(name: str, index: int = 1, lower: float | None = None, upper: float | None = None,

@@ -52,3 +52,27 @@ def test_revised_low_reward():
     rl = torch.tensor([1.0, 1.0])
     assert revised_low_reward(a, rl, 0.25, 4).tolist() == pytest.approx([0.25 * 0.5 + 0.75, 0.25 * -1 + 0.75])
     assert torch.equal(revised_low_reward(a, rl, 0.0, 4), rl)
+
+
+def test_terminal_vehicle_is_not_bootstrapped_into_the_next_one():
+    """A slot whose vehicle crashed at t = 1 (terminal) gets a new vehicle deciding at t = 2:
+    the first vehicle's segment ends with its own rewards, the new one's is independent."""
+    g, lam = 0.9, 0.8
+    r = _one_agent([1.0, -10.0, 2.0, 3.0])
+    decide = _one_agent([1, 0, 1, 0]).bool()
+    term = _one_agent([0, 1, 0, 0]).bool()
+    v = _one_agent([0.5, 9, 0.4, 9])
+    last = torch.tensor([[0.6]], dtype=torch.float64)
+    adv, ret, k = smdp_gae(r, decide, v, last, g, lam, terminal=term)
+    a_new = 2 + g * 3 + g**2 * 0.6 - 0.4
+    a_old = 1 + g * -10 - 0.5  # no bootstrap, no λ-trace from the next vehicle
+    assert adv[2, 0, 0] == pytest.approx(a_new) and adv[0, 0, 0] == pytest.approx(a_old)
+    assert k[:, 0, 0].tolist() == [2, 0, 2, 0]
+    # per-step GAE: no value crosses the terminal either
+    vs = _one_agent([0.5, 0.1, 0.4, 0.2])
+    adv_l, _ = gae(r, vs, last, g, lam, terminal=term)
+    d1 = -10 - 0.1
+    d0 = 1 + g * 0.1 - 0.5
+    assert adv_l[1, 0, 0] == pytest.approx(d1) and adv_l[0, 0, 0] == pytest.approx(d0 + g * lam * d1)
+    d3 = 3 + g * 0.6 - 0.2
+    assert adv_l[2, 0, 0] == pytest.approx(2 + g * 0.2 - 0.4 + g * lam * d3)

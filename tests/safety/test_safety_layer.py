@@ -299,7 +299,7 @@ def test_closed_form_bicycle_rows_equal_autodiff():
 
 
 def test_closed_form_frenet_rows_equal_autodiff():
-    """The driving suite's rows (vehicle ellipse of relative degree 1, road-edge HOCBF, both CLFs)
+    """The driving suite's rows (vehicle ellipse HOCBF, road-edge HOCBF, both CLFs)
     in closed form equal the autodiff ones for random Frenet states, curved lanes included."""
     from hmarl_cbf.safety import frenet_ellipse_distance, lateral_heading_tracking
     from hmarl_cbf.safety.lie import clf_rows
@@ -311,8 +311,7 @@ def test_closed_form_frenet_rows_equal_autodiff():
     y = torch.stack([20 * u(3, 4, 5), 6 * u(3, 4, 5) - 3, 10 * u(3, 4, 5), u(3, 4, 5) - 0.5,
                      2 + u(3, 4, 5), 1 + u(3, 4, 5)], -1)
     dyn = FrenetBicycle(wheelbase=2.47)
-    _analytic_vs_autodiff(frenet_ellipse_distance("vehicles", 2.26, 0.93, learn_shape=True), x, y, dyn, (3, 4, 5),
-                          other=UnicycleBicycle())
+    _analytic_vs_autodiff(frenet_ellipse_distance("vehicles", 1.0, 0.3), x, y, dyn, (3, 4, 5), other=UnicycleBicycle())
     edges = torch.stack([-3 - u(3, 4), 3 + u(3, 4)], -1)
     _analytic_vs_autodiff(corridor("road", 1), x[:, :, 0], edges, dyn, (3, 4, 1), other=False)
     target = u(3, 4, 5, 1)

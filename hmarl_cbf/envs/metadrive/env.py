@@ -280,11 +280,9 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
 
     def make_safety_layer(self, **kwargs) -> SafetyLayer:
         c = self.cfg
-        barriers = [  # the worker's features hold both bodies' extents: no ego extents here
-            frenet_ellipse_distance("vehicles", 0.0, 0.0, c.longitudinal_margin, c.lateral_margin,
-                                    headway_default=c.headway, alpha_default=c.cbf_gain, as_bounds=True),
-            frenet_ellipse_distance("obstacles", 0.0, 0.0, c.longitudinal_margin, c.lateral_margin,
-                                    headway_default=c.headway, alpha_default=c.cbf_gain, as_bounds=True),
+        barriers = [  # the features hold both bodies' extents and the headway term (see safety_inputs)
+            frenet_ellipse_distance("vehicles", c.longitudinal_margin, c.lateral_margin, alpha_default=c.cbf_gain),
+            frenet_ellipse_distance("obstacles", c.longitudinal_margin, c.lateral_margin, alpha_default=c.cbf_gain),
             corridor("road", index=1, alpha_default=c.road_gain, learned_orders=(1,)),
         ]
         clfs = [state_tracking("speed", (3,), rate_default=3.0, slack_weight_default=8.0),
@@ -315,7 +313,12 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         edges = torch.stack([t["edges"][..., 0] + body, t["edges"][..., 1] - body], -1)
         bounded = torch.isfinite(edges) & alive.unsqueeze(-1)
         edges = torch.where(bounded, edges, torch.zeros_like(edges))
-        others = {"vehicles": t["others"], "obstacles": t["obstacles"]}
+        headway = (self.cfg.headway * self.speed().clamp(min=0.0)).unsqueeze(-1)
+
+        def with_radius(y):  # the speed-dependent radius r(v) = extents + τ·v along the lane (held over the step)
+            return torch.cat([y[..., :4], y[..., 4:5] + headway.unsqueeze(-1), y[..., 5:]], -1)
+
+        others = {"vehicles": with_radius(t["others"]), "obstacles": with_radius(t["obstacles"])}
         masks = {"vehicles": t["others_mask"] & alive.unsqueeze(-1),
                  "obstacles": t["obstacles_mask"] & alive.unsqueeze(-1),
                  "road": bounded.flip(-1)}  # corridor rows are (upper, lower)

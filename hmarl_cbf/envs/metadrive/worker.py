@@ -14,11 +14,12 @@ Per step it returns (``N`` slots, ``K`` neighbours, ``O`` obstacles):
 - ``lane [N, 4]``: lane index (0 = leftmost), lanes of the road, lane width [m], road id;
 - ``edges [N, 2]``: lateral offsets ``(d_lo, d_hi)`` of the drivable road's right and left edges
   (``∓inf`` where a side has no line, e.g. inside a junction);
-- ``others [N, K, 6]`` + ``others_mask``: vehicles within ``sensing_radius`` (crashed ones
-  still standing included), ``(p_j, d_j, ṗ_j, ḋ_j, ℓ, w)`` in the ego's lane frame, with
-  ``ℓ, w`` the summed half extents of both bodies along and across the lane (each rectangle
-  projected with its heading relative to the lane); ``obstacles [N, O, 6]`` + mask: the
-  same for tollgate booths;
+- ``others [N, K, 6]`` + ``others_mask``: vehicles within ``sensing_radius`` and not wholly
+  behind the ego (crashed ones still standing included), ``(p_j, d_j, ṗ_j, ḋ_j, ℓ, w)`` in
+  the ego's lane frame, with ``ℓ, w`` the half axes of the ellipse circumscribing the
+  rectangle of both bodies' summed half extents along and across the lane (``√2 ×``; each
+  rectangle projected with its heading relative to the lane); ``obstacles [N, O, 6]`` +
+  mask: the same for tollgate booths;
 - ``clearance_*  [N]``: true clearances from the simulator's geometry [m] (``< 0`` unsafe):
   rectangle distance to the nearest vehicle / booth, margin of the body to the road edges;
 - ``reward``, ``done`` (the slot's vehicle terminated on this step), ``position``,
@@ -41,6 +42,7 @@ from .scenarios import SCENARIOS, scenario_class
 #: MetaDrive's per-vehicle termination flags, in the order of ``finished[...]["flags"]``.
 DONE_FLAGS = ("arrive_dest", "crash_vehicle", "crash_object", "crash_building", "out_of_road", "max_step")
 VEHICLE_LENGTH, VEHICLE_WIDTH = 4.515, 1.852  # MetaDrive's static_default vehicle [m]
+SQRT2 = math.sqrt(2.0)
 
 
 class SlotWorker:
@@ -286,29 +288,40 @@ class SlotWorker:
         return out
 
     def _fill_objects(self, out, key, clear_key, idx, frames, x, ego, ego_head, dist, pos, vel, head, length, width):
-        """Nearest objects within the sensing radius into ``out[key]`` (+ mask), and the true
-        rectangle clearance to the nearest ones into ``out[clear_key]``."""
+        """Objects the ego is responsible for into ``out[key]`` (+ mask): within the sensing
+        radius and not behind it (an object whose body is wholly behind the ego's, along the
+        lane, is the follower's to keep clear of — the rule of the road, and without it a
+        queue's leader holds constraints it cannot act on), nearest first; and the true
+        rectangle clearance to the nearest object, whatever its place, into ``out[clear_key]``."""
         cap = out[key].shape[1]
-        if dist.shape[1] == 0 or cap == 0:
+        n, M = dist.shape
+        if M == 0 or cap == 0:
             return
-        k = min(cap, dist.shape[1])
-        order = np.argsort(dist, axis=1)[:, :k]  # [n, k]
-        near = np.take_along_axis(dist, order, 1)
-        mask = near <= self.sensing_radius
-        dp, d, pd, dd = frenet.relative_frenet(frames, ego, pos[order], vel[order])
+        P = np.broadcast_to(pos, (n, M, 2))
+        dp, d, pd, dd = frenet.relative_frenet(frames, ego, P, np.broadcast_to(vel, (n, M, 2)))
         # half extents of both bodies along / across the ego's lane (rotated rectangles)
         lane_heading = ego_head - x[:, 2]
-        rel = head[order] - lane_heading[:, None]
+        rel = head[None] - lane_heading[:, None]
         c_o, s_o = np.abs(np.cos(rel)), np.abs(np.sin(rel))
         c_e, s_e = np.abs(np.cos(x[:, 2]))[:, None], np.abs(np.sin(x[:, 2]))[:, None]
-        ext_p = 0.5 * (c_o * length[order] + s_o * width[order] + c_e * VEHICLE_LENGTH + s_e * VEHICLE_WIDTH)
-        ext_d = 0.5 * (s_o * length[order] + c_o * width[order] + s_e * VEHICLE_LENGTH + c_e * VEHICLE_WIDTH)
-        feats = np.stack([x[:, :1] + dp, d, pd, dd, ext_p, ext_d], -1)
+        ext_p = 0.5 * (c_o * length[None] + s_o * width[None] + c_e * VEHICLE_LENGTH + s_e * VEHICLE_WIDTH)
+        ext_d = 0.5 * (s_o * length[None] + c_o * width[None] + s_e * VEHICLE_LENGTH + c_e * VEHICLE_WIDTH)
+        eligible = (dist <= self.sensing_radius) & (dp > -ext_p)
+        k = min(cap, M)
+        order = np.argsort(np.where(eligible, dist, np.inf), axis=1)[:, :k]  # [n, k]
+        pick = lambda a: np.take_along_axis(a, order, 1)  # noqa: E731
+        mask = pick(eligible)
+        # an ellipse with half axes √2 × (half sizes) circumscribes the rectangle of summed half sizes
+        # (the set of centre offsets where the bodies overlap): outside it the bodies are apart
+        feats = np.stack([x[:, :1] + pick(dp), pick(d), pick(pd), pick(dd), SQRT2 * pick(ext_p), SQRT2 * pick(ext_d)],
+                         -1)
         out[key][idx, :k] = np.where(mask[..., None], feats, 0.0)
         out[key + "_mask"][idx, :k] = mask
+        near_order = np.argsort(dist, axis=1)[:, :min(4, M)]
+        near = np.take_along_axis(dist, near_order, 1)
         sep = frenet.rect_separation(ego[:, None], ego_head[:, None], VEHICLE_LENGTH, VEHICLE_WIDTH,
-                                     pos[order], head[order], length[order], width[order])
-        sep = np.where(near < VEHICLE_LENGTH + length[order] + 1.0, sep, near)  # far ones: centre distance bounds it
+                                     pos[near_order], head[near_order], length[near_order], width[near_order])
+        sep = np.where(near < VEHICLE_LENGTH + length[near_order] + 1.0, sep, near)  # far: centre distance bounds it
         out[clear_key][idx] = sep.min(1)
 
     @staticmethod
