@@ -206,6 +206,18 @@ def _cmd_report(args) -> int:
 
     from .report.tables import write_report
 
+    if args.rollouts:
+        from pathlib import Path
+
+        from .report.tables import rollout_table
+
+        table = rollout_table(args.run_dirs)
+        print(table)
+        if args.out:
+            Path(args.out).mkdir(parents=True, exist_ok=True)
+            (Path(args.out) / "rollouts.md").write_text(table)
+            print(f"wrote {Path(args.out) / 'rollouts.md'}")
+        return 0
     command = "hmarl " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if args.doc else None
     paths = write_report(args.run_dirs, args.out, uniform=args.uniform, doc=args.doc, command=args.command or command)
     print(open(paths["markdown"]).read())
@@ -323,7 +335,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(fn=_cmd_eval)
 
     p = sub.add_parser("report", help="tables (mean ± std over seeds, Markdown + LaTeX) and plots of runs")
-    p.add_argument("run_dirs", nargs="+")
+    p.add_argument("run_dirs", nargs="+", help="run directories (with --rollouts: rollout JSON files)")
+    p.add_argument("--rollouts", action="store_true",
+                   help="tabulate driving-suite `hmarl rollout --json` files instead (paper's uniform ablation beside)")
     p.add_argument("--out", default="results/report", help="output directory")
     p.add_argument("--uniform", action="store_true", help="add uniformly-random-skill rows (same eval episodes)")
     p.add_argument("--doc", help="also write a Markdown document (table, plots, runs, the command)")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import platform
 from importlib import metadata
 
@@ -73,6 +74,27 @@ def _check_envs() -> str:
     return f"{', '.join(names)}: one safe step each"
 
 
+def _check_metadrive() -> str:
+    """One short episode of the real MetaDrive (only when the extra is installed)."""
+    import torch
+
+    from .envs import make_env
+    from .envs.metadrive.assets import require_assets
+
+    mode = require_assets()
+    env = make_env("metadrive-intersection", processes=False, n_agents=4, max_steps=3)
+    try:
+        skills, layer = env.make_skills(), env.make_safety_layer()
+        skills.start(env, torch.zeros(1, 4, dtype=torch.long))
+        u, _ = layer(env.safety_inputs(skills.clf_targets()), layer.spec.default())
+        res = env.step(u)
+        if not torch.isfinite(res.obs).all():
+            raise RuntimeError("metadrive-intersection: non-finite observation")
+    finally:
+        env.close()
+    return f"metadrive-intersection: one safe step (assets: {mode})"
+
+
 def verify_install() -> bool:
     """Print a table of versions and self-checks; return True when the core works."""
     console = Console()
@@ -95,9 +117,15 @@ def verify_install() -> bool:
     for mod, purpose in OPTIONAL.items():
         try:
             importlib.import_module(mod)
-            table.add_row(mod, "ok", f"{_version(mod) or '?'} ({purpose})")
+            table.add_row(mod, "ok", f"{_version(mod) or _version(mod + '-simulator') or '?'} ({purpose})")
         except Exception:  # noqa: BLE001 - optional
             table.add_row(mod, "not installed", purpose)
+    if importlib.util.find_spec("metadrive") is not None:  # the extra is installed: it must work
+        try:
+            table.add_row("driving suite", "ok", _check_metadrive())
+        except Exception as err:  # noqa: BLE001 - reported, not raised
+            ok = False
+            table.add_row("driving suite", "FAILED", str(err)[:200])
     console.print(table)
     console.print("[green]core OK[/green]" if ok else "[red]core BROKEN[/red]")
     return ok

@@ -18,7 +18,9 @@ CBF-QP was infeasible (relaxed or fallback control) within ``cause_window`` step
 ``spawn`` — the vehicle crashed within ``cause_window`` steps of spawning (MetaDrive respawns
 into gaps the safety layer had no say about); ``model_mismatch`` — every QP was feasible, so
 the certificate held for the planning model (kinematic bicycle, constant-velocity neighbours)
-but not for the Bullet vehicle and the other vehicles' actual motion.
+but not for the Bullet vehicle and the other vehicles' actual motion. Every crash also counts
+as a safety violation (``violations``; ``violations_when_feasible`` when its cause is
+``model_mismatch``), next to the agent-steps whose true clearances are negative.
 """
 
 from __future__ import annotations
@@ -101,6 +103,11 @@ class DrivingRecorder:
                     else:
                         cause = 2
                     self.causes[k, cause] += 1
+                    # MetaDrive's contact test is the ground truth of a collision: an unsafe state
+                    # (the crashed vehicle leaves its slot before its state is measured)
+                    self.diag.violations[k] += 1
+                    if cause == 2:
+                        self.diag.violations_when_feasible[k] += 1
         self.clearances = env.clearances()
         unsafe_covered = (~info.infeasible) & safe_before & alive
         self.diag.record_state(self.clearances, unsafe_covered)

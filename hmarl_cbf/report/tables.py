@@ -190,3 +190,32 @@ def write_report(run_dirs: list[str], out_dir: str | Path, baselines: dict[str, 
         doc.write_text("\n".join(lines) + "\n")
         paths["doc"] = doc
     return {k: str(v) for k, v in paths.items()}
+
+
+#: The paper's "uniform high-level" ablation (HMARL-CBF on-policy, success rate; the low level is
+#: trained there, the QP parameters are at their defaults here), from PAPER_RESULTS.md.
+PAPER_UNIFORM_SUCCESS = {"merging": 0.94, "intersection": 0.86, "roundabout": 0.68, "bottleneck": 0.65,
+                         "tollgate": 0.91}
+DRIVING_COLUMNS = ["success_rate", "crash_rate", "out_of_road_rate", "timeout_rate", "spawned", "crashes_infeasible_qp",
+                   "crashes_spawn", "crashes_model_mismatch", "qp_infeasible_rate", "min_barrier", "violations"]
+
+
+def rollout_table(json_paths: list[str]) -> str:
+    """Markdown table of driving-suite rollout JSONs (``hmarl rollout --json``), one row per file,
+    with the paper's uniform-high-level success beside ours."""
+    import json
+
+    head = ["env", "agents", "policy", "episodes", *DRIVING_COLUMNS, "paper uniform success"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for path in json_paths:
+        d = json.loads(Path(path).read_text())
+        cfg = d["config"]
+        scenario = cfg["env"].removeprefix("metadrive-")
+        cells = [cfg["env"], str(cfg["n_agents"]), cfg["policy"], str(cfg["episodes"])]
+        for c in DRIVING_COLUMNS:
+            v = d.get(c)
+            cells.append("—" if v is None else (f"{v:.0f}" if c in ("spawned", "violations") or c.startswith("crashes")
+                                                else f"{v:.3f}"))
+        cells.append(f"{PAPER_UNIFORM_SUCCESS[scenario]:.2f}" if scenario in PAPER_UNIFORM_SUCCESS else "—")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"

@@ -232,6 +232,7 @@ def test_recorder_counts_metadrive_flags():
         assert per_env["success_rate"][0] == pytest.approx(arrived / len(records))
         crashes = sum(any(r["flags"][1:4]) for r in records)
         assert sum(per_env[f"crashes_{c}"][0] for c in ("infeasible_qp", "spawn", "model_mismatch")) == crashes
+        assert per_env["violations"][0] >= crashes
         assert 0 <= per_env["qp_infeasible_rate"][0] <= 1 and torch.isfinite(per_env["min_barrier"]).all()
     finally:
         env.close()

@@ -79,7 +79,7 @@ class MetaDriveEnvConfig:
     headway: float = 0.6
     longitudinal_margin: float = 1.0
     lateral_margin: float = 0.3
-    road_margin: float = 0.2
+    road_margin: float = 0.4
     cbf_gain: float = 2.0
     road_gain: float = 2.0
     torch_threads: int = 1
@@ -247,7 +247,7 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
 
     def on_marked_road(self) -> torch.Tensor:
         """``[B, N]`` bool: both sides of the current road are marked (not inside a junction)."""
-        return torch.isfinite(self._t["edges"]).all(-1) & self.alive
+        return self._t["marked"].all(-1) & self.alive
 
     def odometer(self) -> torch.Tensor:
         """``[B, N]`` distance driven by the slot's vehicle since it spawned [m]."""

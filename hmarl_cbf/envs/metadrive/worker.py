@@ -12,8 +12,8 @@ Per step it returns (``N`` slots, ``K`` neighbours, ``O`` obstacles):
 - ``obs [N, obs_dim]``: MetaDrive's ``LidarStateObservation`` (zeros for empty slots);
 - ``x [N, 5]``: Frenet state ``(p, d, ψ, v, κ)`` on the current lane (:mod:`.frenet`);
 - ``lane [N, 4]``: lane index (0 = leftmost), lanes of the road, lane width [m], road id;
-- ``edges [N, 2]``: lateral offsets ``(d_lo, d_hi)`` of the drivable road's right and left edges
-  (``∓inf`` where a side has no line, e.g. inside a junction);
+- ``edges [N, 2]``: lateral offsets ``(d_lo, d_hi)`` of the drivable road's right and left edges,
+  ``marked [N, 2]`` whether each side has a line of its own (not inside junctions);
 - ``others [N, K, 6]`` + ``others_mask``: vehicles within ``sensing_radius`` and not wholly
   behind the ego (crashed ones still standing included), ``(p_j, d_j, ṗ_j, ḋ_j, ℓ, w)`` in
   the ego's lane frame, with ``ℓ, w`` the half axes of the ellipse circumscribing the
@@ -43,6 +43,8 @@ from .scenarios import SCENARIOS, scenario_class
 DONE_FLAGS = ("arrive_dest", "crash_vehicle", "crash_object", "crash_building", "out_of_road", "max_step")
 VEHICLE_LENGTH, VEHICLE_WIDTH = 4.515, 1.852  # MetaDrive's static_default vehicle [m]
 SQRT2 = math.sqrt(2.0)
+#: How far beyond its lane edge a vehicle may go on a side without a line of its own [m].
+OPEN_SIDE_ALLOWANCE = 1.0
 
 
 class SlotWorker:
@@ -241,6 +243,7 @@ class SlotWorker:
         out = {
             "obs": np.zeros((N, obs_dim), np.float32), "alive": np.zeros(N, bool), "new": new,
             "x": np.zeros((N, 5)), "lane": np.zeros((N, 4)), "edges": np.zeros((N, 2)),
+            "marked": np.zeros((N, 2), bool),
             "position": np.zeros((N, 2)), "heading": np.zeros(N), "speed": np.zeros(N),
             "others": np.zeros((N, K, 6)), "others_mask": np.zeros((N, K), bool),
             "obstacles": np.zeros((N, O, 6)), "obstacles_mask": np.zeros((N, O), bool),
@@ -262,7 +265,9 @@ class SlotWorker:
             start, end, lane_idx = veh.lane_index
             lanes = net.graph[start][end] if start in net.graph and end in net.graph[start] else [lane]
             out["lane"][s] = (lane_idx, len(lanes), lane.width, hash((start, end)) % 1_000_003)
-            out["edges"][s] = self._edges(lane, lanes, veh.position)
+            lo, hi, lo_marked, hi_marked = self._edges(lane, lanes, veh.position)
+            out["edges"][s] = (lo, hi)
+            out["marked"][s] = (lo_marked, hi_marked)
             if aid in obs:
                 out["obs"][s] = obs[aid]
             out["alive"][s] = True
@@ -325,16 +330,21 @@ class SlotWorker:
         out[clear_key][idx] = sep.min(1)
 
     @staticmethod
-    def _edges(lane, lanes, position) -> tuple[float, float]:
-        """``(d_lo, d_hi)``: right and left edges of the road's drivable lanes, as lateral
-        offsets (left-positive) in ``lane``'s frame at the vehicle's position; ``∓inf`` on a
-        side without a line (inside junctions the whole area is drivable)."""
+    def _edges(lane, lanes, position) -> tuple[float, float, bool, bool]:
+        """``(d_lo, d_hi, lo_marked, hi_marked)``: right and left edges of the road's lane group,
+        as lateral offsets (left-positive) in ``lane``'s frame at the vehicle's position. A side
+        without a line of its own (junction and roundabout lanes: the nearby lines belong to
+        other roads) is reported as unmarked; on the right such a side gets
+        :data:`OPEN_SIDE_ALLOWANCE` m beyond the lane edge, on the left none (the leftmost
+        lane's left edge is where the centre divider of the oncoming roads runs)."""
         def offset(other, side):  # side +1 left edge, −1 right edge
             line = other.line_types[0 if side > 0 else 1] if getattr(other, "line_types", None) else None
-            if line is None or "UNKNOWN" in str(line) or "NONE" in str(line).upper():
-                return side * np.inf
+            marked = not (line is None or "UNKNOWN" in str(line) or "NONE" in str(line).upper())
             long_o, _ = other.local_coordinates(position)
             point = other.position(long_o, -side * other.width_at(long_o) / 2)  # MetaDrive lateral: right-positive
-            return -lane.local_coordinates(point)[1]
+            # the left edge of the leftmost lane is the centre divider: never open
+            allowance = 0.0 if marked or side > 0 else side * OPEN_SIDE_ALLOWANCE
+            return -lane.local_coordinates(point)[1] + allowance, marked
 
-        return offset(lanes[-1], -1), offset(lanes[0], +1)
+        (lo, lo_marked), (hi, hi_marked) = offset(lanes[-1], -1), offset(lanes[0], +1)
+        return lo, hi, lo_marked, hi_marked
