@@ -300,53 +300,62 @@ def _is_frenet(dyn) -> bool:
 
 
 def frenet_ellipse_distance(name: str, longitudinal_margin: float = 1.0, lateral_margin: float = 0.3,
-                            **kw) -> Barrier:
-    """Paper eq. ``road_boundary``'s inter-agent constraint with an elliptic safe set, so that
-    vehicles side by side in adjacent lanes are safe: ``b = (Δp/A)² + (Δd/C)² − 1``.
+                            power: int = 4, **kw) -> Barrier:
+    """Paper eq. ``road_boundary``'s inter-agent constraint with a super-elliptic safe set:
+    ``b = (Δp/A)^q + (Δd/C)^q − 1`` (``q = power``, even). Unlike the paper's circle it lets two
+    cars drive side by side in adjacent lanes, and with ``q = 4`` it hugs the rectangle where
+    two bodies overlap much more tightly than an ellipse (``q = 2``).
 
     Ego ``x = [p, d, ψ, v, κ]`` (Frenet bicycle); other ``y = [p_j, d_j, ṗ_j, ḋ_j, a_j, c_j]``
-    in the ego's Frenet frame, moving at constant ``(ṗ_j, ḋ_j)`` (``0`` for obstacles), with
-    ``A = a_j + m_p`` and ``C = c_j + m_d``: the caller puts both bodies' half extents along /
-    across the lane into ``a_j, c_j`` and the speed-dependent part of the radius (the paper's
-    ``r(v)``, e.g. a time headway ``τ v``) into ``a_j``, held constant over the step.
+    in the ego's Frenet frame, moving at constant ``(ṗ_j, ḋ_j)`` (``0`` for obstacles), where
+    ``a_j, c_j`` are both bodies' summed half extents along / across the lane (plus, in
+    ``a_j``, the speed-dependent part of the radius — the paper's ``r(v)``, e.g. a time
+    headway ``τ v`` — held constant over the step). The half axes ``A = 2^{1/q} a_j + m_p``,
+    ``C = 2^{1/q} c_j + m_d`` make the curve pass outside the rectangle's corners, so ``b ≥ 0``
+    implies the bodies are apart.
 
     A HOCBF of relative degree 2 (paper eq. ``HOCBF``): ``b̈`` holds both controls through
-    ``p̈`` and ``d̈``, so braking *and* steering can keep the ellipse clear (a car drifting
-    sideways into its neighbour cannot be stopped by braking alone). Closed form for the
-    Frenet bicycle with linear class-K (tested against autodiff):
+    ``p̈`` and ``d̈``, so braking *and* steering can keep the set (a car drifting sideways into
+    its neighbour cannot be stopped by braking alone). Closed form for the Frenet bicycle with
+    linear class-K (tested against autodiff), with ``b_p = ∂b/∂Δp`` etc.:
 
-        ``ḃ = 2Δp Δṗ/A² + 2Δd Δḋ/C²``,  ``b̈ = 2Δṗ²/A² + 2Δḋ²/C² + 2Δp p̈/A² + 2Δd d̈/C²``,
+        ``ḃ = b_p Δṗ + b_d Δḋ``,  ``b̈ = b_pp Δṗ² + b_dd Δḋ² + b_p p̈ + b_d d̈``,
         ``p̈ = (a cosψ − v sinψ ψ̇)/(1 − dκ) + v cosψ κ ḋ/(1 − dκ)²``, ``d̈ = a sinψ + v cosψ ψ̇``,
         ``ψ̇ = v ω / L − κ ṗ``.
     """
+    if power < 2 or power % 2:
+        raise ValueError(f"barrier {name!r}: power must be an even integer >= 2, got {power}")
+    q, corner = power, 2.0 ** (1.0 / power)
+
+    def axes(y):
+        return corner * y[..., 4] + longitudinal_margin, corner * y[..., 5] + lateral_margin
 
     def fn(x, y, shape):
-        a, c = y[..., 4] + longitudinal_margin, y[..., 5] + lateral_margin
-        dp, dd = x[..., 0] - y[..., 0], x[..., 1] - y[..., 1]
-        return (dp / a) ** 2 + (dd / c) ** 2 - 1.0
+        a, c = axes(y)
+        return ((x[..., 0] - y[..., 0]) / a) ** q + ((x[..., 1] - y[..., 1]) / c) ** q - 1.0
 
     class_k = kw.get("class_k", "linear")
 
     def analytic(x, y, shape, dyn, gains):
         if not _is_frenet(dyn) or class_k != "linear":
             return None
-        a, c = y[..., 4] + longitudinal_margin, y[..., 5] + lateral_margin
-        ia, ic = 1.0 / (a * a), 1.0 / (c * c)
-        dp, dd = x[..., 0] - y[..., 0], x[..., 1] - y[..., 1]
+        a, c = axes(y)
+        X, Y = (x[..., 0] - y[..., 0]) / a, (x[..., 1] - y[..., 1]) / c
+        b = X**q + Y**q - 1.0
+        b_p, b_d = q * X ** (q - 1) / a, q * Y ** (q - 1) / c
+        b_pp, b_dd = q * (q - 1) * X ** (q - 2) / (a * a), q * (q - 1) * Y ** (q - 2) / (c * c)
         d, psi, v, kappa = x[..., 1], x[..., 2], x[..., 3], x[..., 4]
         cos, sin = torch.cos(psi), torch.sin(psi)
         s = 1.0 - d * kappa
         p_dot, d_dot = _frenet_rates(x, dyn)
         dpd, ddd = p_dot - y[..., 2], d_dot - y[..., 3]
-        b = dp * dp * ia + dd * dd * ic - 1.0
-        bdot = 2 * dp * dpd * ia + 2 * dd * ddd * ic
+        bdot = b_p * dpd + b_d * ddd
         # p̈, d̈ = drift + coefficients of (ω, a)
         p_dd0 = v * sin * kappa * p_dot / s + v * cos * kappa * d_dot / (s * s)
         d_dd0 = -v * cos * kappa * p_dot
         vv_l = v * v / dyn.wheelbase
-        lf = 2 * dpd * dpd * ia + 2 * ddd * ddd * ic + 2 * dp * ia * p_dd0 + 2 * dd * ic * d_dd0
-        lg = torch.stack([2 * dp * ia * (-vv_l * sin / s) + 2 * dd * ic * vv_l * cos,
-                          2 * dp * ia * cos / s + 2 * dd * ic * sin], -1)
+        lf = b_pp * dpd * dpd + b_dd * ddd * ddd + b_p * p_dd0 + b_d * d_dd0
+        lg = torch.stack([b_p * (-vv_l * sin / s) + b_d * vv_l * cos, b_p * cos / s + b_d * sin], -1)
         k1, k2 = gains[..., 0], gains[..., 1]
         return -lg, lf + k1 * bdot + k2 * (bdot + k1 * b), b
 

@@ -77,7 +77,7 @@ class MetaDriveEnvConfig:
     max_neighbors: int = 6
     max_obstacles: int = 2
     headway: float = 0.6
-    longitudinal_margin: float = 1.0
+    longitudinal_margin: float = 0.5
     lateral_margin: float = 0.3
     road_margin: float = 0.4
     cbf_gain: float = 2.0

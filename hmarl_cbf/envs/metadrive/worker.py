@@ -16,10 +16,9 @@ Per step it returns (``N`` slots, ``K`` neighbours, ``O`` obstacles):
   ``marked [N, 2]`` whether each side has a line of its own (not inside junctions);
 - ``others [N, K, 6]`` + ``others_mask``: vehicles within ``sensing_radius`` and not wholly
   behind the ego (crashed ones still standing included), ``(p_j, d_j, ṗ_j, ḋ_j, ℓ, w)`` in
-  the ego's lane frame, with ``ℓ, w`` the half axes of the ellipse circumscribing the
-  rectangle of both bodies' summed half extents along and across the lane (``√2 ×``; each
-  rectangle projected with its heading relative to the lane); ``obstacles [N, O, 6]`` +
-  mask: the same for tollgate booths;
+  the ego's lane frame, with ``ℓ, w`` both bodies' summed half extents along and across the
+  lane (each rectangle projected with its heading relative to the lane); ``obstacles
+  [N, O, 6]`` + mask: the same for tollgate booths;
 - ``clearance_*  [N]``: true clearances from the simulator's geometry [m] (``< 0`` unsafe):
   rectangle distance to the nearest vehicle / booth, margin of the body to the road edges;
 - ``reward``, ``done`` (the slot's vehicle terminated on this step), ``position``,
@@ -42,7 +41,6 @@ from .scenarios import SCENARIOS, scenario_class
 #: MetaDrive's per-vehicle termination flags, in the order of ``finished[...]["flags"]``.
 DONE_FLAGS = ("arrive_dest", "crash_vehicle", "crash_object", "crash_building", "out_of_road", "max_step")
 VEHICLE_LENGTH, VEHICLE_WIDTH = 4.515, 1.852  # MetaDrive's static_default vehicle [m]
-SQRT2 = math.sqrt(2.0)
 #: How far beyond its lane edge a vehicle may go on a side without a line of its own [m].
 OPEN_SIDE_ALLOWANCE = 1.0
 
@@ -316,10 +314,7 @@ class SlotWorker:
         order = np.argsort(np.where(eligible, dist, np.inf), axis=1)[:, :k]  # [n, k]
         pick = lambda a: np.take_along_axis(a, order, 1)  # noqa: E731
         mask = pick(eligible)
-        # an ellipse with half axes √2 × (half sizes) circumscribes the rectangle of summed half sizes
-        # (the set of centre offsets where the bodies overlap): outside it the bodies are apart
-        feats = np.stack([x[:, :1] + pick(dp), pick(d), pick(pd), pick(dd), SQRT2 * pick(ext_p), SQRT2 * pick(ext_d)],
-                         -1)
+        feats = np.stack([x[:, :1] + pick(dp), pick(d), pick(pd), pick(dd), pick(ext_p), pick(ext_d)], -1)
         out[key][idx, :k] = np.where(mask[..., None], feats, 0.0)
         out[key + "_mask"][idx, :k] = mask
         near_order = np.argsort(dist, axis=1)[:, :min(4, M)]
