@@ -93,6 +93,23 @@ _TOTALS = ("violations", "violations_when_feasible", "spawned", "crashes_infeasi
            "crashes_model_mismatch")
 
 
+def _cmd_render(args) -> int:
+    from .report.render import render_episode_gif, trajectory_picture
+    from .report.trajectories import load_trajectories
+
+    traj = load_trajectories(args.trajectories)
+    if not (args.picture or args.gif):
+        print("hmarl: error: nothing to do; pass --picture FILE.png and/or --gif FILE.gif", file=sys.stderr)
+        return 2
+    if args.picture:
+        trajectory_picture(traj, args.picture, episode=args.episode, t=args.t, history=args.history)
+        print(f"wrote {args.picture}")
+    if args.gif:
+        render_episode_gif(traj, args.gif, episode=args.episode)
+        print(f"wrote {args.gif}")
+    return 0
+
+
 def _cmd_metadrive_setup(args) -> int:
     from .envs.metadrive.assets import MetaDriveMissingError, prepare_assets
 
@@ -299,6 +316,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=3, help="timed blocks per configuration (the best is kept)")
     p.add_argument("--env-arg", action="append", metavar="KEY=VALUE", help="env argument (repeatable)")
     p.set_defaults(fn=_cmd_bench_env)
+
+    p = sub.add_parser("render", help="pictures / videos from an exported trajectory file (.npz)")
+    p.add_argument("trajectories", help="a file written by `hmarl rollout --trajectories` or `hmarl eval`")
+    p.add_argument("--picture", help="the paper's fading-trail picture (PNG)")
+    p.add_argument("--gif", help="an animation of the episode (GIF; .mp4 needs ffmpeg)")
+    p.add_argument("--episode", type=int, default=0)
+    p.add_argument("--t", type=int, help="last step of the trail (default: the episode's end)")
+    p.add_argument("--history", type=int, default=10, help="steps of trail")
+    p.set_defaults(fn=_cmd_render)
 
     p = sub.add_parser("metadrive-setup", help="prepare MetaDrive: its real assets, or else the physics-only mode")
     p.add_argument("--no-download", action="store_true", help="do not try to download; prepare physics-only mode")

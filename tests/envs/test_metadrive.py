@@ -236,3 +236,38 @@ def test_recorder_counts_metadrive_flags():
         assert 0 <= per_env["qp_infeasible_rate"][0] <= 1 and torch.isfinite(per_env["min_barrier"]).all()
     finally:
         env.close()
+
+
+def test_rollout_render_report_and_bench_commands(tmp_path, capsys):
+    import json
+
+    from hmarl_cbf.cli import main
+
+    out = tmp_path / "m.json"
+    args = ["rollout", "--env", "metadrive-merging", "--episodes", "1", "--env-arg", "max_steps=30",
+            "--env-arg", "n_agents=4", "--env-arg", "processes=false", "--json", str(out),
+            "--trajectories", str(tmp_path / "t.npz"), "--gif", str(tmp_path / "top.gif"),
+            "--picture", str(tmp_path / "trails.png")]
+    assert main(args) == 0
+    d = json.loads(out.read_text())
+    for key in ("success_rate", "crash_rate", "out_of_road_rate", "timeout_rate", "success_weighted_time",
+                "energy", "spawned", "crashes_model_mismatch", "min_barrier", "qp_infeasible_rate", "qp_fallback_rate"):
+        assert key in d
+    assert d["spawned"] >= 4 and d["config"]["env"] == "metadrive-merging"
+    from PIL import Image
+
+    gif = Image.open(tmp_path / "top.gif")
+    assert gif.n_frames >= 10  # MetaDrive's top-down frames (every 2nd step)
+    assert main(["render", str(tmp_path / "t.npz"), "--picture", str(tmp_path / "again.png")]) == 0
+    assert (tmp_path / "again.png").stat().st_size > 1000
+    assert main(["report", "--rollouts", str(out), "--out", str(tmp_path / "rep")]) == 0
+    assert "metadrive-merging" in (tmp_path / "rep" / "rollouts.md").read_text()
+    bench = tmp_path / "bench.json"
+    assert main(["bench", "env", "--env", "metadrive-merging", "--steps", "3", "--processes", "1",
+                 "--env-arg", "n_agents=4", "--json", str(bench)]) == 0
+    b = json.loads(bench.read_text())
+    modes = {(r["mode"], r["processes"]) for r in b["records"]}
+    assert modes == {("raw", 1), ("safety", 1)} and "raw_over_safety_sps_1_processes" in b["ratios"]
+    safety = next(r for r in b["records"] if r["mode"] == "safety")
+    assert 0 < safety["metadrive_share"] < 1 and safety["overhead"] > 0
+    assert b["machine"]["metadrive"] == "0.4.3"
