@@ -15,6 +15,8 @@ from typing import Literal
 import torch
 
 from .enumeration import (
+    DENSE_MAX_PAIRS,
+    DENSE_MAX_VARIABLES,
     is_diagonal,
     n_candidates,
     n_structural_candidates,
@@ -62,12 +64,18 @@ class QPSolution:
 def choose_method(n_rows: int, n: int, method: Method, G: torch.Tensor | None = None) -> str:
     """Resolve ``"auto"``: enumeration for small problems, interior point otherwise
     (crossover measured by ``hmarl bench qp --methods``, see docs/benchmarks.md). With the
-    stacked rows ``G`` the structurally singular active sets are not counted."""
+    stacked rows ``G`` the structurally singular active sets are not counted, and a batch
+    small enough for the one-shot dense enumeration is enumerated whatever its size."""
     if method == "auto":
         count = n_candidates(n_rows, n)
         if count > ENUMERATION_MAX_CANDIDATES and G is not None and count <= 8 * ENUMERATION_MAX_CANDIDATES:
             count = n_structural_candidates(row_supports(G), n)
-        return "enumerate" if count <= ENUMERATION_MAX_CANDIDATES else "interior_point"
+        if count <= ENUMERATION_MAX_CANDIDATES:
+            return "enumerate"
+        # a handful of problems (e.g. the few relaxed QPs of one env step): the one-shot dense
+        # enumeration is a few dozen tensor operations, the interior point a few hundred
+        small = G is not None and n <= DENSE_MAX_VARIABLES and G.shape[0] * count <= DENSE_MAX_PAIRS
+        return "enumerate" if small else "interior_point"
     if method not in ("enumerate", "interior_point"):
         raise ValueError(f"unknown QP method {method!r}; use 'auto', 'enumerate' or 'interior_point'")
     return method
