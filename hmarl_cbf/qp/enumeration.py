@@ -6,8 +6,8 @@ of size ``0..n`` of the ``M`` stacked rows) the reduced system ``P_SS λ_S = r_S
 ``P = Ḡ H⁻¹ Ḡᵀ``, ``r = Ḡ a₀ − h̄`` and ``a₀ = −H⁻¹F``, gives its multipliers, its point
 ``a = a₀ − H⁻¹ G_Sᵀ λ_S`` and its cost ``½F·a₀ + ½ λ_S·r_S``.
 
-1. *Screens*: small batches (one env's agents) check every candidate at once in one padded
-   batched solve (:func:`_dense_choice`, float64); larger ones screen in float32: first the
+1. *Screens*: small batches (one env's agents) of 4–6 variables check every candidate at once
+   in one padded batched solve (:func:`_dense_choice`, float64); the others screen in float32: first the
    empty set and the single rows, accepted when their KKT
    point is primal and dual feasible (most CBF-QPs: few rows bind); for the rest, by weak
    duality every dual-feasible candidate (``λ_S ≥ 0``) costs at most the optimum and the
@@ -39,8 +39,9 @@ MAX_WORK_ELEMENTS = 1 << 24
 #: (:func:`_dense_choice`): every candidate of every size in one padded batched solve — few
 #: tensor operations, which is what small batches (one env's agents per step) are bound by.
 DENSE_MAX_PAIRS = 1 << 16
-#: ... for at most this many variables (its factorisation is unrolled over the entries).
-DENSE_MAX_VARIABLES = 6
+#: ... for this many variables: from 4 (below, the closed-form 2 × 2 / 3 × 3 screens are
+#: faster, measured on the LiDAR suite's n = 3 QPs) to 6 (its factorisation is unrolled).
+DENSE_MIN_VARIABLES, DENSE_MAX_VARIABLES = 4, 6
 
 
 def n_candidates(n_rows: int, n: int) -> int:
@@ -439,7 +440,7 @@ def solve_enumeration(H, F, G, h, tol: float = 1e-9):
     C = n_structural_candidates(supports, n)
     status = torch.full((B,), QPStatus.OPTIMAL, dtype=torch.int8, device=G.device)
     proven_infeasible = None
-    if B * C <= DENSE_MAX_PAIRS and n <= DENSE_MAX_VARIABLES:
+    if B * C <= DENSE_MAX_PAIRS and DENSE_MIN_VARIABLES <= n <= DENSE_MAX_VARIABLES:
         idx, _, any_primal = _dense_choice(H, F, G, h, tol, supports)
         proven_infeasible = ~any_primal
     else:

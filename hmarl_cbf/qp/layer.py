@@ -17,6 +17,7 @@ import torch
 from .enumeration import (
     DENSE_MAX_PAIRS,
     DENSE_MAX_VARIABLES,
+    DENSE_MIN_VARIABLES,
     is_diagonal,
     n_candidates,
     n_structural_candidates,
@@ -74,7 +75,8 @@ def choose_method(n_rows: int, n: int, method: Method, G: torch.Tensor | None = 
             return "enumerate"
         # a handful of problems (e.g. the few relaxed QPs of one env step): the one-shot dense
         # enumeration is a few dozen tensor operations, the interior point a few hundred
-        small = G is not None and n <= DENSE_MAX_VARIABLES and G.shape[0] * count <= DENSE_MAX_PAIRS
+        small = (G is not None and DENSE_MIN_VARIABLES <= n <= DENSE_MAX_VARIABLES
+                 and G.shape[0] * count <= DENSE_MAX_PAIRS)
         return "enumerate" if small else "interior_point"
     if method not in ("enumerate", "interior_point"):
         raise ValueError(f"unknown QP method {method!r}; use 'auto', 'enumerate' or 'interior_point'")
