@@ -98,6 +98,14 @@ def test_report_writes_tables_and_plots(tmp_path):
     assert "uniform skills" in doc and "hmarl report" in doc and "curves.png" in doc
 
 
+def test_report_of_a_driving_run_uses_the_driving_metrics(tmp_path):
+    train(tiny("metadrive-merging", num_envs=1), tmp_path / "md", progress=False)
+    assert main(["report", str(tmp_path / "md"), "--out", str(tmp_path / "rep")]) == 0
+    md = (tmp_path / "rep" / "table.md").read_text()
+    assert "metadrive-merging" in md and "crash_rate" in md and "success_weighted_time" in md
+    assert "safety_rate |" not in md  # the lidar-cost metric does not exist for MetaDrive
+
+
 def test_config_errors_are_one_line_and_runs_are_not_overwritten(tmp_path):
     with pytest.raises(ConfigError, match="unknown config key 'ppo.lr_hgh'; did you mean 'ppo.lr_high'"):
         load_config(overrides=["ppo.lr_hgh=1e-3"])

@@ -14,6 +14,10 @@ from pathlib import Path
 import numpy as np
 
 LIDAR_COLUMNS = ["success_rate", "safety_rate", "safety_rate_exact", "reward", "min_barrier", "qp_infeasible_rate"]
+#: Driving-suite runs: METRICS.md's driving metrics (the paper's Table 1 "Time" / "Energy" are
+#: the success-weighted ones).
+DRIVING_RUN_COLUMNS = ["success_rate", "crash_rate", "out_of_road_rate", "success_weighted_time",
+                       "success_weighted_energy", "safety_rate_exact", "reward", "qp_infeasible_rate"]
 
 
 def load_run(run_dir: str | Path) -> dict:
@@ -130,7 +134,7 @@ def plot_success_vs_reward(runs: list[dict], path: str | Path, extra: dict[str, 
     plt.close(fig)
 
 
-def uniform_baselines(runs: list[dict]) -> list[dict]:
+def uniform_baselines(runs: list[dict], columns=LIDAR_COLUMNS) -> list[dict]:
     """Uniformly random skills on each env's evaluation episodes (same seeds and env args as the
     runs), as table rows."""
     from ..rollout import run_episodes
@@ -141,7 +145,7 @@ def uniform_baselines(runs: list[dict]) -> list[dict]:
         res = run_episodes(env, episodes=cfg.get("eval_episodes", 32), seed=cfg.get("eval_seed", 10_000),
                            env_args=cfg.get("env_args", {}))
         rows.append({"env": env, "algo": "uniform skills", "seeds": 1,
-                     **{c: (float(res.metrics[c]), 0.0) for c in LIDAR_COLUMNS}, "metrics": res.metrics})
+                     **{c: (float(res.metrics.get(c, float("nan"))), 0.0) for c in columns}, "metrics": res.metrics})
     return rows
 
 
@@ -155,20 +159,21 @@ def write_report(run_dirs: list[str], out_dir: str | Path, baselines: dict[str, 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     runs = [load_run(d) for d in run_dirs]
-    rows = summary_rows(runs)
+    columns = DRIVING_RUN_COLUMNS if all(r["env"].startswith("metadrive-") for r in runs) else LIDAR_COLUMNS
+    rows = summary_rows(runs, columns)
     extra = []
     if baselines:
         extra += [{"env": runs[0]["env"], "algo": name, "seeds": 1,
-                   **{c: (float(m.get(c, float("nan"))), 0.0) for c in LIDAR_COLUMNS}}
+                   **{c: (float(m.get(c, float("nan"))), 0.0) for c in columns}}
                   for name, m in baselines.items()]
     if uniform:
-        extra += uniform_baselines(runs)
+        extra += uniform_baselines(runs, columns)
     rows = sorted(rows + extra, key=lambda r: (r["env"], r["algo"] == "uniform skills"))
-    md = markdown_table(rows)
+    md = markdown_table(rows, columns)
     paths = {"markdown": out / "table.md", "latex": out / "table.tex", "curves": out / "curves.png",
              "scatter": out / "success_vs_reward.png"}
     paths["markdown"].write_text(md + "\n")
-    paths["latex"].write_text(latex_table(rows) + "\n")
+    paths["latex"].write_text(latex_table(rows, columns) + "\n")
     plot_curves(runs, paths["curves"])
     points = {f"{r['env']} {r['algo']}": r["metrics"] for r in extra if "metrics" in r}
     points.update(baselines or {})

@@ -85,7 +85,8 @@ def run_episodes(
         raise ValueError(f"unknown policy {policy!r}; available: {', '.join(POLICIES)}")
     env_args = dict(env_args or {})
     if get_env_entry(env_name).suite == "metadrive":  # one MetaDrive process per parallel episode
-        batch = min(batch, max(1, os.cpu_count() or 1))
+        in_process = str(env_args.get("processes", True)).lower() in ("false", "0")
+        batch = 1 if in_process else min(batch, max(1, os.cpu_count() or 1))
     per_episode: dict[str, list[float]] = {}
     traj: dict[str, list[np.ndarray]] = {}
     solve_ms, wall, env_steps = [], 0.0, 0

@@ -56,7 +56,8 @@ class MetaDriveEnvConfig:
             generalization study varies it).
         max_steps: env steps of an episode (0.1 s each), MetaDrive's ``horizon``.
         processes: run each env in its own worker process (``False``: in this process; needs
-            ``num_envs = 1``).
+            ``num_envs = 1``, and only one such env may exist per process — MetaDrive's engine
+            is a singleton).
         sensing_radius: other vehicles / booths within this distance are safety features [m].
         max_neighbors, max_obstacles: how many of them (nearest first).
         headway: time headway ``τ`` [s] of the speed-dependent safety radius.
