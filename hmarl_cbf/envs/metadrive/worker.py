@@ -81,6 +81,8 @@ class SlotWorker:
 
     # ------------------------------------------------------------------ episode control
     def reset(self, seed: int) -> dict[str, Any]:
+        """Start an episode from ``seed`` (spawn places and respawns follow from it)."""
+        self.seed = int(seed)
         self.env.seed_respawns(seed)
         obs, info = self.env.reset(seed=int(seed))
         self.slot_of, self.vehicle_in = {}, [None] * self.n_slots
@@ -97,9 +99,8 @@ class SlotWorker:
         """Step MetaDrive with normalized actions ``[N, 2]`` and nothing else (benchmark baseline)."""
         actions = {aid: normalized[s] for aid, s in self.slot_of.items()}
         obs, rew, term, trunc, info = self.env.step(actions)
-        self._last = (obs, rew, term, trunc, info)
         if term.get("__all__") or self.env.episode_step >= self.horizon:
-            self.reset(int(self.env.episode_step) + 1)
+            self.reset(self.seed + 1)
         else:
             self._release_done(term, trunc, info)
             self._assign(obs)
