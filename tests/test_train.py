@@ -99,7 +99,8 @@ def test_report_writes_tables_and_plots(tmp_path):
 
 
 def test_report_of_a_driving_run_uses_the_driving_metrics(tmp_path):
-    train(tiny("metadrive-merging", num_envs=1), tmp_path / "md", progress=False)
+    # with grouping: the group rewards come from MetaDrive's per-vehicle rewards of the step
+    train(tiny("metadrive-merging", num_envs=1, **{"grouping.enabled": "true"}), tmp_path / "md", progress=False)
     assert main(["report", str(tmp_path / "md"), "--out", str(tmp_path / "rep")]) == 0
     md = (tmp_path / "rep" / "table.md").read_text()
     assert "metadrive-merging" in md and "crash_rate" in md and "success_weighted_time" in md

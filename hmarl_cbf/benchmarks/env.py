@@ -12,6 +12,7 @@ import platform
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from ..envs import make_env
@@ -102,7 +103,7 @@ def bench_metadrive(env_name: str, processes: int, mode: str, n_steps: int = 100
     if mode == "raw":
         env = make_env(env_name, num_envs=processes, seed=seed, **env_args)
         pool, N = env.pool, env.n_agents
-        action = [((torch.tensor([0.0, 0.3]).expand(N, 2).numpy().copy()),)] * processes
+        action = [(np.tile([0.0, 0.3], (N, 1)),)] * processes
         dt = _time_steps(lambda: pool.call("raw_step", action), n_steps, warmup, 1)
         env.close()
         return {"env": env_name, "processes": processes, "n_agents": N, "mode": mode,

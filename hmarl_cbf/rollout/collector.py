@@ -60,7 +60,7 @@ def collect(env, skills, layer, agent, cfg, generator: torch.Generator, keep_ste
             target = skills.target.clone()
             pre = env.intrinsic_pre()
             u, info = layer(env.safety_inputs(skills.clf_targets()), phi)
-            r_agents = env.agent_rewards(u) if grouping and env.name.startswith("lidar") else None
+            r_agents = env.agent_rewards(u) if grouping else None  # None: the env reports them with the step
             res = env.step(u)
             obs = res.obs
             if grouping and r_agents is None:

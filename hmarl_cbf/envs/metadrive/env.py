@@ -169,6 +169,10 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         """``[F, H, W, 3]`` uint8 top-down frames of env 0 since :meth:`start_recording`."""
         return self.pool.call("recorded_frames", which=[0])[0]
 
+    def agent_rewards(self, u: torch.Tensor) -> None:
+        """MetaDrive's per-vehicle rewards only exist after the step: see ``StepResult.info["agent_reward"]``."""
+        return None
+
     def intrinsic_pre(self) -> None:
         return None
 
@@ -323,7 +327,6 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         masks = {"vehicles": t["others_mask"] & alive.unsqueeze(-1),
                  "obstacles": t["obstacles_mask"] & alive.unsqueeze(-1),
                  "road": bounded.flip(-1)}  # corridor rows are (upper, lower)
-        clf_targets = {}
         if targets and "drive" in targets:
             drive = targets["drive"]
             clf_targets = {"speed": drive[..., :1], "heading": self.lateral_target(drive[..., 1]).unsqueeze(-1)}
