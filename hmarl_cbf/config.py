@@ -51,6 +51,51 @@ class PPOConfig:
 
 
 @dataclass
+class OffPolicyConfig:
+    """The off-policy variant (``hmarl-cbf-offpolicy``: QMIX over skills, SAC over QP parameters).
+
+    The discount is ``ppo.gamma``; the high-level advantage in the revised low-level reward uses
+    ``ppo.gae_lambda`` (shared with the on-policy variant, so both optimise the same objective).
+
+    Attributes:
+        lr_q: Adam learning rate of the skill utilities and the mixer.
+        lr_actor, lr_critic, lr_alpha: SAC's learning rates (policy, twin critics, temperature).
+        buffer_high: skill-level transitions kept (one per decision epoch of an env).
+        buffer_low: agent-step transitions kept.
+        batch_high, batch_low: minibatch sizes.
+        updates_high, updates_low: gradient steps of each level per iteration (after warm-up).
+        warmup: transitions a buffer must hold before its level is updated.
+        tau: Polyak rate of every target network.
+        eps_start, eps_end, eps_decay_steps: ε-greedy skill exploration, linear in env steps.
+        mixer_embed: width of the QMIX mixing network.
+        init_alpha: initial SAC temperature.
+        target_entropy_per_dim: SAC's entropy target per QP parameter (of the unit-scale
+            parameters; ``−2`` is a spread of about ``e^{-2} ≈ 0.14`` of each parameter's range).
+        max_grad_norm: gradient clipping of every network.
+    """
+
+    lr_q: float = 5e-4
+    lr_actor: float = 3e-4
+    lr_critic: float = 3e-4
+    lr_alpha: float = 3e-4
+    buffer_high: int = 20_000
+    buffer_low: int = 200_000
+    batch_high: int = 256
+    batch_low: int = 512
+    updates_high: int = 32
+    updates_low: int = 64
+    warmup: int = 1000
+    tau: float = 0.01
+    eps_start: float = 1.0
+    eps_end: float = 0.05
+    eps_decay_steps: int = 200_000
+    mixer_embed: int = 32
+    init_alpha: float = 0.1
+    target_entropy_per_dim: float = -2.0
+    max_grad_norm: float = 10.0
+
+
+@dataclass
 class RewardConfig:
     """Rewards of both levels.
 
@@ -118,7 +163,7 @@ class TrainConfig:
     Attributes:
         env: registered env name.
         env_args: env arguments (validated by the env).
-        algo: registered algorithm name.
+        algo: registered algorithm name (``hmarl-cbf``: on-policy, ``hmarl-cbf-offpolicy``).
         seed: seeds the envs, the networks and the sampling.
         num_envs: envs collected in parallel.
         total_env_steps: training length in env steps (one step of one multi-agent env); an
@@ -146,6 +191,7 @@ class TrainConfig:
     device: str = "cpu"
     threads: int = 0
     ppo: PPOConfig = field(default_factory=PPOConfig)
+    offpolicy: OffPolicyConfig = field(default_factory=OffPolicyConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
     network: NetworkConfig = field(default_factory=NetworkConfig)
     grouping: GroupingConfig = field(default_factory=GroupingConfig)
@@ -160,6 +206,11 @@ class TrainConfig:
             (self.ppo.epochs >= 1 and self.ppo.minibatches >= 1, "ppo.epochs and ppo.minibatches must be >= 1"),
             (self.keep_checkpoints >= 1, "keep_checkpoints must be >= 1"),
             (self.grouping.group_size >= 1, "grouping.group_size must be >= 1"),
+            (min(self.offpolicy.buffer_high, self.offpolicy.buffer_low, self.offpolicy.batch_high,
+                 self.offpolicy.batch_low) >= 1, "offpolicy buffer and batch sizes must be >= 1"),
+            (0.0 < self.offpolicy.tau <= 1.0, "offpolicy.tau must lie in (0, 1]"),
+            (0.0 <= self.offpolicy.eps_end <= self.offpolicy.eps_start <= 1.0,
+             "need 0 <= offpolicy.eps_end <= offpolicy.eps_start <= 1"),
         ]
         for ok, msg in checks:
             if not ok:

@@ -36,7 +36,8 @@ def build(cfg: TrainConfig):
     skills, layer = env.make_skills(), env.make_safety_layer()
     algo = get_algorithm(cfg.algo)["cls"]
     target_dim = skills.skills[0].target(env).shape[-1]  # the skills' target vector (low-level input)
-    agent = algo(env.obs_dim, env.global_state_dim, len(skills), skills.t_max, layer.spec, target_dim, cfg)
+    agent = algo(env.obs_dim, env.global_state_dim, len(skills), skills.t_max, layer.spec, target_dim, cfg,
+                 n_agents=env.n_agents)
     return env, skills, layer, agent.to(cfg.device)
 
 
@@ -47,14 +48,23 @@ def _atomic_save(obj, path: Path) -> None:
 
 
 def save_checkpoint(run_dir: Path, agent, state: dict, keep: int, best: bool = False) -> Path:
+    """Write ``iter_XXXXXX.pt`` (networks, optimisers, counters, generators) and, for agents
+    with more training state (replay buffers), ``state_iter_XXXXXX.pt`` next to it — only for
+    the newest checkpoint, written first, so the newest always has its state."""
     ck = run_dir / "checkpoints"
     ck.mkdir(parents=True, exist_ok=True)
     payload = {"version": CHECKPOINT_VERSION, "agent": agent.state_dict(),
-               "opt_high": agent.opt_high.state_dict(), "opt_low": agent.opt_low.state_dict(), **state}
+               **{k: opt.state_dict() for k, opt in agent.optimizers().items()}, **state}
     path = ck / f"iter_{state['iteration']:06d}.pt"
+    extra = agent.extra_state()
+    if extra:
+        _atomic_save(extra, ck / f"state_{path.name}")
     _atomic_save(payload, path)
     for old in sorted(ck.glob("iter_*.pt"))[:-keep]:
         old.unlink()
+    for old in ck.glob("state_iter_*.pt"):
+        if old.name != f"state_{path.name}":
+            old.unlink()
     if best:
         _atomic_save(payload, ck / "best.pt")
     return path
@@ -66,9 +76,9 @@ def latest_checkpoint(run_dir: Path) -> Path | None:
 
 
 def load_checkpoint(path: Path, agent, cfg: TrainConfig, actors_only: bool = False) -> dict:
-    """Restore a checkpoint into ``agent`` (and its optimisers). ``actors_only``: load just the
-    two actors — enough to act, and their inputs do not depend on the agent count when
-    ``obs_neighbors`` is fixed, so a policy can be evaluated with other ``n_agents``."""
+    """Restore a checkpoint into ``agent`` (and its optimisers and extra state). ``actors_only``:
+    load just the acting networks — enough to act, and their inputs do not depend on the agent
+    count when ``obs_neighbors`` is fixed, so a policy can be evaluated with other ``n_agents``."""
     payload = torch.load(path, map_location=cfg.device, weights_only=False)
     if payload.get("version") != CHECKPOINT_VERSION:
         raise ValueError(f"{path}: checkpoint format {payload.get('version')} is not {CHECKPOINT_VERSION}")
@@ -77,17 +87,22 @@ def load_checkpoint(path: Path, agent, cfg: TrainConfig, actors_only: bool = Fal
                          "evaluate it on its own env (or pass the matching run directory)")
     state = payload["agent"]
     if actors_only:
-        state = {k: v for k, v in state.items() if k.startswith(("skill_actor.", "qp_actor."))}
+        state = {k: v for k, v in state.items() if k.startswith(agent.actor_prefixes)}
     try:
         agent.load_state_dict(state, strict=not actors_only)
     except RuntimeError as err:
         raise ValueError(f"{path} does not fit this env/config (network shapes differ: a different observation "
-                         f"size? fix env_args.obs_neighbors to evaluate with another n_agents): "
+                         f"size or algorithm? fix env_args.obs_neighbors to evaluate with another n_agents): "
                          f"{str(err).splitlines()[0]}") from err
     if actors_only:
         return payload
-    agent.opt_high.load_state_dict(payload["opt_high"])
-    agent.opt_low.load_state_dict(payload["opt_low"])
+    for key, opt in agent.optimizers().items():
+        opt.load_state_dict(payload[key])
+    if agent.extra_state():
+        extra = path.with_name(f"state_{path.name}")
+        if not extra.exists():
+            raise FileNotFoundError(f"{extra} is missing: {path} cannot be resumed without its replay buffers")
+        agent.load_extra_state(torch.load(extra, map_location=cfg.device, weights_only=False))
     return payload
 
 
@@ -178,6 +193,7 @@ def train(cfg: TrainConfig | None = None, run_dir: str | Path = "runs/run", resu
             it = state["iteration"]
             start = time.perf_counter()
             env.reset(seed=cfg.seed * 1_000_003 + it)  # every iteration's episodes are reproducible
+            agent.set_progress(state["env_steps"])
             batch, stats = collect(env, skills, layer, agent, cfg, gen)
             collect_s = time.perf_counter() - start
             stats.update(agent.update(batch, gen))

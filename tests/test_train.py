@@ -7,6 +7,7 @@ import json
 import pytest
 import torch
 
+from hmarl_cbf.algos import ALGORITHMS
 from hmarl_cbf.cli import main
 from hmarl_cbf.config import ConfigError, load_config
 from hmarl_cbf.envs import env_names
@@ -16,20 +17,26 @@ from hmarl_cbf.train import build, train
 
 def tiny(env="lidar-target", **over):
     pairs = [f"env={env}", "num_envs=2", "env_args.max_steps=8", "env_args.n_agents=3", "total_env_steps=16",
-             "eval_every=1", "eval_episodes=2", "checkpoint_every=1", "ppo.epochs=1", "ppo.minibatches=2"]
+             "eval_every=1", "eval_episodes=2", "checkpoint_every=1", "ppo.epochs=1", "ppo.minibatches=2",
+             "offpolicy.warmup=4", "offpolicy.updates_high=2", "offpolicy.updates_low=2", "offpolicy.batch_high=8",
+             "offpolicy.batch_low=16"]
     pairs += [f"{k}={v}" for k, v in over.items()]
     return load_config(overrides=pairs)
 
 
+@pytest.mark.parametrize("algo", sorted(ALGORITHMS))
 @pytest.mark.parametrize("name", env_names())
-def test_every_registered_env_trains_one_iteration(name, tmp_path):
-    metrics = train(tiny(name), tmp_path / "run", progress=False)
+def test_every_registered_env_trains_one_iteration(name, algo, tmp_path):
+    metrics = train(tiny(name, algo=algo), tmp_path / "run", progress=False)
     assert 0.0 <= metrics["safety_rate_exact"] <= 1.0 and "reward" in metrics
     assert (tmp_path / "run" / "progress.csv").exists() and (tmp_path / "run" / "eval.json").exists()
+    rows = (tmp_path / "run" / "progress.csv").read_text()
+    assert "losses/" in rows.splitlines()[0]  # both levels were updated
 
 
-def test_collection_respects_masks_and_does_not_redecide_running_skills():
-    cfg = tiny(**{"env_args.max_steps": 20})
+@pytest.mark.parametrize("algo", sorted(ALGORITHMS))
+def test_collection_respects_masks_and_does_not_redecide_running_skills(algo):
+    cfg = tiny(algo=algo, **{"env_args.max_steps": 20})
     env, skills, layer, agent = build(cfg)
     batch, stats = collect(env, skills, layer, agent, cfg, torch.Generator().manual_seed(0), keep_steps=True)
     st = batch["steps"]
@@ -37,10 +44,11 @@ def test_collection_respects_masks_and_does_not_redecide_running_skills():
     assert d[0].all() and not d.all()  # some skills run for several steps
     changed = z[1:] != z[:-1]
     assert not (changed & ~d[1:]).any()  # a skill changes only where its agent decided
-    assert batch["hl_action"].shape[0] == int(d.sum()) == stats["train/decisions"]
-    picked = batch["hl_available"].gather(1, batch["hl_action"].unsqueeze(1))
-    assert picked.all()  # never an unavailable skill
-    assert batch["ll_obs"].shape[0] == 20 * 2 * 3
+    assert int(d.sum()) == stats["train/decisions"]
+    assert st["avail"].gather(-1, z.unsqueeze(-1)).squeeze(-1)[d].all()  # never picks an unavailable skill
+    if algo == "hmarl-cbf":
+        assert batch["hl_action"].shape[0] == int(d.sum())
+        assert batch["ll_obs"].shape[0] == 20 * 2 * 3
     assert torch.allclose(st["r_rev"], 0.5 * st["seg_adv"] / 3 + 0.5 * st["r_l"])
 
 
@@ -49,10 +57,11 @@ def _params(run_dir):
     return torch.load(ck, weights_only=False)["agent"]
 
 
-def test_resume_gives_the_same_next_update(tmp_path):
-    cfg = tiny(total_env_steps=32)  # 2 iterations
+@pytest.mark.parametrize("algo", sorted(ALGORITHMS))
+def test_resume_gives_the_same_next_update(algo, tmp_path):
+    cfg = tiny(algo=algo, total_env_steps=32)  # 2 iterations
     train(cfg, tmp_path / "full", progress=False)
-    half = tiny(total_env_steps=16)
+    half = tiny(algo=algo, total_env_steps=16)
     train(half, tmp_path / "split", progress=False)
     # extend the stopped run's budget and resume it from its last checkpoint
     text = (tmp_path / "split" / "config.yaml").read_text().replace("total_env_steps: 16", "total_env_steps: 32")
@@ -64,6 +73,12 @@ def test_resume_gives_the_same_next_update(tmp_path):
         assert torch.equal(a[k], b[k]), k
     rows = (tmp_path / "split" / "progress.csv").read_text().strip().splitlines()
     assert len(rows) == 3  # header + 2 iterations
+    if not ALGORITHMS[algo]["on_policy"]:  # the replay buffers were restored, not refilled
+        sa, sb = (torch.load(sorted((r / "checkpoints").glob("state_iter_*.pt"))[-1], weights_only=False)
+                  for r in (tmp_path / "full", tmp_path / "split"))
+        assert sa["replay_low"]["size"] == sb["replay_low"]["size"] == 2 * 2 * 8 * 3
+        for k, v in sa["replay_high"]["data"].items():
+            assert torch.equal(v, sb["replay_high"]["data"][k]), k
 
 
 def test_eval_needs_only_the_run_dir_and_rejects_foreign_checkpoints(tmp_path):

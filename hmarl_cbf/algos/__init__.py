@@ -4,9 +4,12 @@ Capability flags: ``on_policy``, ``hierarchical``, ``safety_layer``.
 """
 
 from .hmarl_cbf import HMARLCBF
+from .hmarl_cbf_offpolicy import HMARLCBFOffPolicy
 
 ALGORITHMS = {
     "hmarl-cbf": {"cls": HMARLCBF, "on_policy": True, "hierarchical": True, "safety_layer": True},
+    "hmarl-cbf-offpolicy": {"cls": HMARLCBFOffPolicy, "on_policy": False, "hierarchical": True,
+                            "safety_layer": True},
 }
 
 
@@ -20,4 +23,4 @@ def get_algorithm(name: str):
     return ALGORITHMS[name]
 
 
-__all__ = ["ALGORITHMS", "HMARLCBF", "get_algorithm"]
+__all__ = ["ALGORITHMS", "HMARLCBF", "HMARLCBFOffPolicy", "get_algorithm"]

@@ -6,9 +6,8 @@ centralised critic ``V_H(s, o_i)``, trained with PPO on the semi-Markov decision
 unconstrained QP parameters ``Γ_ν(o, z)`` with a critic ``V_L``, trained with PPO on the
 revised reward ``λ A_H / N + (1 − λ) r_L`` (eq. ``revised_low_reward``); the safety layer
 maps its samples to certified controls. PPO treats the sampled QP parameters as the action,
-so the likelihood ratio needs no gradient through the QP (the off-policy variant, which
-differentiates the critic through the QP, does). Both levels are updated alternately from
-the same collected data.
+so the likelihood ratio needs no gradient through the QP. Both levels are updated
+alternately from the same collected data.
 """
 
 from __future__ import annotations
@@ -18,10 +17,12 @@ from torch import nn
 
 from ..config import TrainConfig
 from ..policies import QPParameterActor, SkillActor, ValueNet
+from .base import HierarchicalAgent
 from .ppo import clipped_policy_loss, normalize, value_loss
+from .smdp import gae, revised_low_reward, segment_values, smdp_gae
 
 
-class HMARLCBF(nn.Module):
+class HMARLCBF(HierarchicalAgent):
     """Networks, optimisers and the update of both levels.
 
     Args:
@@ -30,15 +31,17 @@ class HMARLCBF(nn.Module):
         spec: the safety layer's :class:`~hmarl_cbf.safety.QPParameterSpec`.
         target_dim: size of the skills' CLF target.
         cfg: the run's :class:`~hmarl_cbf.config.TrainConfig`.
+        n_agents: agent slots per env (unused: every network is shared and per agent).
     """
 
     name = "hmarl-cbf"
+    actor_prefixes = ("skill_actor.", "qp_actor.")
 
     def __init__(self, obs_dim: int, state_dim: int, n_skills: int, t_max: int, spec, target_dim: int,
-                 cfg: TrainConfig):
-        super().__init__()
+                 cfg: TrainConfig, n_agents: int | None = None):
+        super().__init__(n_skills, t_max)
         h = cfg.network.hidden
-        self.cfg, self.spec, self.n_skills, self.t_max = cfg, spec, n_skills, t_max
+        self.cfg, self.spec = cfg, spec
         self.low_obs_dim = obs_dim + n_skills + target_dim + 1
         self.skill_actor = SkillActor(obs_dim, n_skills, h)
         self.grouping = cfg.grouping.enabled
@@ -52,18 +55,11 @@ class HMARLCBF(nn.Module):
         self.opt_low = torch.optim.Adam(low, lr=cfg.ppo.lr_low, eps=1e-5)
 
     # ------------------------------------------------------------------ acting
-    def low_obs(self, obs: torch.Tensor, skills) -> torch.Tensor:
-        """``[B, N, low_obs_dim]``: observation, one-hot skill, its CLF target, elapsed / t_max."""
-        onehot = torch.nn.functional.one_hot(skills.skill, self.n_skills).to(obs.dtype)
-        elapsed = (skills.elapsed.to(obs.dtype) / self.t_max).unsqueeze(-1)
-        return torch.cat([obs, onehot, skills.target.to(obs.dtype), elapsed], -1)
-
     def high_critic_input(self, obs: torch.Tensor, state: torch.Tensor, members: torch.Tensor | None = None):
         """``[B, N, ·]``: the global state and the agent's observation (MAPPO's agent-specific
         state), or with grouping (``members [B, N, N]``) the agent's and its group's mean observation."""
         if self.grouping:
-            m = members.to(obs.dtype)
-            return torch.cat([obs, (m @ obs) / m.sum(-1, keepdim=True)], -1)
+            return torch.cat([obs, self.group_mean_obs(obs, members)], -1)
         return torch.cat([state.unsqueeze(1).expand(-1, obs.shape[1], -1), obs], -1)
 
     def select_skills(self, obs, available, deterministic: bool = False, generator=None):
@@ -84,6 +80,42 @@ class HMARLCBF(nn.Module):
         else:
             raw = dist.mean + dist.stddev * torch.randn(dist.mean.shape, generator=generator, device=low_obs.device)
         return self.spec.squash(raw), raw, dist.log_prob(raw).sum(-1)
+
+    # ------------------------------------------------------------------ training data
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        """Optimisers by checkpoint key."""
+        return {"opt_high": self.opt_high, "opt_low": self.opt_low}
+
+    def make_batch(self, steps: dict[str, torch.Tensor]):
+        """Per-step tensors of :func:`~hmarl_cbf.rollout.collector.rollout_steps` -> ``(batch,
+        stats, intermediates)``. ``batch`` holds flat tensors: ``hl_obs, hl_available,
+        hl_action, hl_logp, hl_adv, hl_ret, hl_critic_in`` (one per decision of a live agent) and
+        ``ll_obs, ll_action, ll_logp, ll_adv, ll_ret`` (one per live agent-step)."""
+        rc, pc = self.cfg.reward, self.cfg.ppo
+        S = steps
+        T, B, N = S["r_h"].shape
+        with torch.no_grad():
+            members = S["members"].unsqueeze(0).expand(T, -1, -1, -1).reshape(T * B, N, N)
+            crit = self.high_critic_input(S["obs"].reshape(T * B, N, -1), S["state"].reshape(T * B, -1), members)
+            crit = crit.reshape(T, B, N, -1)
+            v_h, v_l = self.high_critic(crit), self.low_critic(S["low_obs"])
+            last_h = self.high_critic(self.high_critic_input(S["final_obs"], S["final_state"], S["members"]))
+            last_l = self.low_critic(S["final_low_obs"])
+        term = S["terminal"] if bool(S["terminal"].any()) else None
+        adv_h, ret_h, k_h = smdp_gae(S["r_h"], S["decide"], v_h, last_h, pc.gamma, pc.gae_lambda, term)
+        seg_adv = segment_values(adv_h, S["decide"])
+        r_rev = revised_low_reward(seg_adv, S["r_l"], rc.revised_lambda, N)
+        adv_l, ret_l = gae(r_rev, v_l, last_l, pc.gamma, pc.gae_lambda, term)
+        live = S["alive"]  # empty slots (between a vehicle's end and the next spawn) are not trained on
+        d = S["decide"] & live
+        batch = {
+            "hl_obs": S["obs"][d], "hl_available": S["avail"][d], "hl_action": S["z"][d], "hl_logp": S["logp_z"][d],
+            "hl_adv": adv_h[d], "hl_ret": ret_h[d], "hl_critic_in": crit[d],
+            "ll_obs": S["low_obs"][live], "ll_action": S["raw"][live],
+            "ll_logp": S["logp_phi"][live], "ll_adv": adv_l[live], "ll_ret": ret_l[live],
+        }
+        stats = {"train/skill_length": float(k_h[d].mean()) if bool(d.any()) else 0.0, "train/decisions": int(d.sum())}
+        return batch, stats, {"hl_adv": adv_h, "seg_adv": seg_adv, "r_rev": r_rev}
 
     # ------------------------------------------------------------------ update
     def update(self, batch: dict[str, torch.Tensor], generator: torch.Generator) -> dict[str, float]:

@@ -1,5 +1,15 @@
-"""Networks: the skill actor, the QP-parameter actor, critics."""
+"""Networks: skill actors and utilities, the QP-parameter actors, critics, the QMIX mixer."""
 
-from .networks import QPParameterActor, SkillActor, ValueNet, mlp
+from .networks import (
+    MonotonicMixer,
+    QPParameterActor,
+    SkillActor,
+    SkillQNet,
+    SquashedGaussianQPActor,
+    TwinQ,
+    ValueNet,
+    mlp,
+)
 
-__all__ = ["QPParameterActor", "SkillActor", "ValueNet", "mlp"]
+__all__ = ["MonotonicMixer", "QPParameterActor", "SkillActor", "SkillQNet", "SquashedGaussianQPActor", "TwinQ",
+           "ValueNet", "mlp"]

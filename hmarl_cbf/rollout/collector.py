@@ -3,16 +3,15 @@
 One iteration runs one episode of every env of the batch. At each step agents whose skill
 ended (all at ``t = 0``) pick a new one; agents whose skill continues are not re-decided
 (their high-level sample is discarded and masked out of the data). Every agent samples QP
-parameters, the safety layer certifies, the env steps. The result holds flat high-level
-samples (one per decision) and flat low-level samples (one per agent-step) with their
-advantages and returns, plus the episode's metrics and safety diagnostics.
+parameters, the safety layer certifies, the env steps. :func:`rollout_steps` returns the
+per-step tensors; the algorithm turns them into its training data (``agent.make_batch``:
+flat PPO samples with advantages for the on-policy variant, replay transitions for the
+off-policy one), so collection is shared and only the objectives differ.
 """
 
 from __future__ import annotations
 
 import torch
-
-from ..algos.smdp import gae, revised_low_reward, segment_values, smdp_gae
 
 
 def spatial_groups(positions: torch.Tensor, area_size: float, group_size: int) -> torch.Tensor:
@@ -26,36 +25,40 @@ def spatial_groups(positions: torch.Tensor, area_size: float, group_size: int) -
     return gid.unsqueeze(-1) == gid.unsqueeze(-2)
 
 
-def collect(env, skills, layer, agent, cfg, generator: torch.Generator, keep_steps: bool = False):
-    """Collect one episode of every env; returns ``(batch, stats)`` (``keep_steps``: also the
-    per-step ``[T, B, N, ...]`` tensors under ``batch["steps"]``, for inspection).
+def rollout_steps(env, skills, layer, agent, cfg, generator: torch.Generator):
+    """Run one episode of every env with the agent's (exploring) policy.
 
-    ``batch`` keys: ``hl_obs, hl_available, hl_action, hl_logp, hl_adv, hl_ret, hl_critic_in``
-    (decisions) and ``ll_obs, ll_action, ll_logp, ll_adv, ll_ret`` (agent-steps).
+    Returns ``(steps, stats)``. ``steps`` holds ``[T, B, N, ...]`` tensors: ``obs, state``
+    (``[T, B, Ds]``), ``avail, z`` (the skill each agent runs at ``t``), ``logp_z, decide,
+    low_obs, raw, logp_phi, alive, r_h`` (extrinsic reward: the env's plus the CBF penalty minus
+    the switch cost; with grouping the agent's group reward), ``r_l`` (intrinsic reward),
+    ``terminal`` (the agent's episode ended with step ``t``); ``members [B, N, N]`` (the groups,
+    all-true without grouping); and the state after the last step: ``final_obs, final_state,
+    final_low_obs, final_z, final_decide, final_alive, final_avail``.
     """
-    rc, pc = cfg.reward, cfg.ppo
+    rc = cfg.reward
     B, N, T = env.num_envs, env.n_agents, env.max_steps
-    keys = ("obs", "avail", "z", "logp_z", "decide", "crit", "v_h", "low_obs", "raw", "logp_phi", "v_l",
-            "r_h", "r_l", "alive", "terminal")
+    keys = ("obs", "state", "avail", "z", "logp_z", "decide", "low_obs", "raw", "logp_phi", "alive", "r_h", "r_l",
+            "terminal")
     buf: dict[str, list[torch.Tensor]] = {k: [] for k in keys}
     recorder = env.make_recorder()
     obs = env.observation()
     decide = torch.ones(B, N, dtype=torch.bool, device=env.device)
     prev_skill = torch.full((B, N), -1, dtype=torch.long, device=env.device)
     grouping = cfg.grouping.enabled
-    members = env.group_members(cfg.grouping.group_size) if grouping else None
+    members = (env.group_members(cfg.grouping.group_size) if grouping
+               else torch.ones(B, N, N, dtype=torch.bool, device=env.device))
     with torch.no_grad():
         for _ in range(T):
             avail = skills.availability(env)
             z, logp_z = agent.select_skills(obs, avail, generator=generator)
             skills.start(env, z, decide)
-            crit = agent.high_critic_input(obs, env.global_state(), members)
             low = agent.low_obs(obs, skills)
             phi, raw, logp_phi = agent.sample_qp_parameters(low, generator=generator)
             alive = env.alive.clone()
-            for k, v in (("obs", obs), ("avail", avail), ("z", skills.skill.clone()), ("logp_z", logp_z),
-                         ("decide", decide), ("crit", crit), ("v_h", agent.high_critic(crit)), ("low_obs", low),
-                         ("raw", raw), ("logp_phi", logp_phi), ("v_l", agent.low_critic(low)), ("alive", alive)):
+            for k, v in (("obs", obs), ("state", env.global_state()), ("avail", avail), ("z", skills.skill.clone()),
+                         ("logp_z", logp_z), ("decide", decide), ("low_obs", low), ("raw", raw),
+                         ("logp_phi", logp_phi), ("alive", alive)):
                 buf[k].append(v)
             target = skills.target.clone()
             pre = env.intrinsic_pre()
@@ -82,32 +85,28 @@ def collect(env, skills, layer, agent, cfg, generator: torch.Generator, keep_ste
             buf["terminal"].append(terminal)
             prev_skill = skills.skill.clone()
             decide = skills.advance(env) | env.respawned
-        last_h = agent.high_critic(agent.high_critic_input(obs, env.global_state(), members))
-        last_l = agent.low_critic(agent.low_obs(obs, skills))
+        steps = {k: torch.stack(v) for k, v in buf.items()}  # [T, B, N, ...]
+        steps.update(members=members, final_obs=obs, final_state=env.global_state(),
+                     final_low_obs=agent.low_obs(obs, skills), final_z=skills.skill.clone(), final_decide=decide,
+                     final_alive=env.alive.clone(), final_avail=skills.availability(env))
 
-    S = {k: torch.stack(v) for k, v in buf.items()}  # [T, B, N, ...]
-    term = S["terminal"] if bool(S["terminal"].any()) else None
-    adv_h, ret_h, k_h = smdp_gae(S["r_h"], S["decide"], S["v_h"], last_h, pc.gamma, pc.gae_lambda, term)
-    seg_adv = segment_values(adv_h, S["decide"])
-    r_rev = revised_low_reward(seg_adv, S["r_l"], rc.revised_lambda, N)
-    adv_l, ret_l = gae(r_rev, S["v_l"], last_l, pc.gamma, pc.gae_lambda, term)
-    live = S["alive"]  # empty slots (between a vehicle's end and the next spawn) are not trained on
-    d = S["decide"] & live
-    batch = {
-        "hl_obs": S["obs"][d], "hl_available": S["avail"][d], "hl_action": S["z"][d], "hl_logp": S["logp_z"][d],
-        "hl_adv": adv_h[d], "hl_ret": ret_h[d], "hl_critic_in": S["crit"][d],
-        "ll_obs": S["low_obs"][live], "ll_action": S["raw"][live],
-        "ll_logp": S["logp_phi"][live], "ll_adv": adv_l[live], "ll_ret": ret_l[live],
-    }
-    if keep_steps:
-        batch["steps"] = {**S, "hl_adv": adv_h, "seg_adv": seg_adv, "r_rev": r_rev}
     per_env = recorder.per_env()
     stats = {f"train/{k}": float(v.double().mean()) for k, v in per_env.items()}
     stats["train/violations"] = float(per_env["violations"].sum())
     stats["train/violations_when_feasible"] = float(per_env["violations_when_feasible"].sum())
-    stats["train/extrinsic_return"] = float(S["r_h"].sum(0).mean())
-    stats["train/intrinsic_reward"] = float(S["r_l"].mean())
-    stats["train/skill_length"] = float(k_h[d].mean()) if bool(d.any()) else 0.0
-    stats["train/decisions"] = int(d.sum())
+    stats["train/extrinsic_return"] = float(steps["r_h"].sum(0).mean())
+    stats["train/intrinsic_reward"] = float(steps["r_l"].mean())
     stats["train/qp_solve_ms"] = recorder.diag.mean_solve_ms()
+    return steps, stats
+
+
+def collect(env, skills, layer, agent, cfg, generator: torch.Generator, keep_steps: bool = False):
+    """One episode of every env turned into the agent's training data: ``(batch, stats)``
+    (``keep_steps``: also the per-step tensors and the algorithm's intermediate results under
+    ``batch["steps"]``, for inspection)."""
+    steps, stats = rollout_steps(env, skills, layer, agent, cfg, generator)
+    batch, extra_stats, extra_steps = agent.make_batch(steps)
+    stats.update(extra_stats)
+    if keep_steps:
+        batch["steps"] = {**steps, **extra_steps}
     return batch, stats
