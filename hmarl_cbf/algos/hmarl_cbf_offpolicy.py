@@ -1,10 +1,13 @@
 """HMARL-CBF, off-policy (paper "Implementation Details"): QMIX over skills, SAC over QP parameters.
 
-High level: shared per-agent skill utilities ``Q_i(o_i, ·)`` and a monotonic mixer on the
+High level: shared per-agent skill utilities ``Q_i(o_i, c_i, ·)`` and a monotonic mixer on the
 global state (with grouping: one mixer row per agent's group, on the group's mean
 observation, trained on the group reward), learned from semi-Markov epoch transitions
 (:mod:`~hmarl_cbf.algos.qmix`) with target networks; agents pick skills ε-greedily among
-their available ones, and only when their own skill ended. Low level: SAC with a
+their available ones, and only when their own skill ended. ``c_i`` says whether the agent
+is choosing (zeros) or continuing a running skill (its one-hot and elapsed fraction): most
+epochs are decisions of *other* agents, and the value of continuing a half-done skill is
+not the value of starting it anew. Low level: SAC with a
 state-dependent Gaussian over the unconstrained QP parameters, twin critics on
 (low-level observation, unit-scale parameters), automatic entropy tuning, on the revised
 reward ``λ A_H / N + (1 − λ) r_L`` — ``A_H`` is the SMDP advantage of the running skill under
@@ -49,7 +52,7 @@ class HMARLCBFOffPolicy(HierarchicalAgent):
         self.cfg, self.spec, self.n_agents = cfg, spec, n_agents
         self.grouping = cfg.grouping.enabled
         self.low_obs_dim = obs_dim + n_skills + target_dim + 1
-        self.q_net = SkillQNet(obs_dim, n_skills, h)
+        self.q_net = SkillQNet(obs_dim + n_skills + 2, n_skills, h)
         self.mixer = MonotonicMixer(n_agents, obs_dim if self.grouping else state_dim, oc.mixer_embed)
         self.q_net_target, self.mixer_target = copy.deepcopy(self.q_net), copy.deepcopy(self.mixer)
         raw_default = spec.unsquash(spec.default(torch.float32))
@@ -73,9 +76,18 @@ class HMARLCBFOffPolicy(HierarchicalAgent):
         frac = min(1.0, env_steps / max(oc.eps_decay_steps, 1))
         self.epsilon = oc.eps_start + frac * (oc.eps_end - oc.eps_start)
 
+    def utility_input(self, obs, z, elapsed, decide):
+        """``[..., N, obs_dim + S + 2]``: ``[o, onehot(z), elapsed / t_max, 1]`` for an agent
+        continuing skill ``z``, ``[o, 0, 0, 0]`` for one choosing now (``decide``)."""
+        cont = decide.logical_not().to(obs.dtype).unsqueeze(-1)
+        onehot = torch.nn.functional.one_hot(z, self.n_skills).to(obs.dtype)
+        return torch.cat([obs, onehot * cont, (elapsed.to(obs.dtype) / self.t_max).unsqueeze(-1) * cont, cont], -1)
+
     def select_skills(self, obs, available, deterministic: bool = False, generator=None):
         """``(skill [B, N], zeros)``: greedy in ``Q_i``, or ε-greedy among the available skills."""
-        q = self.q_net(obs).masked_fill(~available, -torch.inf)
+        choosing = torch.ones(obs.shape[:-1], dtype=torch.bool, device=obs.device)
+        zero = torch.zeros(obs.shape[:-1], dtype=torch.long, device=obs.device)
+        q = self.q_net(self.utility_input(obs, zero, zero, choosing)).masked_fill(~available, -torch.inf)
         z = q.argmax(-1)
         if not deterministic:
             u = torch.rand(z.shape, generator=generator, device=obs.device)
@@ -103,27 +115,29 @@ class HMARLCBFOffPolicy(HierarchicalAgent):
             return self.group_mean_obs(obs, rows)
         return state.unsqueeze(-2).expand(*rows.shape[:-1], state.shape[-1])
 
-    def q_tot(self, obs, state, z, alive, members, target: bool = False):
-        """``Q_tot [..., R]`` of joint skills ``z [..., N]`` (``obs [..., N, Do]``, ``state [..., Ds]``)."""
+    def q_tot(self, obs, state, z, elapsed, decide, alive, members, target: bool = False):
+        """``Q_tot [..., R]`` of joint skills ``z [..., N]`` (just chosen where ``decide``, else
+        running for ``elapsed`` steps); ``obs [..., N, Do]``, ``state [..., Ds]``."""
         q_net, mixer = (self.q_net_target, self.mixer_target) if target else (self.q_net, self.mixer)
-        q = q_net(obs).gather(-1, z.unsqueeze(-1)).squeeze(-1)
+        q = q_net(self.utility_input(obs, z, elapsed, decide)).gather(-1, z.unsqueeze(-1)).squeeze(-1)
         rows = self._rows(members)
         x, _ = row_inputs(q, alive, rows)
         return mixer(x, self._row_state(obs, state, rows))
 
-    def greedy_value(self, obs, state, available, decide, current, alive, members, target: bool = False):
-        """``max Q_tot [..., R]`` over the deciding agents' skills (others keep ``current``),
+    def greedy_value(self, obs, state, available, decide, current, elapsed, alive, members, target: bool = False):
+        """``max Q_tot [..., R]`` over the deciding agents' skills (the others keep ``current``),
         with the choice from the online utilities (double Q-learning when ``target``)."""
-        z = conditional_greedy(self.q_net(obs), available, decide, current)
-        return self.q_tot(obs, state, z, alive, members, target=target)
+        q = self.q_net(self.utility_input(obs, current, elapsed, decide))
+        z = conditional_greedy(q, available, decide, current)
+        return self.q_tot(obs, state, z, elapsed, decide, alive, members, target=target)
 
     # ------------------------------------------------------------------ training data
     def make_batch(self, steps: dict[str, torch.Tensor]):
         """Per-step rollout tensors -> replay transitions ``{"high": ..., "low": ...}``.
 
         ``high``: one per decision epoch of an env (:func:`~hmarl_cbf.algos.qmix.skill_epochs`):
-        ``obs, state, z, alive, members, ret, k, next_obs, next_state, next_avail, next_z,
-        next_decide, next_alive``. ``low``: one per live agent-step: ``obs, raw, reward``
+        ``obs, state, z, elapsed, decide, alive, members, ret, k`` and ``next_`` ``obs, state,
+        avail, z, elapsed, decide, alive``. ``low``: one per live agent-step: ``obs, raw, reward``
         (revised), ``next_obs, done``.
         """
         pc, rc = self.cfg.ppo, self.cfg.reward
@@ -139,6 +153,7 @@ class HMARLCBFOffPolicy(HierarchicalAgent):
 
         seq = {"obs": shifted("obs", "final_obs"), "state": shifted("state", "final_state"),
                "avail": shifted("avail", "final_avail"), "z": shifted("z", "final_z"),
+               "elapsed": shifted("elapsed", "final_elapsed"),
                "decide": shifted("decide", "final_decide"), "alive": shifted("alive", "final_alive")}
         # index of the next epoch in the shifted sequence (x_shift[t'] = x[t' + 1])
         nxt = (next_t - 1).clamp(min=0)
@@ -146,18 +161,19 @@ class HMARLCBFOffPolicy(HierarchicalAgent):
         t_idx, b_idx = tb
         n_idx = nxt[tb]
         members_rows = rows.unsqueeze(0).expand(T, -1, -1, -1)
-        high = {"obs": S["obs"][tb], "state": S["state"][tb], "z": S["z"][tb], "alive": S["alive"][tb],
-                "members": members_rows[tb], "ret": ret[tb], "k": k[tb]}
-        for name in ("obs", "state", "avail", "z", "decide", "alive"):
+        high = {"obs": S["obs"][tb], "state": S["state"][tb], "z": S["z"][tb], "elapsed": S["elapsed"][tb],
+                "decide": S["decide"][tb], "alive": S["alive"][tb], "members": members_rows[tb], "ret": ret[tb],
+                "k": k[tb]}
+        for name in ("obs", "state", "avail", "z", "elapsed", "decide", "alive"):
             high[f"next_{name}"] = seq[name][n_idx, b_idx]
 
         # the high-level advantage for the revised low-level reward: V(s) = max Q_tot at every step
         with torch.no_grad():
             flat = lambda x: x.reshape(T * B, *x.shape[2:])  # noqa: E731
-            v = self.greedy_value(flat(S["obs"]), flat(S["state"]), flat(S["avail"]), flat(S["decide"]),
-                                  flat(S["z"]), flat(S["alive"]), flat(members_rows), target=True).reshape(T, B, R)
-            v_last = self.greedy_value(S["final_obs"], S["final_state"], S["final_avail"], S["final_decide"],
-                                       S["final_z"], S["final_alive"], rows, target=True)
+            v = self.greedy_value(*(flat(S[n]) for n in ("obs", "state", "avail", "decide", "z", "elapsed", "alive")),
+                                  flat(members_rows), target=True).reshape(T, B, R)
+            v_last = self.greedy_value(*(S[f"final_{n}"] for n in ("obs", "state", "avail", "decide", "z", "elapsed",
+                                                                   "alive")), rows, target=True)
         agent_row = (lambda x: x) if self.grouping else (lambda x: x.expand(*x.shape[:-1], N))
         term = S["terminal"] if bool(S["terminal"].any()) else None
         adv_h, _, k_h = smdp_gae(S["r_h"], S["decide"], agent_row(v), agent_row(v_last), pc.gamma, pc.gae_lambda,
@@ -183,14 +199,14 @@ class HMARLCBFOffPolicy(HierarchicalAgent):
     @torch.no_grad()
     def high_targets(self, mb: dict[str, torch.Tensor]) -> torch.Tensor:
         """``y [batch, R]``: ``R + γ^k Q̄_tot(s', z'*)``, no bootstrap for rows with no live agent at ``s'``."""
-        nq = self.greedy_value(mb["next_obs"], mb["next_state"], mb["next_avail"], mb["next_decide"], mb["next_z"],
-                               mb["next_alive"], mb["members"], target=True)
+        nq = self.greedy_value(*(mb[f"next_{n}"] for n in ("obs", "state", "avail", "decide", "z", "elapsed", "alive")),
+                               mb["members"], target=True)
         done = ~(mb["members"] & mb["next_alive"].unsqueeze(-2)).any(-1)
         return smdp_q_targets(mb["ret"], mb["k"], nq, done, self.cfg.ppo.gamma)
 
     def high_loss(self, mb: dict[str, torch.Tensor]) -> torch.Tensor:
         """QMIX's SMDP TD loss over the rows with a live agent."""
-        q = self.q_tot(mb["obs"], mb["state"], mb["z"], mb["alive"], mb["members"])
+        q = self.q_tot(mb["obs"], mb["state"], mb["z"], mb["elapsed"], mb["decide"], mb["alive"], mb["members"])
         valid = (mb["members"] & mb["alive"].unsqueeze(-2)).any(-1).to(q.dtype)
         return ((q - self.high_targets(mb)).pow(2) * valid).sum() / valid.sum().clamp(min=1.0)
 

@@ -13,11 +13,26 @@ from pathlib import Path
 
 import numpy as np
 
-LIDAR_COLUMNS = ["success_rate", "safety_rate", "safety_rate_exact", "reward", "min_barrier", "qp_infeasible_rate"]
+LIDAR_COLUMNS = ["success_rate", "safety_rate", "safety_rate_exact", "reward", "min_barrier", "qp_infeasible_rate",
+                 "steps_to_final_success"]
 #: Driving-suite runs: METRICS.md's driving metrics (the paper's Table 1 "Time" / "Energy" are
 #: the success-weighted ones).
 DRIVING_RUN_COLUMNS = ["success_rate", "crash_rate", "out_of_road_rate", "success_weighted_time",
-                       "success_weighted_energy", "safety_rate_exact", "reward", "qp_infeasible_rate"]
+                       "success_weighted_energy", "safety_rate_exact", "reward", "qp_infeasible_rate",
+                       "steps_to_final_success"]
+#: A run reached its final success rate at the first evaluation within this fraction of it.
+FINAL_SUCCESS_FRACTION = 0.95
+
+
+def steps_to_final_success(curve: list[dict]) -> float | None:
+    """Env steps of the first periodic evaluation whose success rate is at least
+    ``FINAL_SUCCESS_FRACTION`` of the last one (sample efficiency); ``None`` without evaluations
+    or when the final success rate is 0."""
+    pts = [(float(r["env_steps"]), float(r["eval/success_rate"])) for r in curve
+           if r.get("eval/success_rate") not in (None, "")]
+    if not pts or pts[-1][1] <= 0.0:
+        return None
+    return next(step for step, v in pts if v >= FINAL_SUCCESS_FRACTION * pts[-1][1])
 
 
 def load_run(run_dir: str | Path) -> dict:
@@ -32,7 +47,9 @@ def load_run(run_dir: str | Path) -> dict:
         with (run_dir / "progress.csv").open() as f:
             curve = list(csv.DictReader(f))
     cfg = data.get("run", {}).get("config", {})
-    return {"dir": str(run_dir), "env": cfg.get("env", data["config"]["env"]), "algo": cfg.get("algo", "?"),
+    algo = cfg.get("algo", "?") + (" + grouping" if cfg.get("grouping", {}).get("enabled") else "")
+    data = {**data, "steps_to_final_success": steps_to_final_success(curve)}
+    return {"dir": str(run_dir), "env": cfg.get("env", data["config"]["env"]), "algo": algo,
             "seed": cfg.get("seed"), "metrics": data, "curve": curve}
 
 
@@ -41,6 +58,10 @@ def group_runs(runs: list[dict]) -> dict[tuple[str, str], list[dict]]:
     for r in runs:
         groups.setdefault((r["env"], r["algo"]), []).append(r)
     return groups
+
+
+def _num(v) -> float:
+    return float("nan") if v is None else float(v)
 
 
 def _cell(values: list[float]) -> tuple[float, float]:
@@ -58,12 +79,16 @@ def summary_rows(runs: list[dict], columns=LIDAR_COLUMNS) -> list[dict]:
     return rows
 
 
+def _fmt(x: float) -> str:
+    return "—" if np.isnan(x) else (f"{x:.0f}" if abs(x) >= 1000 else f"{x:.3f}")
+
+
 def markdown_table(rows: list[dict], columns=LIDAR_COLUMNS) -> str:
     head = "| env | algo | seeds | " + " | ".join(columns) + " |"
     sep = "|---|---|---:|" + "---:|" * len(columns)
     lines = [head, sep]
     for r in rows:
-        cells = [f"{r[c][0]:.3f} ± {r[c][1]:.3f}" for c in columns]
+        cells = [f"{_fmt(r[c][0])} ± {_fmt(r[c][1])}" if not np.isnan(r[c][0]) else "—" for c in columns]
         lines.append(f"| {r['env']} | {r['algo']} | {r['seeds']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -73,7 +98,7 @@ def latex_table(rows: list[dict], columns=LIDAR_COLUMNS) -> str:
     lines = [r"\begin{tabular}{ll" + "c" * len(columns) + "}", r"\toprule",
              "Env & Method & " + " & ".join(names) + r" \\", r"\midrule"]
     for r in rows:
-        cells = [f"${r[c][0]:.3f} \\pm {r[c][1]:.3f}$" for c in columns]
+        cells = [f"${_fmt(r[c][0])} \\pm {_fmt(r[c][1])}$" if not np.isnan(r[c][0]) else "--" for c in columns]
         lines.append(f"{r['env']} & {r['algo']} & " + " & ".join(cells) + r" \\")
     lines += [r"\bottomrule", r"\end{tabular}"]
     return "\n".join(lines)
@@ -145,7 +170,7 @@ def uniform_baselines(runs: list[dict], columns=LIDAR_COLUMNS) -> list[dict]:
         res = run_episodes(env, episodes=cfg.get("eval_episodes", 32), seed=cfg.get("eval_seed", 10_000),
                            env_args=cfg.get("env_args", {}))
         rows.append({"env": env, "algo": "uniform skills", "seeds": 1,
-                     **{c: (float(res.metrics.get(c, float("nan"))), 0.0) for c in columns}, "metrics": res.metrics})
+                     **{c: (_num(res.metrics.get(c)), 0.0) for c in columns}, "metrics": res.metrics})
     return rows
 
 
@@ -164,7 +189,7 @@ def write_report(run_dirs: list[str], out_dir: str | Path, baselines: dict[str, 
     extra = []
     if baselines:
         extra += [{"env": runs[0]["env"], "algo": name, "seeds": 1,
-                   **{c: (float(m.get(c, float("nan"))), 0.0) for c in columns}}
+                   **{c: (_num(m.get(c)), 0.0) for c in columns}}
                   for name, m in baselines.items()]
     if uniform:
         extra += uniform_baselines(runs, columns)
@@ -191,7 +216,8 @@ def write_report(run_dirs: list[str], out_dir: str | Path, baselines: dict[str, 
             m = r["metrics"]
             lines.append(f"- `{r['dir']}` (seed {r['seed']}): success {m['success_rate']:.3f}, safety (exact) "
                          f"{m['safety_rate_exact']:.3f}, reward {m['reward']:.3f}, env steps "
-                         f"{m.get('run', {}).get('env_steps', '?')}")
+                         f"{m.get('run', {}).get('env_steps', '?')} (final success first reached at "
+                         f"{m['steps_to_final_success'] or '—'})")
         doc.write_text("\n".join(lines) + "\n")
         paths["doc"] = doc
     return {k: str(v) for k, v in paths.items()}

@@ -29,17 +29,18 @@ def rollout_steps(env, skills, layer, agent, cfg, generator: torch.Generator):
     """Run one episode of every env with the agent's (exploring) policy.
 
     Returns ``(steps, stats)``. ``steps`` holds ``[T, B, N, ...]`` tensors: ``obs, state``
-    (``[T, B, Ds]``), ``avail, z`` (the skill each agent runs at ``t``), ``logp_z, decide,
+    (``[T, B, Ds]``), ``avail, z`` (the skill each agent runs at ``t``), ``elapsed`` (its steps
+    so far, 0 when it starts at ``t``), ``logp_z, decide,
     low_obs, raw, logp_phi, alive, r_h`` (extrinsic reward: the env's plus the CBF penalty minus
     the switch cost; with grouping the agent's group reward), ``r_l`` (intrinsic reward),
     ``terminal`` (the agent's episode ended with step ``t``); ``members [B, N, N]`` (the groups,
     all-true without grouping); and the state after the last step: ``final_obs, final_state,
-    final_low_obs, final_z, final_decide, final_alive, final_avail``.
+    final_low_obs, final_z, final_elapsed, final_decide, final_alive, final_avail``.
     """
     rc = cfg.reward
     B, N, T = env.num_envs, env.n_agents, env.max_steps
-    keys = ("obs", "state", "avail", "z", "logp_z", "decide", "low_obs", "raw", "logp_phi", "alive", "r_h", "r_l",
-            "terminal")
+    keys = ("obs", "state", "avail", "z", "elapsed", "logp_z", "decide", "low_obs", "raw", "logp_phi", "alive", "r_h",
+            "r_l", "terminal")
     buf: dict[str, list[torch.Tensor]] = {k: [] for k in keys}
     recorder = env.make_recorder()
     obs = env.observation()
@@ -57,8 +58,8 @@ def rollout_steps(env, skills, layer, agent, cfg, generator: torch.Generator):
             phi, raw, logp_phi = agent.sample_qp_parameters(low, generator=generator)
             alive = env.alive.clone()
             for k, v in (("obs", obs), ("state", env.global_state()), ("avail", avail), ("z", skills.skill.clone()),
-                         ("logp_z", logp_z), ("decide", decide), ("low_obs", low), ("raw", raw),
-                         ("logp_phi", logp_phi), ("alive", alive)):
+                         ("elapsed", skills.elapsed.clone()), ("logp_z", logp_z), ("decide", decide),
+                         ("low_obs", low), ("raw", raw), ("logp_phi", logp_phi), ("alive", alive)):
                 buf[k].append(v)
             target = skills.target.clone()
             pre = env.intrinsic_pre()
@@ -87,7 +88,8 @@ def rollout_steps(env, skills, layer, agent, cfg, generator: torch.Generator):
             decide = skills.advance(env) | env.respawned
         steps = {k: torch.stack(v) for k, v in buf.items()}  # [T, B, N, ...]
         steps.update(members=members, final_obs=obs, final_state=env.global_state(),
-                     final_low_obs=agent.low_obs(obs, skills), final_z=skills.skill.clone(), final_decide=decide,
+                     final_low_obs=agent.low_obs(obs, skills), final_z=skills.skill.clone(),
+                     final_elapsed=skills.elapsed.clone(), final_decide=decide,
                      final_alive=env.alive.clone(), final_avail=skills.availability(env))
 
     per_env = recorder.per_env()

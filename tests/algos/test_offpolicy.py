@@ -62,14 +62,17 @@ def tiny_offpolicy(env="lidar-target", **over):
 
 def _minibatch(agent, n=5, seed=0):
     g = torch.Generator().manual_seed(seed)
-    N, S, Do = agent.n_agents, agent.n_skills, agent.q_net.net[0].in_features
+    N, S = agent.n_agents, agent.n_skills
+    Do = agent.q_net.net[0].in_features - S - 2
     Ds = agent.mixer.b1.in_features
     return {"obs": torch.randn(n, N, Do, generator=g), "state": torch.randn(n, Ds, generator=g),
             "z": torch.randint(S, (n, N), generator=g), "alive": torch.ones(n, N, dtype=torch.bool),
+            "elapsed": torch.randint(5, (n, N), generator=g), "decide": torch.rand(n, N, generator=g) < 0.5,
+            "next_elapsed": torch.randint(5, (n, N), generator=g),
             "members": torch.ones(n, 1, N, dtype=torch.bool), "ret": torch.randn(n, 1, generator=g),
             "k": torch.tensor([1.0, 2.0, 3.0, 4.0, 5.0])[:n], "next_obs": torch.randn(n, N, Do, generator=g),
             "next_state": torch.randn(n, Ds, generator=g), "next_avail": torch.ones(n, N, S, dtype=torch.bool),
-            "next_z": torch.randint(S, (n, N), generator=g), "next_decide": torch.ones(n, N, dtype=torch.bool),
+            "next_z": torch.randint(S, (n, N), generator=g), "next_decide": torch.rand(n, N, generator=g) < 0.5,
             "next_alive": torch.ones(n, N, dtype=torch.bool)}
 
 
@@ -77,8 +80,8 @@ def test_qmix_targets_ignore_agents_that_left_and_do_not_bootstrap_empty_teams()
     env, skills, layer, agent = build(tiny_offpolicy())
     mb = _minibatch(agent)
     y = agent.high_targets(mb)
-    nq = agent.greedy_value(mb["next_obs"], mb["next_state"], mb["next_avail"], mb["next_decide"], mb["next_z"],
-                            mb["next_alive"], mb["members"], target=True)
+    nq = agent.greedy_value(*(mb[f"next_{n}"] for n in ("obs", "state", "avail", "decide", "z", "elapsed", "alive")),
+                            mb["members"], target=True)
     assert torch.allclose(y, mb["ret"] + (0.99 ** mb["k"]).unsqueeze(-1) * nq)  # γ^k with the run's gamma
     # agent 2 left during the segment: its next observation no longer matters
     mb["next_alive"][:, 2] = False
@@ -103,6 +106,8 @@ def test_epoch_transitions_of_a_collected_episode():
     tb = epoch.nonzero()  # transitions are in (step, env) order
     e0 = tb[tb[:, 1] == 0, 0]  # env 0's epochs
     assert torch.equal(high["k"][tb[:, 1] == 0], torch.diff(torch.cat([e0, torch.tensor([20])])).float())
+    # the utilities see who is choosing: a new skill starts at elapsed 0, a running one later
+    assert (high["elapsed"][high["decide"]] == 0).all() and (high["elapsed"][~high["decide"]] > 0).all()
     # the next epoch's observation is the observation at that step
     assert torch.equal(high["next_obs"][0], st["obs"][int(e0[1]), 0])
     assert low["obs"].shape[0] == 20 * 2 * 3 and torch.equal(low["next_obs"][0], st["low_obs"][1, 0, 0])
