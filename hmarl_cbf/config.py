@@ -35,6 +35,7 @@ class PPOConfig:
         entropy_high, entropy_low: entropy bonus weights.
         value_coef: weight of the critics' losses.
         max_grad_norm: gradient clipping.
+        anneal_lr: decay both learning rates linearly to 0 over ``total_env_steps``.
     """
 
     lr_high: float = 5e-4
@@ -48,6 +49,7 @@ class PPOConfig:
     entropy_low: float = 0.0
     value_coef: float = 0.5
     max_grad_norm: float = 1.0
+    anneal_lr: bool = False
 
 
 @dataclass
@@ -64,34 +66,44 @@ class OffPolicyConfig:
         buffer_low: agent-step transitions kept.
         batch_high, batch_low: minibatch sizes.
         updates_high, updates_low: gradient steps of each level per iteration (after warm-up).
+            SAC needs many: with 64 / 32 steps per 32-env iteration of ``lidar-target`` (a replay
+            ratio below 3) the QP-parameter policy did not improve in 250k env steps; with
+            128 low-level steps per 16-env iteration (ratio ≈ 11) it did.
         warmup: transitions a buffer must hold before its level is updated.
         tau: Polyak rate of every target network.
         eps_start, eps_end, eps_decay_steps: ε-greedy skill exploration, linear in env steps.
+        n_step_epochs: decision epochs per QMIX target (``n``-step returns over epochs; 1 is
+            the one-epoch target of eq. ``qvalue_high_level``; more carries the small
+            per-skill reward differences faster).
         mixer_embed: width of the QMIX mixing network.
         init_alpha: initial SAC temperature.
         target_entropy_per_dim: SAC's entropy target per QP parameter (of the unit-scale
             parameters; ``−2`` is a spread of about ``e^{-2} ≈ 0.14`` of each parameter's range).
+        max_shift: the SAC policy's mean stays within ``± max_shift`` of the defaults in the
+            unconstrained space (``tanh``-bounded; 0: unbounded).
         max_grad_norm: gradient clipping of every network.
     """
 
     lr_q: float = 5e-4
     lr_actor: float = 3e-4
     lr_critic: float = 3e-4
-    lr_alpha: float = 3e-4
+    lr_alpha: float = 1e-3
     buffer_high: int = 20_000
     buffer_low: int = 200_000
     batch_high: int = 256
     batch_low: int = 512
-    updates_high: int = 32
-    updates_low: int = 64
+    updates_high: int = 64
+    updates_low: int = 128
     warmup: int = 1000
     tau: float = 0.01
     eps_start: float = 1.0
     eps_end: float = 0.05
-    eps_decay_steps: int = 200_000
+    eps_decay_steps: int = 100_000
+    n_step_epochs: int = 4
     mixer_embed: int = 32
-    init_alpha: float = 0.1
+    init_alpha: float = 0.005
     target_entropy_per_dim: float = -2.0
+    max_shift: float = 0.0
     max_grad_norm: float = 10.0
 
 
@@ -209,6 +221,7 @@ class TrainConfig:
             (min(self.offpolicy.buffer_high, self.offpolicy.buffer_low, self.offpolicy.batch_high,
                  self.offpolicy.batch_low) >= 1, "offpolicy buffer and batch sizes must be >= 1"),
             (0.0 < self.offpolicy.tau <= 1.0, "offpolicy.tau must lie in (0, 1]"),
+            (self.offpolicy.n_step_epochs >= 1, "offpolicy.n_step_epochs must be >= 1"),
             (0.0 <= self.offpolicy.eps_end <= self.offpolicy.eps_start <= 1.0,
              "need 0 <= offpolicy.eps_end <= offpolicy.eps_start <= 1"),
         ]

@@ -185,3 +185,13 @@ def test_seeds_followed_by_overrides_parse():
     assert a.seeds == [0, 1] and a.seed_overrides == ["total_env_steps=10", "ppo.epochs=1"]
     with pytest.raises(SystemExit):
         build_parser().parse_args(["train", "--seeds", "zero"])
+
+
+def test_learning_rates_anneal_linearly_when_asked():
+    env, skills, layer, agent = build(tiny(**{"ppo.anneal_lr": "true", "total_env_steps": 1000}))
+    agent.set_progress(250)
+    assert agent.opt_high.param_groups[0]["lr"] == pytest.approx(0.75 * agent.cfg.ppo.lr_high)
+    assert agent.opt_low.param_groups[0]["lr"] == pytest.approx(0.75 * agent.cfg.ppo.lr_low)
+    env, skills, layer, agent = build(tiny(total_env_steps=1000))
+    agent.set_progress(250)
+    assert agent.opt_high.param_groups[0]["lr"] == agent.cfg.ppo.lr_high

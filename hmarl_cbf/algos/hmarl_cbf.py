@@ -81,6 +81,15 @@ class HMARLCBF(HierarchicalAgent):
             raw = dist.mean + dist.stddev * torch.randn(dist.mean.shape, generator=generator, device=low_obs.device)
         return self.spec.squash(raw), raw, dist.log_prob(raw).sum(-1)
 
+    def set_progress(self, env_steps: int) -> None:
+        """Learning rates for ``ppo.anneal_lr`` (linear decay over ``total_env_steps``)."""
+        c = self.cfg.ppo
+        if c.anneal_lr:
+            frac = max(0.0, 1.0 - env_steps / self.cfg.total_env_steps)
+            for opt, lr in ((self.opt_high, c.lr_high), (self.opt_low, c.lr_low)):
+                for group in opt.param_groups:
+                    group["lr"] = lr * frac
+
     # ------------------------------------------------------------------ training data
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         """Optimisers by checkpoint key."""

@@ -56,7 +56,8 @@ class HMARLCBFOffPolicy(HierarchicalAgent):
         self.mixer = MonotonicMixer(n_agents, obs_dim if self.grouping else state_dim, oc.mixer_embed)
         self.q_net_target, self.mixer_target = copy.deepcopy(self.q_net), copy.deepcopy(self.mixer)
         raw_default = spec.unsquash(spec.default(torch.float32))
-        self.qp_actor = SquashedGaussianQPActor(self.low_obs_dim, spec.dim, h, raw_default, cfg.network.init_log_std)
+        self.qp_actor = SquashedGaussianQPActor(self.low_obs_dim, spec.dim, h, raw_default, cfg.network.init_log_std,
+                                                oc.max_shift)
         self.critic = TwinQ(self.low_obs_dim, spec.dim, h)
         self.critic_target = copy.deepcopy(self.critic)
         for target in (self.q_net_target, self.mixer_target, self.critic_target):
@@ -140,13 +141,13 @@ class HMARLCBFOffPolicy(HierarchicalAgent):
         avail, z, elapsed, decide, alive``. ``low``: one per live agent-step: ``obs, raw, reward``
         (revised), ``next_obs, done``.
         """
-        pc, rc = self.cfg.ppo, self.cfg.reward
+        pc, rc, oc = self.cfg.ppo, self.cfg.reward, self.cfg.offpolicy
         S = steps
         T, B, N = S["r_h"].shape
         rows = self._rows(S["members"])  # [B, R, N]
         R = rows.shape[1]
         r_rows = S["r_h"] if self.grouping else S["r_h"][..., :1]  # [T, B, R]
-        epoch, next_t, ret, k = skill_epochs(S["decide"], S["alive"], r_rows, pc.gamma)
+        epoch, next_t, ret, k = skill_epochs(S["decide"], S["alive"], r_rows, pc.gamma, oc.n_step_epochs)
 
         def shifted(name, final):  # x[t + 1] with the state after the last step at T
             return torch.cat([S[name][1:], S[final].unsqueeze(0)], 0)

@@ -24,17 +24,19 @@ from __future__ import annotations
 import torch
 
 
-def skill_epochs(decide: torch.Tensor, alive: torch.Tensor, rewards: torch.Tensor, gamma: float):
+def skill_epochs(decide: torch.Tensor, alive: torch.Tensor, rewards: torch.Tensor, gamma: float, n: int = 1):
     """Decision epochs and their SMDP rewards.
 
     Args:
         decide, alive: ``[T, B, N]`` bool.
         rewards: ``[T, B, R]`` per-step reward of each row.
+        n: epochs per transition (``n``-step targets over epochs: the transition runs to the
+            ``n``-th next epoch, or to the end of the episode).
 
     Returns:
-        ``epoch [T, B]`` bool (true at ``t = 0``), ``next_t [T, B]`` long (the step of the next
-        epoch, ``T`` after the last one), ``ret [T, B, R]`` (``Σ γ^t r`` to the next epoch) and
-        ``k [T, B]`` (steps to it), the last three read at epochs only.
+        ``epoch [T, B]`` bool (true at ``t = 0``), ``next_t [T, B]`` long (the step of the
+        ``n``-th next epoch, ``T`` past the last one), ``ret [T, B, R]`` (``Σ γ^t r`` up to it)
+        and ``k [T, B]`` (steps to it), the last three read at epochs only.
     """
     T = decide.shape[0]
     epoch = (decide & alive).any(-1)
@@ -50,6 +52,14 @@ def skill_epochs(decide: torch.Tensor, alive: torch.Tensor, rewards: torch.Tenso
         acc = rewards[t] + gamma * acc * cont.unsqueeze(-1).to(rewards.dtype)
         length = 1.0 + length * cont.to(rewards.dtype)
         ret[t], k[t], next_t[t] = acc, length, nt
+    one = (next_t, ret, k)
+    for _ in range(n - 1):  # extend every transition by the next one: R ← R + γ^k R_next, k ← k + k_next
+        n_t, r_n, k_n = (torch.cat([x, torch.zeros_like(x[:1]) + pad], 0)
+                         for x, pad in zip(one, (T, 0.0, 0.0), strict=True))  # row T: past the end
+        b = torch.arange(epoch.shape[1], device=decide.device).expand_as(next_t)
+        ret = ret + (gamma ** k).unsqueeze(-1) * r_n[next_t, b]
+        k = k + k_n[next_t, b]
+        next_t = n_t[next_t, b]
     return epoch, next_t, ret, k
 
 

@@ -25,6 +25,10 @@ def test_skill_epochs_and_smdp_rewards_by_hand():
     assert [int(next_t[t, 0]) for t in (0, 2, 4)] == [2, 4, 5]
     assert [float(k[t, 0]) for t in (0, 2, 4)] == [2.0, 2.0, 1.0]
     assert torch.allclose(ret[[0, 2, 4], 0, 0], torch.tensor([1 + 0.9 * 2, 3 + 0.9 * 4, 5.0]))
+    # two epochs per transition: t = 0 runs to t = 4 over rewards 1..4, t = 2 to the end
+    epoch, next_t, ret, k = skill_epochs(decide, alive, r, gamma=0.9, n=2)
+    assert [int(next_t[t, 0]) for t in (0, 2, 4)] == [4, 5, 5] and [float(k[t, 0]) for t in (0, 2)] == [4.0, 3.0]
+    assert torch.allclose(ret[[0, 2], 0, 0], torch.tensor([1 + 0.9 * 2 + 0.81 * 3 + 0.729 * 4, 3 + 0.9 * 4 + 0.81 * 5]))
 
 
 def test_smdp_q_target_discounts_by_gamma_to_the_k_and_stops_at_terminal_rows():
@@ -163,3 +167,15 @@ def test_epsilon_greedy_only_picks_available_skills():
     assert avail.gather(-1, z.unsqueeze(-1)).all() and len(z.unique()) > 1
     agent.set_progress(10**9)
     assert agent.epsilon == pytest.approx(agent.cfg.offpolicy.eps_end)
+
+
+def test_group_mixers_see_only_their_members():
+    env, skills, layer, agent = build(tiny_offpolicy(**{"grouping.enabled": "true", "grouping.group_size": 2}))
+    mb = _minibatch(agent)
+    members = torch.tensor([[1, 1, 0], [1, 1, 0], [0, 0, 1]], dtype=torch.bool)  # groups {0, 1} and {2}
+    mb["members"] = members.expand(5, 3, 3)
+    q = agent.q_tot(mb["obs"], mb["state"], mb["z"], mb["elapsed"], mb["decide"], mb["alive"], mb["members"])
+    assert q.shape == (5, 3) and torch.allclose(q[:, 0], q[:, 1])  # one value per group
+    mb["obs"][:, 2] += 10.0  # agent 2 is not in the first group
+    q2 = agent.q_tot(mb["obs"], mb["state"], mb["z"], mb["elapsed"], mb["decide"], mb["alive"], mb["members"])
+    assert torch.equal(q2[:, 0], q[:, 0]) and not torch.allclose(q2[:, 2], q[:, 2])
