@@ -79,8 +79,6 @@ class OffPolicyConfig:
         init_alpha: initial SAC temperature.
         target_entropy_per_dim: SAC's entropy target per QP parameter (of the unit-scale
             parameters; ``−2`` is a spread of about ``e^{-2} ≈ 0.14`` of each parameter's range).
-        max_shift: the SAC policy's mean stays within ``± max_shift`` of the defaults in the
-            unconstrained space (``tanh``-bounded; 0: unbounded).
         max_grad_norm: gradient clipping of every network.
     """
 
@@ -103,7 +101,6 @@ class OffPolicyConfig:
     mixer_embed: int = 32
     init_alpha: float = 0.005
     target_entropy_per_dim: float = -2.0
-    max_shift: float = 0.0
     max_grad_norm: float = 10.0
 
 
@@ -124,6 +121,10 @@ class RewardConfig:
         c3, c4: heading-tracking and lane-centring weights (driving suite).
         c5: progress bonus: decrease of the goal distance per step, in units of ``v_max·dt``
             (LiDAR suite).
+        infeasible_penalty: subtracted from ``r_L`` of an agent whose hard QP was infeasible
+            this step (its controls came from the relaxed QP or the fallback), so the low level
+            learns to avoid QP parameters that make the barriers conflict with the control
+            bounds; the high level already pays for the violations through ``cbf_penalty``.
     """
 
     cbf_penalty: float = 1.0
@@ -134,6 +135,7 @@ class RewardConfig:
     c3: float = 0.1
     c4: float = 0.01
     c5: float = 0.05
+    infeasible_penalty: float = 0.5
 
 
 @dataclass

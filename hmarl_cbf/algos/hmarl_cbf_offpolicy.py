@@ -56,8 +56,7 @@ class HMARLCBFOffPolicy(HierarchicalAgent):
         self.mixer = MonotonicMixer(n_agents, obs_dim if self.grouping else state_dim, oc.mixer_embed)
         self.q_net_target, self.mixer_target = copy.deepcopy(self.q_net), copy.deepcopy(self.mixer)
         raw_default = spec.unsquash(spec.default(torch.float32))
-        self.qp_actor = SquashedGaussianQPActor(self.low_obs_dim, spec.dim, h, raw_default, cfg.network.init_log_std,
-                                                oc.max_shift)
+        self.qp_actor = SquashedGaussianQPActor(self.low_obs_dim, spec.dim, h, raw_default, cfg.network.init_log_std)
         self.critic = TwinQ(self.low_obs_dim, spec.dim, h)
         self.critic_target = copy.deepcopy(self.critic)
         for target in (self.q_net_target, self.mixer_target, self.critic_target):

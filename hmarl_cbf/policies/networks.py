@@ -105,26 +105,20 @@ class MonotonicMixer(nn.Module):
 
 
 class SquashedGaussianQPActor(nn.Module):
-    """Mean ``raw_default + max_shift · tanh(net)`` (``max_shift`` 0: unbounded ``raw_default +
-    net``): a bounded region of the unconstrained space around the safety layer's defaults."""
-
     LOG_STD_MIN, LOG_STD_MAX = -5.0, 1.0
 
-    def __init__(self, obs_dim: int, phi_dim: int, hidden: int, raw_default: torch.Tensor, init_log_std: float,
-                 max_shift: float = 0.0):
+    def __init__(self, obs_dim: int, phi_dim: int, hidden: int, raw_default: torch.Tensor, init_log_std: float):
         super().__init__()
         self.net = mlp(obs_dim, 2 * phi_dim, hidden, out_gain=0.01)
         with torch.no_grad():
+            self.net[-1].bias[:phi_dim].copy_(raw_default)
             self.net[-1].bias[phi_dim:].fill_(init_log_std)
-        self.register_buffer("raw_default", raw_default.clone())
-        self.phi_dim, self.max_shift = phi_dim, max_shift
+        self.phi_dim = phi_dim
 
     def dist(self, obs: torch.Tensor) -> Normal:
         """Gaussian over ``raw`` (the squashing is the caller's, see ``unit_log_prob``)."""
-        shift, log_std = self.net(obs).split(self.phi_dim, -1)
-        if self.max_shift > 0:
-            shift = self.max_shift * torch.tanh(shift)
-        return Normal(self.raw_default + shift, log_std.clamp(self.LOG_STD_MIN, self.LOG_STD_MAX).exp())
+        mean, log_std = self.net(obs).split(self.phi_dim, -1)
+        return Normal(mean, log_std.clamp(self.LOG_STD_MIN, self.LOG_STD_MAX).exp())
 
 
 class TwinQ(nn.Module):

@@ -32,7 +32,8 @@ def rollout_steps(env, skills, layer, agent, cfg, generator: torch.Generator):
     (``[T, B, Ds]``), ``avail, z`` (the skill each agent runs at ``t``), ``elapsed`` (its steps
     so far, 0 when it starts at ``t``), ``logp_z, decide,
     low_obs, raw, logp_phi, alive, r_h`` (extrinsic reward: the env's plus the CBF penalty minus
-    the switch cost; with grouping the agent's group reward), ``r_l`` (intrinsic reward),
+    the switch cost; with grouping the agent's group reward), ``r_l`` (intrinsic reward minus
+    the infeasible-QP penalty),
     ``terminal`` (the agent's episode ended with step ``t``); ``members [B, N, N]`` (the groups,
     all-true without grouping); and the state after the last step: ``final_obs, final_state,
     final_low_obs, final_z, final_elapsed, final_decide, final_alive, final_avail``.
@@ -82,7 +83,8 @@ def rollout_steps(env, skills, layer, agent, cfg, generator: torch.Generator):
                 r_h = (res.reward + rc.cbf_penalty * pen_agents.sum(-1)
                        - rc.skill_switch_cost * switched.mean(-1)).unsqueeze(-1).expand(B, N)
             buf["r_h"].append(r_h)
-            buf["r_l"].append(env.intrinsic_reward(u, target, pre, rc))
+            r_l = env.intrinsic_reward(u, target, pre, rc) - rc.infeasible_penalty * info.infeasible.to(obs.dtype)
+            buf["r_l"].append(r_l)
             buf["terminal"].append(terminal)
             prev_skill = skills.skill.clone()
             decide = skills.advance(env) | env.respawned

@@ -101,7 +101,7 @@ def test_qmix_targets_ignore_agents_that_left_and_do_not_bootstrap_empty_teams()
 def test_epoch_transitions_of_a_collected_episode():
     from hmarl_cbf.rollout.collector import collect
 
-    cfg = tiny_offpolicy(**{"env_args.max_steps": 20})
+    cfg = tiny_offpolicy(**{"env_args.max_steps": 20, "offpolicy.n_step_epochs": 1})
     env, skills, layer, agent = build(cfg)
     batch, stats = collect(env, skills, layer, agent, cfg, torch.Generator().manual_seed(0), keep_steps=True)
     st, high, low = batch["steps"], batch["high"], batch["low"]
