@@ -5,7 +5,9 @@ rest: the direction to the agent's goal for the double integrator, the heading f
 bicycle), the targets ``v_des`` are:
 
 - speed up:   ``min(s₀ + Δv, v_max) [cos θ₀, sin θ₀]``
-- slow down:  ``max(s₀ − Δv, 0) [cos θ₀, sin θ₀]``
+- slow down:  ``max(s₀ − Δv, 0) [cos θ₀, sin θ₀]`` — at rest this is *hold still* (``v_des = 0``,
+  always available, ends after one step), the only way to stay at a reached goal: every
+  other skill moves the agent at least at ``v_turn`` or ``Δv``
 - turn left:  ``max(s₀, v_turn) [cos(θ₀ + Δθ), sin(θ₀ + Δθ)]``
 - turn right: ``max(s₀, v_turn) [cos(θ₀ − Δθ), sin(θ₀ − Δθ)]``
 
@@ -80,13 +82,10 @@ def lidar_skills(config: LidarSkillConfig | None = None, v_max: float = 0.5) -> 
     def can_speed_up(env):
         return _reference(env)[0] < v_max - 0.5 * c.tolerance
 
-    def can_slow_down(env):
-        return _reference(env)[0] > c.tolerance
-
     always = lambda env: torch.ones(env.states.shape[:2], dtype=torch.bool, device=env.states.device)  # noqa: E731
     skills = [
         Skill("speed_up", can_speed_up, speed_up, reached),
-        Skill("slow_down", can_slow_down, slow_down, reached),
+        Skill("slow_down", always, slow_down, reached),
         Skill("turn_left", always, turn(+1.0), reached),
         Skill("turn_right", always, turn(-1.0), reached),
     ]

@@ -38,6 +38,14 @@ def test_at_rest_a_double_integrator_skill_heads_for_the_goal():
     assert torch.allclose(skills.target[0, 0], torch.tensor([0.0, 0.2]), atol=1e-6)
 
 
+def test_slowing_down_at_rest_holds_still_and_ends_at_once():
+    env = _env_with_velocity([[0.0, 0.0]])
+    skills = lidar_skills()
+    skills.start(env, torch.tensor([[1]]))
+    assert torch.equal(skills.target[0, 0], torch.zeros(2))
+    assert skills.advance(env).tolist() == [[True]]  # the agent decides again next step
+
+
 def test_targets_are_fixed_at_initiation_and_skills_end_on_target_or_timeout():
     env = _env_with_velocity([[0.3, 0.0], [0.3, 0.0]])
     skills = lidar_skills(LidarSkillConfig(t_max=3, tolerance=0.05))
@@ -59,6 +67,6 @@ def test_targets_are_fixed_at_initiation_and_skills_end_on_target_or_timeout():
 def test_availability_masks():
     env = _env_with_velocity([[0.0, 0.0], [0.5, 0.0], [0.2, 0.0]])
     avail = lidar_skills().availability(env)[0]
-    assert avail.tolist() == [[True, False, True, True], [False, True, True, True], [True, True, True, True]]
+    assert avail.tolist() == [[True, True, True, True], [False, True, True, True], [True, True, True, True]]
     with pytest.raises(ValueError, match="skill indices"):
         lidar_skills().start(env, torch.tensor([[0, 4, 1]]))
