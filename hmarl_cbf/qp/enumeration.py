@@ -422,10 +422,21 @@ def _chunked(fn, H, F, G, h, tol, per_problem: int, supports):
             for i in range(0, B, chunk)]
 
 
-def solve_enumeration(H, F, G, h, tol: float = 1e-9):
+def _kkt_holds(H, F, G, h, idx, tol):
+    """KKT point of the active set ``idx`` and whether it is optimal (primal and dual feasible)."""
+    x, lam, ok = solve_active_set(H, F, G, h, idx, idx >= 0)
+    viol = ((G @ x.unsqueeze(-1)).squeeze(-1) - h) / row_scale(G, h, x)
+    return x, lam, ok, ok & (viol <= tol).all(-1) & dual_feasible(lam, tol)
+
+
+def solve_enumeration(H, F, G, h, tol: float = 1e-9, warm: torch.Tensor | None = None):
     """Optimal active set of every problem by enumeration, with its KKT point.
 
-    Screen, verify, fallback as in the module docstring.
+    Screen, verify, fallback as in the module docstring. ``warm [B,n]`` (rows, ``-1``
+    padded, ascending): a guessed active set per problem (e.g. the previous env step's),
+    checked first; the problems whose guess satisfies the KKT conditions are solved by that
+    one linear solve (exact: for a convex QP with ``H ≻ 0`` a KKT point is the optimum), the
+    others are enumerated.
 
     Args:
         H ``[B,n,n]`` (PD, symmetric), F ``[B,n]``, G ``[B,M,n]``, h ``[B,M]``, all float64.
@@ -435,6 +446,15 @@ def solve_enumeration(H, F, G, h, tol: float = 1e-9):
         ``idx [B,n]`` (active rows, ``-1`` padded), ``status [B]`` (int8 :class:`QPStatus`),
         ``x [B,n]``, ``lam [B,M]`` and ``ok [B]`` (nonsingular KKT system).
     """
+    if warm is not None:
+        x, lam, ok, good = _kkt_holds(H, F, G, h, warm, tol)
+        status = torch.full((G.shape[0],), QPStatus.OPTIMAL, dtype=torch.int8, device=G.device)
+        if good.all():
+            return warm, status, x, lam, ok
+        rest = (~good).nonzero().squeeze(-1)
+        idx_r, status_r, x_r, lam_r, ok_r = solve_enumeration(H[rest], F[rest], G[rest], h[rest], tol)
+        return (warm.index_put((rest,), idx_r), status.index_put((rest,), status_r), x.index_put((rest,), x_r),
+                lam.index_put((rest,), lam_r), ok.index_put((rest,), ok_r))
     B, M, n = G.shape
     supports = row_supports(G)
     C = n_structural_candidates(supports, n)
@@ -450,9 +470,7 @@ def solve_enumeration(H, F, G, h, tol: float = 1e-9):
             choice[rest] = torch.cat(_chunked(_dual_chunk, H[rest], F[rest], G[rest], h[rest], tol, C * n * n,
                                               supports))
         idx = _to_rows(choice, M, n, G.device, supports)
-    x, lam, ok = solve_active_set(H, F, G, h, idx, idx >= 0)
-    viol = ((G @ x.unsqueeze(-1)).squeeze(-1) - h) / row_scale(G, h, x)
-    good = ok & (viol <= tol).all(-1) & dual_feasible(lam, tol)
+    x, lam, ok, good = _kkt_holds(H, F, G, h, idx, tol)
     if proven_infeasible is not None:
         status = torch.where(proven_infeasible & ~good, torch.full_like(status, QPStatus.INFEASIBLE), status)
         good = good | proven_infeasible

@@ -47,6 +47,7 @@ class QPSolution:
         lam_lb, lam_ub: ``[..., n]`` multipliers of the bounds (zeros if no bound given).
         active: ``[..., m]`` rows of ``G`` in the optimal active set.
         status: ``[...]`` int8 :class:`QPStatus` per problem.
+        active_lb, active_ub: ``[..., n]`` bounds in the optimal active set.
     """
 
     x: torch.Tensor
@@ -55,6 +56,8 @@ class QPSolution:
     lam_ub: torch.Tensor
     active: torch.Tensor
     status: torch.Tensor
+    active_lb: torch.Tensor | None = None
+    active_ub: torch.Tensor | None = None
 
     @property
     def optimal(self) -> torch.Tensor:
@@ -160,12 +163,12 @@ class _QPFunction(torch.autograd.Function):
     """Autograd node over a flat batch: ``(H, F, Ḡ, h̄) -> (x, λ, status, active)``."""
 
     @staticmethod
-    def forward(ctx, H, F, G, h, method: str, tol: float, max_iter: int, checked: bool):
+    def forward(ctx, H, F, G, h, method: str, tol: float, max_iter: int, checked: bool, warm=None):
         dtype = H.dtype
         H64, F64, G64, h64, broken = _sanitize(H, F, G, h, checked)
         B, M, n = G64.shape
         if method == "enumerate":
-            idx, status, x, lam, ok = solve_enumeration(H64, F64, G64, h64, tol)
+            idx, status, x, lam, ok = solve_enumeration(H64, F64, G64, h64, tol, warm)
             mask = idx >= 0
             status = torch.where(
                 (status == QPStatus.OPTIMAL) & ~ok, torch.full_like(status, QPStatus.NUMERICAL),
@@ -192,10 +195,10 @@ class _QPFunction(torch.autograd.Function):
     def backward(ctx, grad_x, grad_lam, grad_status, grad_active):
         H, G, x, lam, idx, mask, optimal = ctx.saved_tensors
         if grad_x is None:
-            return None, None, None, None, None, None, None, None
+            return None, None, None, None, None, None, None, None, None
         gH, gF, gG, gh = kkt_backward(H, G, x, lam, idx, mask, grad_x.double(), optimal)
         dt = ctx.dtype
-        return gH.to(dt), gF.to(dt), gG.to(dt), gh.to(dt), None, None, None, None
+        return gH.to(dt), gF.to(dt), gG.to(dt), gh.to(dt), None, None, None, None, None
 
 
 def solve_qp(
@@ -211,6 +214,7 @@ def solve_qp(
     max_iter: int = 60,
     validate: bool = True,
     presolve: bool = True,
+    warm_start: QPSolution | None = None,
 ) -> QPSolution:
     """Solve a batch of ``min ½ aᵀHa + Fᵀa  s.t.  G a ≤ h,  lb ≤ a ≤ ub``.
 
@@ -231,6 +235,9 @@ def solve_qp(
         presolve: drop rows that cannot bind inside the bounds (``h = +inf``, or ``h`` above
             the row's maximum over the box) before choosing the method; exact, it only
             makes the problems smaller (padding slots of CBF rows cost nothing).
+        warm_start: a previous solution of problems of the same shape (e.g. the last env
+            step's): its active sets are tried first and kept where they satisfy the KKT
+            conditions (enumeration only; exact, a wrong guess only costs its check).
 
     Batch dimensions broadcast (a parameter shared by all problems gets the *sum* of the
     per-problem gradients). Inputs may be float32 or float64; the computation runs in
@@ -239,21 +246,54 @@ def solve_qp(
     Hb, Fb, Gbar, hbar, layout = prepare(H, F, G, h, lb, ub, validate)
     args = (method, tol, max_iter, validate)
     live = live_rows(Gbar, hbar, layout) if presolve and layout.m and Gbar.shape[0] else None
-    x, lam, status, active = _solve_compacted(Hb, Fb, Gbar, hbar, live, layout, *args)
+    warm = _warm_rows(warm_start, layout, Gbar.shape[0])
+    x, lam, status, active = _solve_compacted(Hb, Fb, Gbar, hbar, live, layout, *args, warm)
     x = _clip_unsolved(x, status, hbar, layout)
     return _unflatten(x, lam, status, active, layout)
 
 
-def _solve_compacted(Hb, Fb, Gbar, hbar, live, layout: QPLayout, method, tol, max_iter, validate):
+def _warm_rows(sol: QPSolution | None, layout: QPLayout, B: int) -> torch.Tensor | None:
+    """``[B, rows of Ḡ]`` bool active flags of a previous solution of the same shape, or ``None``."""
+    if sol is None or sol.active_lb is None or tuple(sol.x.shape) != (*layout.batch_shape, layout.n):
+        return None
+    if sol.active.shape[-1] != layout.m:
+        return None
+    parts = [sol.active.reshape(B, layout.m)]
+    if layout.ub_cols:
+        parts.append(sol.active_ub.reshape(B, layout.n)[:, list(layout.ub_cols)])
+    if layout.lb_cols:
+        parts.append(sol.active_lb.reshape(B, layout.n)[:, list(layout.lb_cols)])
+    return torch.cat(parts, 1)
+
+
+def _warm_index(warm: torch.Tensor | None, n: int) -> torch.Tensor | None:
+    """Active flags ``[B, M]`` -> ascending row indices ``[B, n]`` (``-1`` padded; a guess with
+    more than ``n`` rows becomes the empty set)."""
+    if warm is None:
+        return None
+    M = warm.shape[1]
+    rows = torch.arange(M, device=warm.device).expand_as(warm)
+    key = torch.where(warm, rows, rows + M)  # active rows first, in ascending order
+    idx = key.sort(1).values[:, :n]
+    idx = torch.where(idx < M, idx, torch.full_like(idx, -1))
+    too_many = warm.sum(1) > n
+    return torch.where(too_many.unsqueeze(-1), torch.full_like(idx, -1), idx)
+
+
+def _solve_compacted(Hb, Fb, Gbar, hbar, live, layout: QPLayout, method, tol, max_iter, validate, warm=None):
     """One :class:`_QPFunction` call on the problems' live rows; multipliers and active flags
-    are mapped back to every row of ``G``."""
+    are mapped back to every row of ``G``. ``warm``: ``[B, rows of Ḡ]`` guessed active flags."""
     compact = compact_rows(Gbar, hbar, layout, live) if live is not None else None
     if compact is None:
         method = choose_method(layout.n_rows, layout.n, method, Gbar)
-        return _QPFunction.apply(Hb, Fb, Gbar, hbar, method, tol, max_iter, validate)
+        return _QPFunction.apply(Hb, Fb, Gbar, hbar, method, tol, max_iter, validate, _warm_index(warm, layout.n))
     Gc, hc, sel = compact
     method = choose_method(Gc.shape[1], layout.n, method, Gc)
-    x, lam_c, status, active_c = _QPFunction.apply(Hb, Fb, Gc, hc, method, tol, max_iter, validate)
+    if warm is not None:  # the guess on the kept rows (a guessed row that was dropped cannot bind)
+        kept = torch.gather(warm[:, : layout.m], 1, sel) & torch.isfinite(hc[:, : sel.shape[1]])
+        warm = torch.cat([kept, warm[:, layout.m :]], 1)
+    x, lam_c, status, active_c = _QPFunction.apply(Hb, Fb, Gc, hc, method, tol, max_iter, validate,
+                                                   _warm_index(warm, layout.n))
     m, k = layout.m, sel.shape[1]
     lam = torch.cat([lam_c.new_zeros(lam_c.shape[0], m).scatter(1, sel, lam_c[:, :k]), lam_c[:, k:]], 1)
     active = torch.cat([active_c.new_zeros(active_c.shape[0], m).scatter(1, sel, active_c[:, :k]),
@@ -279,10 +319,14 @@ def _unflatten(x, lam, status, active, layout: QPLayout) -> QPSolution:
     bs, n, m = layout.batch_shape, layout.n, layout.m
     n_ub = len(layout.ub_cols)
     lam_ub, lam_lb = lam.new_zeros(lam.shape[0], n), lam.new_zeros(lam.shape[0], n)
+    act_ub = torch.zeros(lam.shape[0], n, dtype=torch.bool, device=lam.device)
+    act_lb = torch.zeros_like(act_ub)
     if n_ub:
         lam_ub[:, list(layout.ub_cols)] = lam[:, m : m + n_ub]
+        act_ub[:, list(layout.ub_cols)] = active[:, m : m + n_ub]
     if layout.lb_cols:
         lam_lb[:, list(layout.lb_cols)] = lam[:, m + n_ub :]
+        act_lb[:, list(layout.lb_cols)] = active[:, m + n_ub :]
     return QPSolution(
         x=x.reshape(*bs, n),
         lam=lam[:, :m].reshape(*bs, m),
@@ -290,4 +334,6 @@ def _unflatten(x, lam, status, active, layout: QPLayout) -> QPSolution:
         lam_ub=lam_ub.reshape(*bs, n),
         active=active[:, :m].reshape(*bs, m),
         status=status.reshape(bs),
+        active_lb=act_lb.reshape(*bs, n),
+        active_ub=act_ub.reshape(*bs, n),
     )

@@ -44,6 +44,7 @@ def rollout_steps(env, skills, layer, agent, cfg, generator: torch.Generator):
             "r_l", "terminal")
     buf: dict[str, list[torch.Tensor]] = {k: [] for k in keys}
     recorder = env.make_recorder()
+    layer.reset_warm_start()
     obs = env.observation()
     decide = torch.ones(B, N, dtype=torch.bool, device=env.device)
     prev_skill = torch.full((B, N), -1, dtype=torch.long, device=env.device)

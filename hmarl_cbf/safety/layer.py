@@ -17,6 +17,12 @@ solved again with every CBF row relaxed by one shared slack ``σ ≥ 0`` costing
 ``½ relax_weight σ²`` (the smallest violation the controls allow); if even that fails
 (non-finite features), the dynamics model's emergency ``fallback_control`` is applied. Both
 are flagged per agent in :class:`SafetyInfo`.
+
+**Warm start**: consecutive env steps mostly keep each agent's active set, so the layer
+passes its previous solution to :func:`~hmarl_cbf.qp.solve_qp` (``warm_start``): agents whose
+last active set still satisfies the KKT conditions are solved by one linear solve, the rest
+are enumerated. Exact either way; :meth:`SafetyLayer.reset_warm_start` forgets it (rollouts
+call it at their start, so an episode does not depend on what the layer solved before).
 """
 
 from __future__ import annotations
@@ -26,7 +32,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from ..qp import QPStatus, solve_qp
+from ..qp import QPSolution, QPStatus, solve_qp
 from .barriers import Barrier
 from .class_k import get_class_k
 from .clf import CLF
@@ -106,6 +112,7 @@ class SafetyLayer(torch.nn.Module):
         phi_max: upper bound of every QP parameter.
         relax_weight: weight ``ρ`` of the CBF relaxation used only for infeasible QPs.
         method: QP method passed to :func:`~hmarl_cbf.qp.solve_qp`.
+        warm_start: try the previous call's active sets first (see the module docstring).
     """
 
     def __init__(
@@ -117,8 +124,10 @@ class SafetyLayer(torch.nn.Module):
         relax_weight: float = 1e4,
         method: str = "auto",
         h_default: float = 1.0,
+        warm_start: bool = True,
     ):
         super().__init__()
+        self.warm_start, self._last = warm_start, {}
         names = [b.name for b in barriers] + [c.name for c in clfs or []]
         if len(set(names)) != len(names):
             raise ValueError(f"barrier / CLF names must be unique, got {names}")
@@ -221,6 +230,18 @@ class SafetyLayer(torch.nn.Module):
         return lb, ub, (lb > ub).any(-1) | stuck
 
     # --------------------------------------------------------------- forward
+    def reset_warm_start(self) -> None:
+        """Forget the previous solutions (the next call solves from scratch)."""
+        self._last = {}
+
+    def _solve_warm(self, key: str, *args, **kwargs):
+        """:func:`solve_qp` warm-started from the last solution of the same kind (``key``)."""
+        sol = solve_qp(*args, warm_start=self._last.get(key) if self.warm_start else None, **kwargs)
+        if self.warm_start:  # keep only what the next guess needs (no autograd graph)
+            self._last[key] = QPSolution(sol.x.detach(), sol.lam.detach(), sol.lam_lb.detach(), sol.lam_ub.detach(),
+                                         sol.active, sol.status, sol.active_lb, sol.active_ub)
+        return sol
+
     def forward(self, inputs: SafetyInputs, phi: torch.Tensor):
         """Controls ``u [B, N, nu]`` and :class:`SafetyInfo` for parameters ``φ [B, N, dim]``.
 
@@ -290,8 +311,8 @@ class SafetyLayer(torch.nn.Module):
 
         start = time.perf_counter()
         flat = lambda t: t.reshape(B * N, *t.shape[2:])  # noqa: E731
-        sol = solve_qp(flat(H), flat(F), flat(G), flat(h), flat(lb_h), flat(ub_h),
-                       method=self.method, validate=False)
+        sol = self._solve_warm("clf" if use_clfs else "filter", flat(H), flat(F), flat(G), flat(h), flat(lb_h),
+                               flat(ub_h), method=self.method, validate=False)
         z, status = sol.x, sol.status
         status = torch.where(flat(crossed), torch.full_like(status, QPStatus.INFEASIBLE), status)
         unsolved = status != QPStatus.OPTIMAL

@@ -291,3 +291,48 @@ def test_structurally_singular_active_sets_are_skipped():
     # k = 2 loses the two pairs of bounds of one variable; k = 3 must contain row 0
     assert n_structural_candidates(supports, 3) == 1 + 12 + (66 - 2) + 55
     assert n_candidates(12, 3) == 299
+
+
+@pytest.mark.parametrize("presolve", [True, False])
+def test_warm_start_is_exact_and_skips_enumeration_when_the_active_set_holds(monkeypatch, presolve):
+    from hmarl_cbf.qp import enumeration
+
+    H, F, G, h, lb, ub = _cbf_like_batch(64, seed=3)
+    cold = solve_qp(H, F, G, h, lb, ub, method="enumerate", presolve=presolve)
+    # the next "env step": slightly moved data, mostly the same active sets
+    g = torch.Generator().manual_seed(4)
+    F2 = F + 1e-3 * torch.randn(F.shape, generator=g, dtype=F.dtype)
+    ref = solve_qp(H, F2, G, h, lb, ub, method="enumerate", presolve=presolve)
+    calls = []
+    real = enumeration.solve_enumeration
+
+    def counting(H_, F_, G_, h_, tol=1e-9, warm=None):
+        calls.append((H_.shape[0], warm is not None))
+        return real(H_, F_, G_, h_, tol, warm)
+
+    monkeypatch.setattr("hmarl_cbf.qp.layer.solve_enumeration", counting)
+    monkeypatch.setattr(enumeration, "solve_enumeration", counting)
+    warm = solve_qp(H, F2, G, h, lb, ub, method="enumerate", presolve=presolve, warm_start=cold)
+    assert torch.allclose(warm.x, ref.x, atol=1e-10) and torch.equal(warm.status, ref.status)
+    assert torch.equal(warm.active, ref.active)
+    # the guesses that held were not enumerated: only the rest went to the fallback
+    assert calls[0] == (64, True) and all(b < 64 for b, used in calls[1:])
+    # a guess from unrelated problems is only a cost, never a different answer
+    other = solve_qp(*_cbf_like_batch(64, seed=9), method="enumerate", presolve=presolve)
+    again = solve_qp(H, F2, G, h, lb, ub, method="enumerate", presolve=presolve, warm_start=other)
+    assert torch.allclose(again.x, ref.x, atol=1e-10) and torch.equal(again.status, ref.status)
+    # a solution of another shape is ignored
+    small = solve_qp(H[:8], F[:8], G[:8], h[:8], lb, ub, method="enumerate")
+    assert torch.allclose(solve_qp(H, F2, G, h, lb, ub, method="enumerate", warm_start=small).x, ref.x, atol=1e-10)
+
+
+def test_warm_started_solutions_have_the_same_gradients():
+    H, F, G, h, lb, ub = _cbf_like_batch(16, seed=5)
+    first = solve_qp(H, F, G, h, lb, ub, method="enumerate")
+    grads = []
+    for warm in (None, first):
+        Fv, hv = F.clone().requires_grad_(True), h.clone().requires_grad_(True)
+        sol = solve_qp(H, Fv, G, hv, lb, ub, method="enumerate", warm_start=warm)
+        (sol.x ** 2).sum().backward()
+        grads.append((Fv.grad, torch.nan_to_num(hv.grad, posinf=0.0)))
+    assert torch.allclose(grads[0][0], grads[1][0], atol=1e-9) and torch.allclose(grads[0][1], grads[1][1], atol=1e-9)
