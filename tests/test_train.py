@@ -104,9 +104,15 @@ def test_report_writes_tables_and_plots(tmp_path):
     for seed in (0, 1):
         train(tiny(seed=seed), tmp_path / f"s{seed}", progress=False)
         runs.append(str(tmp_path / f"s{seed}"))
+    train(tiny(algo="hmarl-cbf-offpolicy"), tmp_path / "off", progress=False)
+    runs.append(str(tmp_path / "off"))
     assert main(["report", *runs, "--out", str(tmp_path / "rep"), "--uniform", "--doc", str(tmp_path / "r.md")]) == 0
     md = (tmp_path / "rep" / "table.md").read_text()
     assert "lidar-target" in md and "±" in md and "| 2 |" in md
+    rows = md.strip().splitlines()
+    assert "steps_to_final_success" in rows[0]
+    assert sum("| hmarl-cbf |" in r for r in rows) == 1 and sum("| hmarl-cbf-offpolicy |" in r for r in rows) == 1
+    assert sum("uniform skills" in r for r in rows) == 1  # one baseline per env
     assert "\\pm" in (tmp_path / "rep" / "table.tex").read_text()
     assert (tmp_path / "rep" / "curves.png").stat().st_size > 1000
     doc = (tmp_path / "r.md").read_text()
@@ -195,3 +201,13 @@ def test_learning_rates_anneal_linearly_when_asked():
     env, skills, layer, agent = build(tiny(total_env_steps=1000))
     agent.set_progress(250)
     assert agent.opt_high.param_groups[0]["lr"] == agent.cfg.ppo.lr_high
+
+
+def test_steps_to_final_success_is_the_first_evaluation_near_the_final_rate():
+    from hmarl_cbf.report.tables import steps_to_final_success
+
+    curve = [{"env_steps": s, "eval/success_rate": v} for s, v in ((10, "0.2"), (20, ""), (30, "0.87"), (40, "0.95"),
+                                                                   (50, "0.9"))]
+    assert steps_to_final_success(curve) == 30  # 0.87 >= 0.95 * 0.9
+    assert steps_to_final_success(curve[:1] + [{"env_steps": 60, "eval/success_rate": "0"}]) is None
+    assert steps_to_final_success([]) is None

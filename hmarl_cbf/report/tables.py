@@ -165,7 +165,10 @@ def uniform_baselines(runs: list[dict], columns=LIDAR_COLUMNS) -> list[dict]:
     from ..rollout import run_episodes
 
     rows = []
+    first_of_env = {}
     for (env, _), group in sorted(group_runs(runs).items()):
+        first_of_env.setdefault(env, group)  # one baseline per env, whatever the algorithms
+    for env, group in first_of_env.items():
         cfg = group[0]["metrics"].get("run", {}).get("config", {})
         res = run_episodes(env, episodes=cfg.get("eval_episodes", 32), seed=cfg.get("eval_seed", 10_000),
                            env_args=cfg.get("env_args", {}))
