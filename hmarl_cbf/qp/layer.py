@@ -184,8 +184,9 @@ class _QPFunction(torch.autograd.Function):
             x = torch.where(optimal.unsqueeze(-1), x, x_free)
             lam = torch.where(optimal.unsqueeze(-1), lam, torch.zeros_like(lam))
         lam = lam.clamp(min=0.0)
-        active = torch.zeros(B, M, dtype=torch.bool, device=G.device)
-        active.scatter_(1, idx.clamp(min=0), mask & optimal.unsqueeze(-1))
+        # padded slots (-1) point at row 0 too: accumulate, so they cannot overwrite a real row 0
+        hits = torch.zeros(B, M, dtype=torch.int32, device=G.device)
+        active = hits.scatter_add_(1, idx.clamp(min=0), (mask & optimal.unsqueeze(-1)).to(torch.int32)) > 0
         ctx.save_for_backward(H64, G64, x, lam, idx, mask, optimal)
         ctx.dtype = dtype
         ctx.mark_non_differentiable(status, active)

@@ -336,3 +336,16 @@ def test_warm_started_solutions_have_the_same_gradients():
         (sol.x ** 2).sum().backward()
         grads.append((Fv.grad, torch.nan_to_num(hv.grad, posinf=0.0)))
     assert torch.allclose(grads[0][0], grads[1][0], atol=1e-9) and torch.allclose(grads[0][1], grads[1][1], atol=1e-9)
+
+
+@pytest.mark.parametrize("method", ["enumerate", "interior_point"])
+def test_active_flags_include_row_zero(method):
+    # row 0 binds (a₀ = 1); rows 1, 2 do not: the padded slots of the active set must not hide row 0
+    H = torch.eye(2, dtype=torch.float64).expand(4, 2, 2)
+    F = torch.tensor([-2.0, 0.0], dtype=torch.float64).expand(4, 2)
+    G = torch.tensor([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]], dtype=torch.float64).expand(4, 3, 2)
+    h = torch.tensor([1.0, 5.0, 5.0], dtype=torch.float64).expand(4, 3)
+    sol = solve_qp(H, F, G, h, -10.0, 10.0, method=method)
+    assert torch.allclose(sol.x, torch.tensor([1.0, 0.0], dtype=torch.float64).expand(4, 2))
+    assert sol.active.tolist() == [[True, False, False]] * 4
+    assert not sol.active_lb.any() and not sol.active_ub.any()
