@@ -24,11 +24,11 @@ DRIVING_RUN_COLUMNS = ["success_rate", "crash_rate", "out_of_road_rate", "succes
 FINAL_SUCCESS_FRACTION = 0.95
 
 
-def steps_to_final_success(curve: list[dict]) -> float | None:
+def steps_to_final_success(curve: list[dict]) -> int | None:
     """Env steps of the first periodic evaluation whose success rate is at least
     ``FINAL_SUCCESS_FRACTION`` of the last one (sample efficiency); ``None`` without evaluations
     or when the final success rate is 0."""
-    pts = [(float(r["env_steps"]), float(r["eval/success_rate"])) for r in curve
+    pts = [(int(float(r["env_steps"])), float(r["eval/success_rate"])) for r in curve
            if r.get("eval/success_rate") not in (None, "")]
     if not pts or pts[-1][1] <= 0.0:
         return None
