@@ -9,4 +9,3 @@ total_env_steps: 800000
 eval_every: 20
 eval_episodes: 64
 checkpoint_every: 10
-ppo: {anneal_lr: true}
