@@ -16,10 +16,10 @@ import torch
 from torch import nn
 
 from ..config import TrainConfig
-from ..policies import QPParameterActor, SkillActor, ValueNet
+from ..policies import QPParameterActor, SkillActor, ValueNet, gaussian_sample
 from .base import HierarchicalAgent
 from .ppo import clipped_policy_loss, normalize, value_loss
-from .smdp import gae, revised_low_reward, segment_values, smdp_gae
+from .smdp import gae, high_level_targets
 
 
 class HMARLCBF(HierarchicalAgent):
@@ -78,7 +78,7 @@ class HMARLCBF(HierarchicalAgent):
         if deterministic:
             raw = dist.mean
         else:
-            raw = dist.mean + dist.stddev * torch.randn(dist.mean.shape, generator=generator, device=low_obs.device)
+            raw = gaussian_sample(dist, generator)
         return self.spec.squash(raw), raw, dist.log_prob(raw).sum(-1)
 
     def set_progress(self, env_steps: int) -> None:
@@ -110,21 +110,17 @@ class HMARLCBF(HierarchicalAgent):
             v_h, v_l = self.high_critic(crit), self.low_critic(S["low_obs"])
             last_h = self.high_critic(self.high_critic_input(S["final_obs"], S["final_state"], S["members"]))
             last_l = self.low_critic(S["final_low_obs"])
-        term = S["terminal"] if bool(S["terminal"].any()) else None
-        adv_h, ret_h, k_h = smdp_gae(S["r_h"], S["decide"], v_h, last_h, pc.gamma, pc.gae_lambda, term)
-        seg_adv = segment_values(adv_h, S["decide"])
-        r_rev = revised_low_reward(seg_adv, S["r_l"], rc.revised_lambda, N)
-        adv_l, ret_l = gae(r_rev, v_l, last_l, pc.gamma, pc.gae_lambda, term)
+        h, stats = high_level_targets(S, v_h, last_h, pc.gamma, pc.gae_lambda, rc.revised_lambda)
+        adv_l, ret_l = gae(h["r_rev"], v_l, last_l, pc.gamma, pc.gae_lambda, h["terminal"])
         live = S["alive"]  # empty slots (between a vehicle's end and the next spawn) are not trained on
         d = S["decide"] & live
         batch = {
             "hl_obs": S["obs"][d], "hl_available": S["avail"][d], "hl_action": S["z"][d], "hl_logp": S["logp_z"][d],
-            "hl_adv": adv_h[d], "hl_ret": ret_h[d], "hl_critic_in": crit[d],
+            "hl_adv": h["adv_h"][d], "hl_ret": h["ret_h"][d], "hl_critic_in": crit[d],
             "ll_obs": S["low_obs"][live], "ll_action": S["raw"][live],
             "ll_logp": S["logp_phi"][live], "ll_adv": adv_l[live], "ll_ret": ret_l[live],
         }
-        stats = {"train/skill_length": float(k_h[d].mean()) if bool(d.any()) else 0.0, "train/decisions": int(d.sum())}
-        return batch, stats, {"hl_adv": adv_h, "seg_adv": seg_adv, "r_rev": r_rev}
+        return batch, stats, {"hl_adv": h["adv_h"], "seg_adv": h["seg_adv"], "r_rev": h["r_rev"]}
 
     # ------------------------------------------------------------------ update
     def update(self, batch: dict[str, torch.Tensor], generator: torch.Generator) -> dict[str, float]:

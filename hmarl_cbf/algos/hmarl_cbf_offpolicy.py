@@ -26,12 +26,12 @@ import torch
 from torch import nn
 
 from ..config import TrainConfig
-from ..policies import MonotonicMixer, SkillQNet, SquashedGaussianQPActor, TwinQ
+from ..policies import MonotonicMixer, SkillQNet, SquashedGaussianQPActor, TwinQ, gaussian_sample
 from .base import HierarchicalAgent
 from .qmix import conditional_greedy, row_inputs, skill_epochs, smdp_q_targets
 from .replay import ReplayBuffer
 from .sac import actor_loss, alpha_loss, polyak, soft_target, unit_log_prob
-from .smdp import revised_low_reward, segment_values, smdp_gae
+from .smdp import high_level_targets
 
 
 class HMARLCBFOffPolicy(HierarchicalAgent):
@@ -100,8 +100,7 @@ class HMARLCBFOffPolicy(HierarchicalAgent):
     def sample_qp_parameters(self, low_obs, deterministic: bool = False, generator=None):
         """``(φ [B, N, dim], raw, log p(u))``; ``φ = spec.squash(raw)``."""
         dist = self.qp_actor.dist(low_obs)
-        raw = dist.mean if deterministic else dist.mean + dist.stddev * torch.randn(
-            dist.mean.shape, generator=generator, device=low_obs.device)
+        raw = dist.mean if deterministic else gaussian_sample(dist, generator)
         return self.spec.squash(raw), raw, unit_log_prob(dist, raw)
 
     # ------------------------------------------------------------------ mixing
@@ -158,8 +157,7 @@ class HMARLCBFOffPolicy(HierarchicalAgent):
         # index of the next epoch in the shifted sequence (x_shift[t'] = x[t' + 1])
         nxt = (next_t - 1).clamp(min=0)
         tb = epoch.nonzero(as_tuple=True)
-        t_idx, b_idx = tb
-        n_idx = nxt[tb]
+        b_idx, n_idx = tb[1], nxt[tb]
         members_rows = rows.unsqueeze(0).expand(T, -1, -1, -1)
         high = {"obs": S["obs"][tb], "state": S["state"][tb], "z": S["z"][tb], "elapsed": S["elapsed"][tb],
                 "decide": S["decide"][tb], "alive": S["alive"][tb], "members": members_rows[tb], "ret": ret[tb],
@@ -175,19 +173,13 @@ class HMARLCBFOffPolicy(HierarchicalAgent):
             v_last = self.greedy_value(*(S[f"final_{n}"] for n in ("obs", "state", "avail", "decide", "z", "elapsed",
                                                                    "alive")), rows, target=True)
         agent_row = (lambda x: x) if self.grouping else (lambda x: x.expand(*x.shape[:-1], N))
-        term = S["terminal"] if bool(S["terminal"].any()) else None
-        adv_h, _, k_h = smdp_gae(S["r_h"], S["decide"], agent_row(v), agent_row(v_last), pc.gamma, pc.gae_lambda,
-                                 term)
-        seg_adv = segment_values(adv_h, S["decide"])
-        r_rev = revised_low_reward(seg_adv, S["r_l"], rc.revised_lambda, N)
+        h, stats = high_level_targets(S, agent_row(v), agent_row(v_last), pc.gamma, pc.gae_lambda, rc.revised_lambda)
         live = S["alive"]
-        low = {"obs": S["low_obs"][live], "raw": S["raw"][live], "reward": r_rev[live],
+        low = {"obs": S["low_obs"][live], "raw": S["raw"][live], "reward": h["r_rev"][live],
                "next_obs": shifted("low_obs", "final_low_obs")[live], "done": S["terminal"][live]}
-        d = S["decide"] & live
-        stats = {"train/skill_length": float(k_h[d].mean()) if bool(d.any()) else 0.0,
-                 "train/decisions": int(d.sum()), "train/epochs": int(epoch.sum()), "charts/epsilon": self.epsilon}
-        return {"high": high, "low": low}, stats, {"epoch": epoch, "hl_adv": adv_h, "seg_adv": seg_adv,
-                                                   "r_rev": r_rev, "v_tot": v}
+        stats.update({"train/epochs": int(epoch.sum()), "charts/epsilon": self.epsilon})
+        return {"high": high, "low": low}, stats, {"epoch": epoch, "hl_adv": h["adv_h"], "seg_adv": h["seg_adv"],
+                                                   "r_rev": h["r_rev"], "v_tot": v}
 
     # ------------------------------------------------------------------ update
     def _step(self, opt, loss, params):
@@ -215,7 +207,7 @@ class HMARLCBFOffPolicy(HierarchicalAgent):
         gamma, alpha = self.cfg.ppo.gamma, self.log_alpha.exp().detach()
         with torch.no_grad():
             nd = self.qp_actor.dist(mb["next_obs"])
-            n_raw = nd.mean + nd.stddev * torch.randn(nd.mean.shape, generator=generator, device=nd.mean.device)
+            n_raw = gaussian_sample(nd, generator)
             nq1, nq2 = self.critic_target(mb["next_obs"], torch.sigmoid(n_raw))
             y = soft_target(mb["reward"], mb["done"], nq1, nq2, unit_log_prob(nd, n_raw), alpha, gamma)
         q1, q2 = self.critic(mb["obs"], torch.sigmoid(mb["raw"]))
@@ -224,7 +216,7 @@ class HMARLCBFOffPolicy(HierarchicalAgent):
     def actor_losses(self, mb: dict[str, torch.Tensor], generator: torch.Generator):
         """SAC's actor loss (reparameterised through the critics), temperature loss, ``log π``."""
         dist = self.qp_actor.dist(mb["obs"])
-        raw = dist.mean + dist.stddev * torch.randn(dist.mean.shape, generator=generator, device=dist.mean.device)
+        raw = gaussian_sample(dist, generator)
         logp = unit_log_prob(dist, raw)
         q1, q2 = self.critic(mb["obs"], torch.sigmoid(raw))
         actor = actor_loss(q1, q2, logp, self.log_alpha.exp().detach())

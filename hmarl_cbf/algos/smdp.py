@@ -88,3 +88,22 @@ def revised_low_reward(segment_advantage, intrinsic, lam: float, n_agents: int):
     """Paper eq. ``revised_low_reward``: ``λ A_H(s_t', z_t') / N + (1 − λ) r_L`` per step, with
     ``A_H`` the high-level advantage of the skill the agent is executing (started at ``t'``)."""
     return lam * segment_advantage / n_agents + (1.0 - lam) * intrinsic
+
+
+def high_level_targets(steps: dict, values, last_value, gamma: float, lam: float, revised_lambda: float):
+    """What both variants derive from one rollout (:func:`~hmarl_cbf.rollout.collector.rollout_steps`
+    tensors) and per-agent high-level values ``values [T, B, N]`` / ``last_value [B, N]`` (the
+    critic on-policy, ``max Q_tot`` off-policy): the SMDP advantages and returns, the running
+    skill's advantage at every step, the revised low-level reward and the decision statistics.
+
+    Returns ``(out, stats)`` with ``out`` keys ``adv_h, ret_h, seg_adv, r_rev, terminal``
+    (``terminal``: ``None`` when no agent's episode ended).
+    """
+    S = steps
+    term = S["terminal"] if bool(S["terminal"].any()) else None
+    adv_h, ret_h, k_h = smdp_gae(S["r_h"], S["decide"], values, last_value, gamma, lam, term)
+    seg_adv = segment_values(adv_h, S["decide"])
+    r_rev = revised_low_reward(seg_adv, S["r_l"], revised_lambda, S["r_h"].shape[-1])
+    d = S["decide"] & S["alive"]
+    stats = {"train/skill_length": float(k_h[d].mean()) if bool(d.any()) else 0.0, "train/decisions": int(d.sum())}
+    return {"adv_h": adv_h, "ret_h": ret_h, "seg_adv": seg_adv, "r_rev": r_rev, "terminal": term}, stats

@@ -8,8 +8,9 @@ from .networks import (
     SquashedGaussianQPActor,
     TwinQ,
     ValueNet,
+    gaussian_sample,
     mlp,
 )
 
 __all__ = ["MonotonicMixer", "QPParameterActor", "SkillActor", "SkillQNet", "SquashedGaussianQPActor", "TwinQ",
-           "ValueNet", "mlp"]
+           "ValueNet", "gaussian_sample", "mlp"]

@@ -37,6 +37,12 @@ def mlp(inp: int, out: int, hidden: int, out_gain: float = 1.0) -> nn.Sequential
     return net
 
 
+def gaussian_sample(dist: Normal, generator: torch.Generator | None = None) -> torch.Tensor:
+    """Reparameterised sample ``mean + std · ε`` of a diagonal Gaussian, ``ε`` from ``generator``
+    (so rollouts and updates are reproducible from their own generators)."""
+    return dist.mean + dist.stddev * torch.randn(dist.mean.shape, generator=generator, device=dist.mean.device)
+
+
 class SkillActor(nn.Module):
     def __init__(self, obs_dim: int, n_skills: int, hidden: int):
         super().__init__()

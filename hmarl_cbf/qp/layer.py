@@ -56,8 +56,8 @@ class QPSolution:
     lam_ub: torch.Tensor
     active: torch.Tensor
     status: torch.Tensor
-    active_lb: torch.Tensor | None = None
-    active_ub: torch.Tensor | None = None
+    active_lb: torch.Tensor
+    active_ub: torch.Tensor
 
     @property
     def optimal(self) -> torch.Tensor:
@@ -255,9 +255,7 @@ def solve_qp(
 
 def _warm_rows(sol: QPSolution | None, layout: QPLayout, B: int) -> torch.Tensor | None:
     """``[B, rows of Ḡ]`` bool active flags of a previous solution of the same shape, or ``None``."""
-    if sol is None or sol.active_lb is None or tuple(sol.x.shape) != (*layout.batch_shape, layout.n):
-        return None
-    if sol.active.shape[-1] != layout.m:
+    if sol is None or tuple(sol.x.shape) != (*layout.batch_shape, layout.n) or sol.active.shape[-1] != layout.m:
         return None
     parts = [sol.active.reshape(B, layout.m)]
     if layout.ub_cols:

@@ -28,11 +28,11 @@ call it at their start, so an episode does not depend on what the layer solved b
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import torch
 
-from ..qp import QPSolution, QPStatus, solve_qp
+from ..qp import QPStatus, solve_qp
 from .barriers import Barrier
 from .class_k import get_class_k
 from .clf import CLF
@@ -238,8 +238,8 @@ class SafetyLayer(torch.nn.Module):
         """:func:`solve_qp` warm-started from the last solution of the same kind (``key``)."""
         sol = solve_qp(*args, warm_start=self._last.get(key) if self.warm_start else None, **kwargs)
         if self.warm_start:  # keep only what the next guess needs (no autograd graph)
-            self._last[key] = QPSolution(sol.x.detach(), sol.lam.detach(), sol.lam_lb.detach(), sol.lam_ub.detach(),
-                                         sol.active, sol.status, sol.active_lb, sol.active_ub)
+            self._last[key] = replace(sol, x=sol.x.detach(), lam=sol.lam.detach(),
+                                     lam_lb=sol.lam_lb.detach(), lam_ub=sol.lam_ub.detach())
         return sol
 
     def forward(self, inputs: SafetyInputs, phi: torch.Tensor):
