@@ -29,6 +29,7 @@ from math import comb
 import torch
 
 from .kkt import dual_feasible, row_scale, solve_active_set
+from .planar import solve_planar
 from .status import QPStatus
 
 #: Candidates whose reduced system has (normalised) pivots below this are singular.
@@ -202,29 +203,20 @@ def _candidates(k, M, P, r, a0, W, device, points: bool = True, supports=None):
 
 def _factor(H, F, G, h):
     """``a₀ = −H⁻¹F``, ``W = ḠH⁻¹``, ``P = ḠH⁻¹Ḡᵀ``, ``r = Ḡa₀ − h̄`` and the free cost ``½Fᵀa₀``."""
-    if H.shape[-1] == 2:  # closed form: cheaper than batched LAPACK calls on 2 × 2 blocks
-        a, b, d = H[:, 0, 0], H[:, 0, 1], H[:, 1, 1]
-        inv_det = (1.0 / (a * d - b * b)).unsqueeze(-1)
-        a0 = -torch.stack([d * F[:, 0] - b * F[:, 1], a * F[:, 1] - b * F[:, 0]], -1) * inv_det
-        G0, G1 = G[..., 0], G[..., 1]
-        W = torch.stack([(d.unsqueeze(-1) * G0 - b.unsqueeze(-1) * G1) * inv_det,
-                         (a.unsqueeze(-1) * G1 - b.unsqueeze(-1) * G0) * inv_det], -1)
-        r = G0 * a0[:, :1] + G1 * a0[:, 1:] - h
+    if H.shape[-1] == 3:  # symmetric cofactor inverse
+        (A00, A01, A02, A11, A12, A22), det = sym3_cofactors(
+            H[:, 0, 0], H[:, 0, 1], H[:, 0, 2], H[:, 1, 1], H[:, 1, 2], H[:, 2, 2])
+        inv_det = 1.0 / det
+        Hinv = torch.stack([A00, A01, A02, A01, A11, A12, A02, A12, A22], -1).reshape(-1, 3, 3)
+        Hinv = Hinv * inv_det[:, None, None]
+    elif is_diagonal(H):  # e.g. the safety layer's diag(φ_H, φ_e): no factorisation needed
+        Hinv = torch.diag_embed(1.0 / H.diagonal(dim1=-2, dim2=-1))
     else:
-        if H.shape[-1] == 3:  # symmetric cofactor inverse
-            (A00, A01, A02, A11, A12, A22), det = sym3_cofactors(
-                H[:, 0, 0], H[:, 0, 1], H[:, 0, 2], H[:, 1, 1], H[:, 1, 2], H[:, 2, 2])
-            inv_det = 1.0 / det
-            Hinv = torch.stack([A00, A01, A02, A01, A11, A12, A02, A12, A22], -1).reshape(-1, 3, 3)
-            Hinv = Hinv * inv_det[:, None, None]
-        elif is_diagonal(H):  # e.g. the safety layer's diag(φ_H, φ_e): no factorisation needed
-            Hinv = torch.diag_embed(1.0 / H.diagonal(dim1=-2, dim2=-1))
-        else:
-            L, _ = torch.linalg.cholesky_ex(H)
-            Hinv = torch.cholesky_inverse(L)
-        a0 = -(Hinv @ F.unsqueeze(-1)).squeeze(-1)
-        W = G @ Hinv
-        r = (G @ a0.unsqueeze(-1)).squeeze(-1) - h
+        L, _ = torch.linalg.cholesky_ex(H)
+        Hinv = torch.cholesky_inverse(L)
+    a0 = -(Hinv @ F.unsqueeze(-1)).squeeze(-1)
+    W = G @ Hinv
+    r = (G @ a0.unsqueeze(-1)).squeeze(-1) - h
     P = W @ G.transpose(1, 2)
     return a0, W, P, r, 0.5 * (F * a0).sum(-1)
 
@@ -456,6 +448,8 @@ def solve_enumeration(H, F, G, h, tol: float = 1e-9, warm: torch.Tensor | None =
         return (warm.index_put((rest,), idx_r), status.index_put((rest,), status_r), x.index_put((rest,), x_r),
                 lam.index_put((rest,), lam_r), ok.index_put((rest,), ok_r))
     B, M, n = G.shape
+    if n == 2:
+        return solve_planar(H, F, G, h, tol)
     supports = row_supports(G)
     C = n_structural_candidates(supports, n)
     status = torch.full((B,), QPStatus.OPTIMAL, dtype=torch.int8, device=G.device)

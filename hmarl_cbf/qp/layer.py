@@ -18,16 +18,14 @@ from .enumeration import (
     DENSE_MAX_PAIRS,
     DENSE_MAX_VARIABLES,
     DENSE_MIN_VARIABLES,
-    is_diagonal,
     n_candidates,
     n_structural_candidates,
     row_supports,
     solve_enumeration,
-    sym3_cofactors,
 )
 from .interior_point import polish, solve_interior_point
 from .kkt import kkt_backward
-from .problem import QPLayout, compact_rows, live_rows, prepare
+from .problem import QPLayout, bound_values, column_index, compact_rows, live_rows, positive_definite, prepare
 from .status import QPStatus
 
 Method = Literal["auto", "enumerate", "interior_point"]
@@ -131,7 +129,7 @@ def _sanitize(H, F, G, h, checked: bool):
     broken = ~(torch.isfinite(H).flatten(1).all(-1) & torch.isfinite(F).all(-1))
     broken |= ~(torch.isfinite(G).flatten(1).all(-1) & torch.isfinite(h).all(-1))
     eye = torch.eye(H.shape[-1], dtype=H.dtype, device=H.device).expand_as(H)
-    broken |= ~_positive_definite(torch.where(broken[:, None, None], eye, H))
+    broken |= ~positive_definite(torch.where(broken[:, None, None], eye, H))
     if broken.any():
         b3, b2 = broken[:, None, None], broken[:, None]
         H = torch.where(b3, eye, H)
@@ -139,24 +137,6 @@ def _sanitize(H, F, G, h, checked: bool):
         G = torch.where(b3, torch.zeros_like(G), G)
         h = torch.where(b2, torch.ones_like(h), h)
     return H, F, G, h, broken
-
-
-def _positive_definite(H: torch.Tensor) -> torch.Tensor:
-    """``[B]`` bool: symmetric ``H`` is positive definite (leading minors for n ≤ 3, diagonal batches
-    by their diagonal, else Cholesky)."""
-    n = H.shape[-1]
-    if n > 3:
-        if is_diagonal(H):
-            return (H.diagonal(dim1=-2, dim2=-1) > 0).all(-1)
-        return torch.linalg.cholesky_ex(H)[1] == 0
-    a = H[:, 0, 0]
-    if n == 1:
-        return a > 0
-    m2 = a * H[:, 1, 1] - H[:, 0, 1] ** 2
-    if n == 2:
-        return (a > 0) & (m2 > 0)
-    _, det = sym3_cofactors(a, H[:, 0, 1], H[:, 0, 2], H[:, 1, 1], H[:, 1, 2], H[:, 2, 2])
-    return (a > 0) & (m2 > 0) & (det > 0)
 
 
 class _QPFunction(torch.autograd.Function):
@@ -302,16 +282,11 @@ def _solve_compacted(Hb, Fb, Gbar, hbar, live, layout: QPLayout, method, tol, ma
 
 def _clip_unsolved(x, status, hbar, layout: QPLayout):
     """Clip the returned point of unsolved problems into the bounds (solved ones untouched)."""
-    m, n_ub = layout.m, len(layout.ub_cols)
-    unsolved = (status != QPStatus.OPTIMAL).unsqueeze(-1)
-    clipped = x.detach().clone()
-    if n_ub:
-        cols = list(layout.ub_cols)
-        clipped[:, cols] = torch.minimum(clipped[:, cols], hbar[:, m : m + n_ub].detach())
-    if layout.lb_cols:
-        cols = list(layout.lb_cols)
-        clipped[:, cols] = torch.maximum(clipped[:, cols], -hbar[:, m + n_ub :].detach())
-    return torch.where(unsolved, clipped, x)
+    unsolved = status != QPStatus.OPTIMAL
+    if not unsolved.any():
+        return x
+    lb, ub = bound_values(hbar.detach(), layout)
+    return torch.where(unsolved.unsqueeze(-1), torch.minimum(torch.maximum(x.detach(), lb), ub), x)
 
 
 def _unflatten(x, lam, status, active, layout: QPLayout) -> QPSolution:
@@ -321,11 +296,13 @@ def _unflatten(x, lam, status, active, layout: QPLayout) -> QPSolution:
     act_ub = torch.zeros(lam.shape[0], n, dtype=torch.bool, device=lam.device)
     act_lb = torch.zeros_like(act_ub)
     if n_ub:
-        lam_ub[:, list(layout.ub_cols)] = lam[:, m : m + n_ub]
-        act_ub[:, list(layout.ub_cols)] = active[:, m : m + n_ub]
+        cols = column_index(layout.ub_cols)
+        lam_ub[:, cols] = lam[:, m : m + n_ub]
+        act_ub[:, cols] = active[:, m : m + n_ub]
     if layout.lb_cols:
-        lam_lb[:, list(layout.lb_cols)] = lam[:, m + n_ub :]
-        act_lb[:, list(layout.lb_cols)] = active[:, m + n_ub :]
+        cols = column_index(layout.lb_cols)
+        lam_lb[:, cols] = lam[:, m + n_ub :]
+        act_lb[:, cols] = active[:, m + n_ub :]
     return QPSolution(
         x=x.reshape(*bs, n),
         lam=lam[:, :m].reshape(*bs, m),

@@ -13,6 +13,8 @@ from dataclasses import dataclass
 
 import torch
 
+from .enumeration import is_diagonal, sym3_cofactors
+
 
 class QPInputError(ValueError):
     """A QP batch has wrong shapes, dtypes, non-finite data or a non-PD ``H``."""
@@ -157,14 +159,53 @@ def _check_values(H, F, Gbar, hbar, lb, ub) -> None:
             )
         if lb is not None and ub is not None and (lb > ub).any():
             raise QPInputError("lb > ub for some variable; the bounds must satisfy lb <= ub")
-        Hs = 0.5 * (H + H.transpose(-1, -2))
-        _, info = torch.linalg.cholesky_ex(Hs.double())
-        if (info > 0).any():
-            bad = int((info > 0).nonzero()[0, 0])
+        pd = positive_definite(0.5 * (H + H.transpose(-1, -2)).double())
+        if not pd.all():
+            bad = int((~pd).nonzero()[0, 0])
             raise QPInputError(
                 f"H is not positive definite (problem {bad} of the flattened batch); "
                 "HMARL-CBF QPs need a strictly convex cost"
             )
+
+
+def positive_definite(H: torch.Tensor) -> torch.Tensor:
+    """``[B]`` bool: symmetric ``H [B, n, n]`` is positive definite (leading minors for n ≤ 3,
+    diagonal batches by their diagonal, else Cholesky)."""
+    n = H.shape[-1]
+    if n > 3:
+        if is_diagonal(H):
+            return (H.diagonal(dim1=-2, dim2=-1) > 0).all(-1)
+        return torch.linalg.cholesky_ex(H)[1] == 0
+    a = H[:, 0, 0]
+    if n == 1:
+        return a > 0
+    m2 = a * H[:, 1, 1] - H[:, 0, 1] ** 2
+    if n == 2:
+        return (a > 0) & (m2 > 0)
+    _, det = sym3_cofactors(a, H[:, 0, 1], H[:, 0, 2], H[:, 1, 1], H[:, 1, 2], H[:, 2, 2])
+    return (a > 0) & (m2 > 0) & (det > 0)
+
+
+def column_index(cols: tuple[int, ...]):
+    """``cols`` as a slice when they are consecutive (cheap indexing), else as a list."""
+    if cols and cols == tuple(range(cols[0], cols[-1] + 1)):
+        return slice(cols[0], cols[-1] + 1)
+    return list(cols)
+
+
+def bound_values(hbar: torch.Tensor, layout: QPLayout) -> tuple[torch.Tensor, torch.Tensor]:
+    """The bounds ``(lb, ub) [B, n]`` read back from the stacked ``h̄`` (``∓inf`` where none)."""
+    m, n, n_ub = layout.m, layout.n, len(layout.ub_cols)
+    B = hbar.shape[0]
+    if n_ub == n and len(layout.lb_cols) == n:  # every variable bounded on both sides
+        return -hbar[:, m + n :], hbar[:, m : m + n]
+    ub = hbar.new_full((B, n), torch.inf)
+    lb = hbar.new_full((B, n), -torch.inf)
+    if n_ub:
+        ub[:, column_index(layout.ub_cols)] = hbar[:, m : m + n_ub]
+    if layout.lb_cols:
+        lb[:, column_index(layout.lb_cols)] = -hbar[:, m + n_ub :]
+    return lb, ub
 
 
 def live_rows(Gbar: torch.Tensor, hbar: torch.Tensor, layout: QPLayout) -> torch.Tensor:
@@ -174,19 +215,15 @@ def live_rows(Gbar: torch.Tensor, hbar: torch.Tensor, layout: QPLayout) -> torch
     holds strictly for every admissible point, so it is inactive at the optimum and has zero
     multiplier and zero gradient). Non-finite data keeps its rows (problems are sanitised later).
     """
-    m, n = layout.m, layout.n
-    B = Gbar.shape[0]
-    n_ub = len(layout.ub_cols)
+    m = layout.m
     with torch.no_grad():
-        ub = Gbar.new_full((B, n), torch.inf)
-        lb = Gbar.new_full((B, n), -torch.inf)
-        if n_ub:
-            ub[:, list(layout.ub_cols)] = hbar[:, m : m + n_ub]
-        if layout.lb_cols:
-            lb[:, list(layout.lb_cols)] = -hbar[:, m + n_ub :]
+        lb, ub = bound_values(hbar, layout)
         G, h = Gbar[:, :m], hbar[:, :m]
-        zero = torch.zeros((), dtype=G.dtype, device=G.device)
-        reach = torch.where(G > 0, G * ub.unsqueeze(1), torch.where(G < 0, G * lb.unsqueeze(1), zero)).sum(-1)
+        if bool(torch.isfinite(lb).all() & torch.isfinite(ub).all()):
+            reach = (G.clamp(min=0) * ub.unsqueeze(1) + G.clamp(max=0) * lb.unsqueeze(1)).sum(-1)
+        else:  # 0 · inf must count as 0
+            zero = torch.zeros((), dtype=G.dtype, device=G.device)
+            reach = torch.where(G > 0, G * ub.unsqueeze(1), torch.where(G < 0, G * lb.unsqueeze(1), zero)).sum(-1)
         dead = (h == torch.inf) | (h - reach > 1e-9 * (1.0 + h.abs()))
     return ~dead
 

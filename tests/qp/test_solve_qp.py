@@ -349,3 +349,35 @@ def test_active_flags_include_row_zero(method):
     assert torch.allclose(sol.x, torch.tensor([1.0, 0.0], dtype=torch.float64).expand(4, 2))
     assert sol.active.tolist() == [[True, False, False]] * 4
     assert not sol.active_lb.any() and not sol.active_ub.any()
+
+
+def test_planar_solver_matches_exhaustive_enumeration():
+    """The closed-form two-variable path (dual screen in float32, float64 winner, exhaustive
+    fallback) gives the optimum of the general exhaustive enumeration, degenerate and
+    infeasible problems included, and uses its fallback only for the problems that need it."""
+    from hmarl_cbf.qp import planar
+    from hmarl_cbf.qp.enumeration import _solve_chunk
+    from hmarl_cbf.qp.kkt import solve_active_set
+    from hmarl_cbf.qp.problem import prepare
+
+    H, F, G, h = random_qps(900, 2, 10, seed=11, degenerate=True)
+    G[-60:, 3], h[-60:, 3] = -G[-60:, 2], -h[-60:, 2] - 0.3  # opposing rows: infeasible
+    Hb, Fb, Gb, hb, _ = prepare(H, F, G, h, -1.0, 1.0, validate=True)
+    idx, status, x, lam, ok = planar.solve_planar(Hb, Fb, Gb, hb)
+    idx_ref, status_ref = _solve_chunk(Hb, Fb, Gb, hb, 1e-9)
+    x_ref, lam_ref, _ = solve_active_set(Hb, Fb, Gb, hb, idx_ref, idx_ref >= 0)
+    assert torch.equal(status, status_ref)
+    assert (status == QPStatus.INFEASIBLE).sum() >= 60
+    solved = status == QPStatus.OPTIMAL
+    assert (x - x_ref)[solved].abs().max() < 1e-10
+    assert (lam - lam_ref)[solved].abs().max() < 1e-7 * (1 + lam_ref.abs().max())
+    assert ok.all() and (lam >= 0).all()
+    # the screen alone settles almost every feasible problem: the fallback sees the infeasible ones
+    calls = []
+    original = planar._fallback
+    planar._fallback = lambda *a: calls.append(a[0].shape[0]) or original(*a)
+    try:
+        planar.solve_planar(Hb[:200], Fb[:200], Gb[:200], hb[:200])
+    finally:
+        planar._fallback = original
+    assert sum(calls) <= int((status[:200] == QPStatus.INFEASIBLE).sum()) + 10

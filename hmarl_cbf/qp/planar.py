@@ -1,0 +1,223 @@
+"""Exact QP solve for two variables (planar agents' CBF-QPs) by closed-form enumeration.
+
+With ``n = 2`` an active set has at most two rows, so every quantity of the enumeration
+(:mod:`~hmarl_cbf.qp.enumeration`: ``a₀ = −H⁻¹F``, ``W = ḠH⁻¹``, ``P = ḠH⁻¹Ḡᵀ``,
+``r = Ḡa₀ − h̄``) and of every candidate has a closed form, computed for the whole batch in
+float64 with elementwise operations: the single rows on ``[B, M]``, the row pairs on the
+``[B, M, M]`` grid (upper triangle). No batched matrix products or index gathers: on tiny
+matrices those cost more than the arithmetic.
+
+1. *Dual screen*: by weak duality the dual-feasible candidate (``λ_S ≥ 0``) of largest cost
+   ``½F·a₀ + ½λ_S·r_S`` is the optimum, so no candidate is checked against the rows.
+2. *Verify* the winner: its point must satisfy every row.
+3. *Fallback* for the problems that fail (infeasible ones, degenerate ties): the residual of
+   row ``l`` at a candidate's point is ``r_l − Σ_{s∈S} λ_s P_sl`` (no points needed), so every
+   candidate is checked against every row; the cheapest primal- and dual-feasible one wins
+   (else the cheapest primal-feasible one); none primal feasible proves infeasibility.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import torch
+
+from . import masks
+from .kkt import dual_feasible
+from .status import QPStatus
+
+#: Pairs whose reduced system has (normalised) pivots below this are singular
+#: (the same threshold as :data:`~hmarl_cbf.qp.enumeration.SINGULAR_PIVOT`).
+SINGULAR_PIVOT = 1e-12
+#: Largest number of elements of one ``[chunk, M, M, M]`` fallback tensor.
+MAX_FALLBACK_ELEMENTS = 1 << 23
+
+
+@lru_cache(maxsize=32)
+def _upper_cpu(M: int) -> torch.Tensor:
+    return torch.ones(M, M, dtype=torch.bool).triu(1)
+
+
+def _factor_points(H, F, G):
+    """Closed-form ``a₀ = −H⁻¹F [B,2]`` and ``W = GH⁻¹ [B,M,2]``."""
+    a, b, d = H[:, 0, 0:1], H[:, 0, 1:2], H[:, 1, 1:2]  # [B, 1]
+    inv_det = 1.0 / (a * d - b * b)
+    F0, F1 = F[:, 0:1], F[:, 1:2]
+    a0 = torch.cat([(b * F1 - d * F0) * inv_det, (b * F0 - a * F1) * inv_det], 1)
+    G0, G1 = G[..., 0], G[..., 1]  # [B, M]
+    return a0, torch.stack([(d * G0 - b * G1) * inv_det, (a * G1 - b * G0) * inv_det], -1)
+
+
+def _point(a0, W, lam_S, idx):
+    """The point ``a₀ − Σ_s λ_s W_s [B, 2]`` of active rows ``idx [B, 2]`` (``-1``: unused, ``λ = 0``)."""
+    W_S = torch.gather(W, 1, idx.clamp(min=0).unsqueeze(-1).expand(-1, -1, 2))  # [B, 2, 2]
+    return a0 - (lam_S.unsqueeze(-1) * W_S).sum(1)
+
+
+def _scatter(lam_S, idx, M: int):
+    return lam_S.new_zeros(lam_S.shape[0], M).scatter_add_(1, idx.clamp(min=0), lam_S * (idx >= 0))
+
+
+def _row_tolerance(G, h, x, tol):
+    """``[B, M]`` allowed residual of each row at points of size ``x`` (the rows' ``row_scale``)."""
+    return tol * (1.0 + h.abs() + G.abs().sum(-1) * (1.0 + x.abs().amax(-1, keepdim=True)))
+
+
+def _fallback(H, F, G, h, tol):
+    """Exhaustive primal + dual check of every candidate on the full ``[b, M, M]`` grid of row
+    pairs: ``(idx [b, 2], lam_S [b, 2], status [b])``."""
+    b, M, _ = G.shape
+    tiny = torch.finfo(G.dtype).tiny ** 0.5
+    a0, W = _factor_points(H, F, G)
+    P = (W.unsqueeze(2) * G.unsqueeze(1)).sum(-1)  # [b, M, M]
+    r = G[..., 0] * a0[:, 0:1] + G[..., 1] * a0[:, 1:2] - h
+    p = P.diagonal(dim1=1, dim2=2)
+    ok1 = p > tiny
+    lam1 = r / torch.where(ok1, p, torch.ones_like(p))
+    pi, pj, ri, rj = p.unsqueeze(2), p.unsqueeze(1), r.unsqueeze(2), r.unsqueeze(1)
+    det = pi * pj - P * P
+    ok2 = _upper_cpu(M).to(G.device) & ok1.unsqueeze(2) & ok1.unsqueeze(1) & (det > SINGULAR_PIVOT * pi * pj)
+    inv = 1.0 / torch.where(ok2, det, torch.ones_like(det))
+    li, lj = (pj * ri - P * rj) * inv, (pi * rj - P * ri) * inv
+    thr = _row_tolerance(G, h, a0, tol)  # [b, M]
+    # residual of row l at a candidate's point: r_l − Σ_s λ_s P_sl
+    primal0 = (r <= thr).all(-1)
+    primal1 = ok1 & (r.unsqueeze(1) - lam1.unsqueeze(2) * P <= thr.unsqueeze(1)).all(-1)
+    resid2 = r[:, None, None, :] - li.unsqueeze(-1) * P.unsqueeze(2) - lj.unsqueeze(-1) * P.unsqueeze(1)
+    primal2 = ok2 & (resid2 <= thr[:, None, None, :]).all(-1)
+    bound = -tol * (1.0 + torch.maximum(li.abs(), lj.abs()))
+    dual1 = lam1 >= -tol * (1.0 + lam1.abs())
+    dual2 = (li >= bound) & (lj >= bound)
+    cost = torch.cat([torch.zeros_like(r[:, :1]), lam1 * r, (li * ri + lj * rj).flatten(1)], 1)
+    primal = torch.cat([primal0.unsqueeze(1), primal1, primal2.flatten(1)], 1)
+    dual = torch.cat([torch.ones_like(primal0).unsqueeze(1), dual1, dual2.flatten(1)], 1)
+    inf = torch.full_like(cost, torch.inf)
+    best_kkt, pick_kkt = torch.where(primal & dual, cost, inf).min(-1)
+    pick = torch.where(torch.isfinite(best_kkt), pick_kkt, torch.where(primal, cost, inf).argmin(-1))
+    status = torch.where(primal.any(-1), QPStatus.OPTIMAL, QPStatus.INFEASIBLE).to(torch.int8)
+    # flat index over [empty, M singles, M × M grid] -> rows and multipliers
+    single, pair = (pick >= 1) & (pick <= M), pick > M
+    q = (pick - 1 - M).clamp(min=0)
+    minus = torch.full_like(pick, -1)
+    idx = torch.stack([torch.where(single, pick - 1, torch.where(pair, q // M, minus)),
+                       torch.where(pair, q % M, minus)], 1)
+    zero = torch.zeros_like(r[:, 0])
+    lam_i = torch.where(single, lam1.gather(1, (pick - 1).clamp(0, M - 1).unsqueeze(1)).squeeze(1),
+                        torch.where(pair, li.flatten(1).gather(1, q.unsqueeze(1)).squeeze(1), zero))
+    lam_j = torch.where(pair, lj.flatten(1).gather(1, q.unsqueeze(1)).squeeze(1), zero)
+    return idx, torch.stack([lam_i, lam_j], 1), status
+
+
+@lru_cache(maxsize=32)
+def _pairs_cpu(M: int):
+    """Row pairs ``i < j`` as index vectors ``(I, J)`` and the candidate table ``[1 + M + M(M−1)/2, 2]``
+    (rows of the empty set, the singles, the pairs; ``-1`` unused)."""
+    I, J = torch.triu_indices(M, M, 1)
+    table = torch.cat([torch.full((1, 2), -1), torch.stack([torch.arange(M), torch.full((M,), -1)], 1),
+                       torch.stack([I, J], 1)])
+    return I, J, table
+
+
+#: Cost given to screened-out candidates (finite: the masks are float, see :mod:`.masks`).
+EXCLUDED = -1e30
+
+
+def _first_max(cost):
+    """Index ``[B]`` of the first maximum along dim 0 of ``cost [C, B]`` (``argmax`` and bool
+    masks are several times slower than this float arithmetic on CPU)."""
+    C = cost.shape[0]
+    ar = torch.arange(C, dtype=cost.dtype, device=cost.device).unsqueeze(1)
+    at_max = masks.ge(cost, cost.amax(0, keepdim=True))
+    return (C - at_max * (C - ar)).amin(0).long()
+
+
+def _dual_screen(H, G, r, tol):
+    """Rows ``idx [B, 2]`` of the dual-feasible candidate of largest cost per problem.
+
+    Computed in float32 with float masks (the caller recomputes and verifies the winner in
+    float64), in candidate-major layout: contiguous ``[candidates, B]`` tensors, so selecting
+    the rows of the pairs is a contiguous copy."""
+    H, G, r, tol = H.float(), G.float(), r.float(), max(tol, 1e-6)
+    M = G.shape[1]
+    I, J, table = (t.to(G.device) for t in _pairs_cpu(M))
+    tiny = torch.finfo(G.dtype).tiny ** 0.5
+    a, b, d = H[:, 0, 0], H[:, 0, 1], H[:, 1, 1]  # [B]
+    inv_det = 1.0 / (a * d - b * b)
+    G0, G1 = G[..., 0].t().contiguous(), G[..., 1].t().contiguous()  # [M, B]
+    W0, W1 = (d * G0 - b * G1) * inv_det, (a * G1 - b * G0) * inv_det  # rows of G H⁻¹
+    rT = r.t().contiguous()
+    p = W0 * G0 + W1 * G1  # diag(P)
+    ok1 = masks.gt(p, tiny)
+    lam1 = rT / p.clamp(min=tiny)
+    dual1 = ok1 * masks.ge(lam1, -tol * (1.0 + lam1.abs()))
+    # pairs (in place where possible: the screen is bound by memory traffic, not arithmetic)
+    pi, pj, ri, rj = p.index_select(0, I), p.index_select(0, J), rT.index_select(0, I), rT.index_select(0, J)
+    pij = W0.index_select(0, I).mul_(G0.index_select(0, J)).addcmul_(W1.index_select(0, I), G1.index_select(0, J))
+    floor = pi * pj
+    det = torch.addcmul(floor, pij, pij, value=-1.0)
+    floor.mul_(SINGULAR_PIVOT)
+    ok2 = masks.gt(det, floor).mul_(ok1.index_select(0, I)).mul_(ok1.index_select(0, J))
+    inv = torch.maximum(det, floor).clamp_(min=tiny).reciprocal_()
+    li = torch.addcmul(pj * ri, pij, rj, value=-1.0).mul_(inv)
+    lj = torch.addcmul(pi.mul_(rj), pij, ri, value=-1.0).mul_(inv)
+    bound = torch.maximum(li.abs(), lj.abs()).add_(1.0).mul_(-tol)
+    dual2 = masks.ge(torch.minimum(li, lj), bound).mul_(ok2)
+    cost2 = li.mul_(ri).addcmul_(lj, rj).clamp_(-1e29, 1e29)
+    cost1 = (lam1 * rT).clamp_(-1e29, 1e29)
+    cost = torch.cat([torch.zeros_like(rT[:1]), masks.select(dual1, cost1, EXCLUDED),
+                      masks.select(dual2, cost2, EXCLUDED)])  # 2 × cost − Fᵀa₀
+    return table[_first_max(cost)]
+
+
+def _multipliers(W, G, r, idx):
+    """float64 multipliers ``[B, 2]`` of the active rows ``idx [B, 2]`` (``-1``: unused) from
+    their reduced system ``P_SS λ_S = r_S`` (closed form), and whether it is nonsingular."""
+    tiny = torch.finfo(G.dtype).tiny ** 0.5
+    safe = idx.clamp(min=0)
+    W_S = torch.gather(W, 1, safe.unsqueeze(-1).expand(-1, -1, 2))  # [B, 2, 2]
+    G_S = torch.gather(G, 1, safe.unsqueeze(-1).expand(-1, -1, 2))
+    r_S = torch.gather(r, 1, safe)
+    used = idx >= 0
+    pii, pjj = (W_S[:, 0] * G_S[:, 0]).sum(-1), (W_S[:, 1] * G_S[:, 1]).sum(-1)
+    pij = (W_S[:, 0] * G_S[:, 1]).sum(-1)
+    ri, rj = r_S[:, 0], r_S[:, 1]
+    pair = used[:, 1]
+    det = torch.where(pair, pii * pjj - pij * pij, pii)  # a single row: its 1 × 1 system
+    ok = ~used[:, 0] | ((pii > tiny) & (~pair | ((pjj > tiny) & (det > SINGULAR_PIVOT * pii * pjj))))
+    inv = 1.0 / torch.where(ok & used[:, 0], det, torch.ones_like(det))
+    lam_i = torch.where(pair, pjj * ri - pij * rj, ri) * inv
+    lam_j = (pii * rj - pij * ri) * inv
+    lam_S = torch.stack([lam_i, lam_j], 1) * (used & ok.unsqueeze(1))
+    return lam_S, ok
+
+
+def solve_planar(H, F, G, h, tol: float = 1e-9):
+    """Optimal active set and KKT point of every two-variable problem (module docstring).
+
+    Args:
+        H ``[B,2,2]`` (PD, symmetric), F ``[B,2]``, G ``[B,M,2]``, h ``[B,M]``, float64.
+        tol: relative primal / dual feasibility tolerance.
+
+    Returns:
+        ``idx [B,2]`` (active rows, ascending, ``-1`` padded), ``status [B]`` (int8
+        :class:`QPStatus`), ``x [B,2]``, ``lam [B,M]`` and ``ok [B]`` (nonsingular system).
+    """
+    B, M, _ = G.shape
+    a0, W = _factor_points(H, F, G)
+    r = G[..., 0] * a0[:, 0:1] + G[..., 1] * a0[:, 1:2] - h
+    idx = _dual_screen(H, G, r, tol)
+    lam_S, ok = _multipliers(W, G, r, idx)
+    x = _point(a0, W, lam_S, idx)
+    resid = G[..., 0] * x[:, 0:1] + G[..., 1] * x[:, 1:2] - h
+    good = ok & (resid <= _row_tolerance(G, h, x, tol)).all(-1) & dual_feasible(lam_S, tol)
+    status = torch.full((B,), QPStatus.OPTIMAL, dtype=torch.int8, device=G.device)
+    if not good.all():
+        rest = (~good).nonzero().squeeze(-1)
+        chunk = max(1, MAX_FALLBACK_ELEMENTS // max(1, M ** 3))
+        outs = [_fallback(H[c], F[c], G[c], h[c], tol) for c in rest.split(chunk)]
+        idx = idx.index_put((rest,), torch.cat([o[0] for o in outs]))
+        lam_S = lam_S.index_put((rest,), torch.cat([o[1] for o in outs]))
+        status = status.index_put((rest,), torch.cat([o[2] for o in outs]))
+        x = x.index_put((rest,), _point(a0[rest], W[rest], lam_S[rest], idx[rest]))
+    ok = torch.ones(B, dtype=torch.bool, device=G.device)
+    return idx, status, x, _scatter(lam_S, idx, M), ok
