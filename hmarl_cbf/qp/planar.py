@@ -33,11 +33,6 @@ SINGULAR_PIVOT = 1e-12
 MAX_FALLBACK_ELEMENTS = 1 << 23
 
 
-@lru_cache(maxsize=32)
-def _upper_cpu(M: int) -> torch.Tensor:
-    return torch.ones(M, M, dtype=torch.bool).triu(1)
-
-
 def _factor_points(H, F, G):
     """Closed-form ``a₀ = −H⁻¹F [B,2]`` and ``W = GH⁻¹ [B,M,2]``."""
     a, b, d = H[:, 0, 0:1], H[:, 0, 1:2], H[:, 1, 1:2]  # [B, 1]
@@ -64,48 +59,42 @@ def _row_tolerance(G, h, x, tol):
 
 
 def _fallback(H, F, G, h, tol):
-    """Exhaustive primal + dual check of every candidate on the full ``[b, M, M]`` grid of row
-    pairs: ``(idx [b, 2], lam_S [b, 2], status [b])``."""
+    """Exhaustive primal + dual check of every candidate (float64, candidate-major layout):
+    ``(idx [b, 2], lam_S [b, 2], status [b])``. The residual of row ``l`` at a candidate's
+    point is ``r_l − Σ_{s∈S} λ_s P_sl``, so no points are formed."""
     b, M, _ = G.shape
+    I, J, table = (t.to(G.device) for t in _pairs_cpu(M))
     tiny = torch.finfo(G.dtype).tiny ** 0.5
     a0, W = _factor_points(H, F, G)
-    P = (W.unsqueeze(2) * G.unsqueeze(1)).sum(-1)  # [b, M, M]
-    r = G[..., 0] * a0[:, 0:1] + G[..., 1] * a0[:, 1:2] - h
-    p = P.diagonal(dim1=1, dim2=2)
+    r = (G[..., 0] * a0[:, 0:1] + G[..., 1] * a0[:, 1:2] - h).t().contiguous()  # [M, b]
+    W0, W1 = W[..., 0].t().contiguous(), W[..., 1].t().contiguous()
+    G0, G1 = G[..., 0].t().contiguous(), G[..., 1].t().contiguous()
+    P = W0.unsqueeze(1) * G0.unsqueeze(0) + W1.unsqueeze(1) * G1.unsqueeze(0)  # [M, M, b]
+    slack = _row_tolerance(G, h, a0, tol).t() - r  # [M, b]: row l holds at a point iff shift_l ≤ slack_l
+    p = P.diagonal(dim1=0, dim2=1).t()  # [M, b]
     ok1 = p > tiny
-    lam1 = r / torch.where(ok1, p, torch.ones_like(p))
-    pi, pj, ri, rj = p.unsqueeze(2), p.unsqueeze(1), r.unsqueeze(2), r.unsqueeze(1)
-    det = pi * pj - P * P
-    ok2 = _upper_cpu(M).to(G.device) & ok1.unsqueeze(2) & ok1.unsqueeze(1) & (det > SINGULAR_PIVOT * pi * pj)
+    lam1 = r / p.clamp(min=tiny)
+    P_I, P_J = P.index_select(0, I), P.index_select(0, J)  # [C2, M, b]
+    pi, pj, pij, ri, rj = p[I], p[J], P_I.gather(1, J.view(-1, 1, 1).expand(-1, 1, b)).squeeze(1), r[I], r[J]
+    det = pi * pj - pij * pij
+    ok2 = ok1[I] & ok1[J] & (det > SINGULAR_PIVOT * pi * pj)
     inv = 1.0 / torch.where(ok2, det, torch.ones_like(det))
-    li, lj = (pj * ri - P * rj) * inv, (pi * rj - P * ri) * inv
-    thr = _row_tolerance(G, h, a0, tol)  # [b, M]
-    # residual of row l at a candidate's point: r_l − Σ_s λ_s P_sl
-    primal0 = (r <= thr).all(-1)
-    primal1 = ok1 & (r.unsqueeze(1) - lam1.unsqueeze(2) * P <= thr.unsqueeze(1)).all(-1)
-    resid2 = r[:, None, None, :] - li.unsqueeze(-1) * P.unsqueeze(2) - lj.unsqueeze(-1) * P.unsqueeze(1)
-    primal2 = ok2 & (resid2 <= thr[:, None, None, :]).all(-1)
-    bound = -tol * (1.0 + torch.maximum(li.abs(), lj.abs()))
+    li, lj = (pj * ri - pij * rj) * inv, (pi * rj - pij * ri) * inv
+    primal0 = (slack >= 0).all(0)
+    primal1 = ok1 & ((-lam1.unsqueeze(1) * P - slack).amax(1) <= 0)
+    primal2 = ok2 & ((-li.unsqueeze(1) * P_I - lj.unsqueeze(1) * P_J - slack).amax(1) <= 0)
     dual1 = lam1 >= -tol * (1.0 + lam1.abs())
-    dual2 = (li >= bound) & (lj >= bound)
-    cost = torch.cat([torch.zeros_like(r[:, :1]), lam1 * r, (li * ri + lj * rj).flatten(1)], 1)
-    primal = torch.cat([primal0.unsqueeze(1), primal1, primal2.flatten(1)], 1)
-    dual = torch.cat([torch.ones_like(primal0).unsqueeze(1), dual1, dual2.flatten(1)], 1)
+    dual2 = torch.minimum(li, lj) >= -tol * (1.0 + torch.maximum(li.abs(), lj.abs()))
+    cost = torch.cat([torch.zeros_like(r[:1]), lam1 * r, li * ri + lj * rj])  # [C, b]
+    primal = torch.cat([primal0.unsqueeze(0), primal1, primal2])
+    kkt = primal & torch.cat([torch.ones_like(primal0).unsqueeze(0), dual1, dual2])
     inf = torch.full_like(cost, torch.inf)
-    best_kkt, pick_kkt = torch.where(primal & dual, cost, inf).min(-1)
-    pick = torch.where(torch.isfinite(best_kkt), pick_kkt, torch.where(primal, cost, inf).argmin(-1))
-    status = torch.where(primal.any(-1), QPStatus.OPTIMAL, QPStatus.INFEASIBLE).to(torch.int8)
-    # flat index over [empty, M singles, M × M grid] -> rows and multipliers
-    single, pair = (pick >= 1) & (pick <= M), pick > M
-    q = (pick - 1 - M).clamp(min=0)
-    minus = torch.full_like(pick, -1)
-    idx = torch.stack([torch.where(single, pick - 1, torch.where(pair, q // M, minus)),
-                       torch.where(pair, q % M, minus)], 1)
-    zero = torch.zeros_like(r[:, 0])
-    lam_i = torch.where(single, lam1.gather(1, (pick - 1).clamp(0, M - 1).unsqueeze(1)).squeeze(1),
-                        torch.where(pair, li.flatten(1).gather(1, q.unsqueeze(1)).squeeze(1), zero))
-    lam_j = torch.where(pair, lj.flatten(1).gather(1, q.unsqueeze(1)).squeeze(1), zero)
-    return idx, torch.stack([lam_i, lam_j], 1), status
+    best_kkt, pick_kkt = torch.where(kkt, cost, inf).min(0)
+    pick = torch.where(torch.isfinite(best_kkt), pick_kkt, torch.where(primal, cost, inf).argmin(0))
+    status = torch.where(primal.any(0), QPStatus.OPTIMAL, QPStatus.INFEASIBLE).to(torch.int8)
+    lam_i = torch.cat([torch.zeros_like(r[:1]), lam1, li]).gather(0, pick.unsqueeze(0)).squeeze(0)
+    lam_j = torch.cat([r.new_zeros(1 + M, b), lj]).gather(0, pick.unsqueeze(0)).squeeze(0)
+    return table[pick], torch.stack([lam_i, lam_j], 1), status
 
 
 @lru_cache(maxsize=32)
