@@ -158,11 +158,11 @@ class _QPFunction(torch.autograd.Function):
             x, lam, idx, mask, status = _interior_point_exact(H64, F64, G64, h64, tol, max_iter)
         status = torch.where(broken, torch.full_like(status, QPStatus.NUMERICAL), status)
         optimal = status == QPStatus.OPTIMAL
-        if not optimal.all():
-            L, _ = torch.linalg.cholesky_ex(H64)
-            x_free = torch.cholesky_solve(-F64.unsqueeze(-1), L).squeeze(-1)
-            x = torch.where(optimal.unsqueeze(-1), x, x_free)
-            lam = torch.where(optimal.unsqueeze(-1), lam, torch.zeros_like(lam))
+        if not optimal.all():  # the unsolved get the unconstrained minimiser and no multipliers
+            rest = (~optimal).nonzero().squeeze(-1)
+            L, _ = torch.linalg.cholesky_ex(H64[rest])
+            x = x.index_put((rest,), torch.cholesky_solve(-F64[rest].unsqueeze(-1), L).squeeze(-1))
+            lam = lam.index_put((rest,), lam.new_zeros(rest.shape[0], lam.shape[1]))
         lam = lam.clamp(min=0.0)
         # padded slots (-1) point at row 0 too: accumulate, so they cannot overwrite a real row 0
         hits = torch.zeros(B, M, dtype=torch.int32, device=G.device)
