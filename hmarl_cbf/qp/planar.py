@@ -49,6 +49,26 @@ def _point(a0, W, lam_S, idx):
     return a0 - (lam_S.unsqueeze(-1) * W_S).sum(1)
 
 
+def _vertices(H, F, G, h, idx, x, lam_S):
+    """Where two rows are active, the point is their intersection ``G_S x = h_S`` and the
+    multipliers solve ``G_Sᵀ λ = −(Hx + F)`` (2 × 2 Cramer's rule: exact to rounding however
+    ill-conditioned ``H`` is, unlike ``a₀ − W_Sᵀλ``); other problems keep ``x``, ``lam_S``."""
+    pair = idx[:, 1] >= 0
+    if not pair.any():
+        return x, lam_S
+    safe = idx.clamp(min=0)
+    G_S = torch.gather(G, 1, safe.unsqueeze(-1).expand(-1, -1, 2))  # [B, 2, 2]
+    h_S = torch.gather(h, 1, safe)
+    a, b, c, d = G_S[:, 0, 0], G_S[:, 0, 1], G_S[:, 1, 0], G_S[:, 1, 1]
+    det = a * d - b * c
+    inv = 1.0 / torch.where(pair & (det != 0), det, torch.ones_like(det))
+    xv = torch.stack([(d * h_S[:, 0] - b * h_S[:, 1]) * inv, (a * h_S[:, 1] - c * h_S[:, 0]) * inv], 1)
+    g = (H * xv.unsqueeze(1)).sum(-1) + F
+    lv = torch.stack([(c * g[:, 1] - d * g[:, 0]) * inv, (b * g[:, 0] - a * g[:, 1]) * inv], 1)
+    keep = pair.unsqueeze(1)
+    return torch.where(keep, xv, x), torch.where(keep, lv, lam_S)
+
+
 def _scatter(lam_S, idx, M: int):
     return lam_S.new_zeros(lam_S.shape[0], M).scatter_add_(1, idx.clamp(min=0), lam_S * (idx >= 0))
 
@@ -196,7 +216,7 @@ def solve_planar(H, F, G, h, tol: float = 1e-9):
     r = G[..., 0] * a0[:, 0:1] + G[..., 1] * a0[:, 1:2] - h
     idx = _dual_screen(H, G, r, tol)
     lam_S, ok = _multipliers(W, G, r, idx)
-    x = _point(a0, W, lam_S, idx)
+    x, lam_S = _vertices(H, F, G, h, idx, _point(a0, W, lam_S, idx), lam_S)
     resid = G[..., 0] * x[:, 0:1] + G[..., 1] * x[:, 1:2] - h
     good = ok & (resid <= _row_tolerance(G, h, x, tol)).all(-1) & dual_feasible(lam_S, tol)
     status = torch.full((B,), QPStatus.OPTIMAL, dtype=torch.int8, device=G.device)
@@ -207,6 +227,8 @@ def solve_planar(H, F, G, h, tol: float = 1e-9):
         idx = idx.index_put((rest,), torch.cat([o[0] for o in outs]))
         lam_S = lam_S.index_put((rest,), torch.cat([o[1] for o in outs]))
         status = status.index_put((rest,), torch.cat([o[2] for o in outs]))
-        x = x.index_put((rest,), _point(a0[rest], W[rest], lam_S[rest], idx[rest]))
+        x_r, lam_r = _vertices(H[rest], F[rest], G[rest], h[rest], idx[rest],
+                               _point(a0[rest], W[rest], lam_S[rest], idx[rest]), lam_S[rest])
+        x, lam_S = x.index_put((rest,), x_r), lam_S.index_put((rest,), lam_r)
     ok = torch.ones(B, dtype=torch.bool, device=G.device)
     return idx, status, x, _scatter(lam_S, idx, M), ok
