@@ -115,12 +115,15 @@ class RewardConfig:
             different skill this step (divided by the number of agents).
         revised_lambda: ``λ`` of eq. ``revised_low_reward``: ``r̃_L = λ A_H / N + (1 − λ) r_L``.
         c1, c2: intrinsic reward, LiDAR suite: ``r_L = −c1 ‖u‖² − c2 ‖v − v_des‖² / v_max² + c5 ·
-            progress`` (the appendix's control effort and reference-tracking terms); driving
+            progress + c6 · at_goal`` (the appendix's control effort and reference-tracking terms); driving
             suite (the appendix's equation): ``r_L = −c1 ‖u‖² − c2 ((v − v_des)/v_des)²
             − c3 ((ψ − ψ_des)/π)² − c4 d²``.
         c3, c4: heading-tracking and lane-centring weights (driving suite).
         c5: progress bonus: decrease of the goal distance per step, in units of ``v_max·dt``
             (LiDAR suite).
+        c6: goal bonus per step spent within the success radius ``2r`` of the goal (LiDAR suite):
+            the env reward barely distinguishes a goal distance of 0.05 from 0.15, so without it
+            agents drift off a reached goal (METRICS.md success is judged at the last step).
         infeasible_penalty: subtracted from ``r_L`` of an agent whose hard QP was infeasible
             this step (its controls came from the relaxed QP or the fallback), so the low level
             learns to avoid QP parameters that make the barriers conflict with the control
@@ -135,6 +138,7 @@ class RewardConfig:
     c3: float = 0.1
     c4: float = 0.01
     c5: float = 0.05
+    c6: float = 0.0
     infeasible_penalty: float = 0.5
 
 

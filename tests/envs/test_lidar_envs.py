@@ -155,6 +155,24 @@ def test_reward_matches_hand_computation():
     assert r == pytest.approx(expected, rel=1e-5)
 
 
+def test_intrinsic_reward_matches_hand_computation():
+    from hmarl_cbf.config import RewardConfig
+
+    s = np.array([[0.2, 0.2, 0.1, 0.0], [1.0, 1.0, 0.0, 0.3], [0.5, 1.2, 0.0, 0.0]])
+    goals = np.array([[0.2, 0.25], [1.3, 1.4], [0.1, 0.1]])  # agent 0 within 2r = 0.1 of its goal
+    env = make_env("lidar-target", n_agents=3, n_obstacles=0)
+    _set_state(env, s, goals)
+    pre = env.intrinsic_pre() + 0.01  # as if each agent came 0.01 closer this step
+    u = torch.tensor([[[0.5, 0.5], [-1.0, 0.0], [0.0, 0.2]]])
+    target = torch.tensor([[[0.0, 0.0], [0.0, 0.5], [0.2, 0.0]]])
+    rc = RewardConfig(c1=0.01, c2=0.1, c5=0.05, c6=0.2)
+    r = env.intrinsic_reward(u, target, pre, rc)[0].numpy()
+    v_err = ((s[:, 2:] - target[0].numpy()) ** 2).sum(1) / 0.5**2
+    expected = (-0.01 * (u[0].numpy() ** 2).sum(1) - 0.1 * v_err + 0.05 * 0.01 / (0.5 * 0.03)
+                + 0.2 * np.array([1.0, 0.0, 0.0]))
+    assert r == pytest.approx(expected, rel=1e-4)
+
+
 def test_cost_and_exact_clearance_match_hand_computation():
     env = make_env("lidar-target", n_agents=3, n_obstacles=1)
     env.centers = torch.tensor([[[0.8, 0.8]]])

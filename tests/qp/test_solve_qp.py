@@ -381,3 +381,15 @@ def test_planar_solver_matches_exhaustive_enumeration():
     finally:
         planar._fallback = original
     assert sum(calls) <= int((status[:200] == QPStatus.INFEASIBLE).sum()) + 10
+
+
+def test_float_masks_match_bool_logic():
+    from hmarl_cbf.qp import masks
+
+    a = torch.tensor([-1.0, 0.0, 2.0, 3.0])
+    b = torch.tensor([0.0, 0.0, 3.0, 1.0])
+    assert masks.gt(a, b).tolist() == [0.0, 0.0, 0.0, 1.0]
+    assert masks.ge(a, b).tolist() == [0.0, 1.0, 0.0, 1.0]
+    assert masks.gt(a, 0.5).tolist() == [0.0, 0.0, 1.0, 1.0]
+    assert masks.ge(a.unsqueeze(0), b.unsqueeze(1)).shape == (4, 4)
+    assert masks.select(masks.gt(a, b), a, -7.0).tolist() == [-7.0, -7.0, -7.0, 3.0]

@@ -309,7 +309,9 @@ class LidarEnv(BatchedMultiAgentEnv):
         v_max, dt = self.cfg.velocity_limit, self.cfg.dt
         after = (self.states[..., :2] - self.agent_goals()).norm(dim=-1)
         v_err = (self.velocity(self.states) - target).pow(2).sum(-1) / v_max**2
-        return -rc.c1 * u.pow(2).sum(-1) - rc.c2 * v_err + rc.c5 * (pre - after) / (v_max * dt)
+        at_goal = (after <= 2 * self.cfg.agent_radius).to(u.dtype)
+        return (-rc.c1 * u.pow(2).sum(-1) - rc.c2 * v_err + rc.c5 * (pre - after) / (v_max * dt)
+                + rc.c6 * at_goal)
 
     def group_members(self, group_size: int) -> torch.Tensor:
         """``[B, N, N]`` grouping (:func:`~hmarl_cbf.rollout.collector.spatial_groups` around the arena centre)."""
