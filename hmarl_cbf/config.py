@@ -138,7 +138,7 @@ class RewardConfig:
     c3: float = 0.1
     c4: float = 0.01
     c5: float = 0.05
-    c6: float = 0.0
+    c6: float = 0.1
     infeasible_penalty: float = 0.5
 
 
