@@ -4,8 +4,8 @@ env: lidar-target
 env_args: {n_agents: 3}
 algo: hmarl-cbf
 seed: 0
-num_envs: 32
-total_env_steps: 800000
-eval_every: 20
-eval_episodes: 64
+num_envs: 64
+total_env_steps: 1200000
+eval_every: 10
+eval_episodes: 128
 checkpoint_every: 10
