@@ -124,6 +124,8 @@ class RewardConfig:
         c6: goal bonus per step spent within the success radius ``2r`` of the goal (LiDAR suite):
             the env reward barely distinguishes a goal distance of 0.05 from 0.15, so without it
             agents drift off a reached goal (METRICS.md success is judged at the last step).
+            Off by default; the demo config sets 0.1 (lidar-target: success 0.94 vs 0.89). On
+            lidar-spread it made agents crowd the same goals (docs/results.md).
         infeasible_penalty: subtracted from ``r_L`` of an agent whose hard QP was infeasible
             this step (its controls came from the relaxed QP or the fallback), so the low level
             learns to avoid QP parameters that make the barriers conflict with the control
@@ -138,7 +140,7 @@ class RewardConfig:
     c3: float = 0.1
     c4: float = 0.01
     c5: float = 0.05
-    c6: float = 0.1
+    c6: float = 0.0
     infeasible_penalty: float = 0.5
 
 

@@ -9,3 +9,5 @@ total_env_steps: 1200000
 eval_every: 10
 eval_episodes: 128
 checkpoint_every: 10
+# goal bonus of the low-level reward (RewardConfig.c6): on lidar-target 0.94 vs 0.89 without
+reward: {c6: 0.1}
