@@ -179,15 +179,20 @@ def _cmd_train(args) -> int:
     return 0
 
 
+#: Metrics `hmarl eval` prints, where the env's suite has them (the JSON holds all).
+EVAL_SUMMARY_KEYS = ("success_rate", "crash_rate", "out_of_road_rate", "safety_rate", "safety_rate_exact",
+                     "reward", "min_barrier", "violations", "qp_infeasible_rate")
+
+
 def _cmd_eval(args) -> int:
     from .evaluate import evaluate_run, write_json
 
     keep = bool(args.trajectories or args.gif or args.picture)
     result = evaluate_run(args.run_dir, episodes=args.episodes, env_overrides=_parse_env_args(args.env_arg),
                           checkpoint=args.checkpoint, keep_trajectories=keep)
-    for k in ("success_rate", "safety_rate", "safety_rate_exact", "reward", "min_barrier", "violations",
-              "qp_infeasible_rate"):
-        print(f"  {k:<22} {result.metrics[k]:>10.4f}")
+    for k in EVAL_SUMMARY_KEYS:  # each suite has its own metrics (METRICS.md)
+        if k in result.metrics:
+            print(f"  {k:<22} {result.metrics[k]:>10.4f}")
     if args.json:
         write_json(result, args.json)
         print(f"wrote {args.json}")

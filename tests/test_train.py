@@ -126,6 +126,9 @@ def test_report_of_a_driving_run_uses_the_driving_metrics(tmp_path):
     md = (tmp_path / "rep" / "table.md").read_text()
     assert "metadrive-merging" in md and "crash_rate" in md and "success_weighted_time" in md
     assert "safety_rate |" not in md  # the lidar-cost metric does not exist for MetaDrive
+    out = tmp_path / "md_eval.json"
+    assert main(["eval", str(tmp_path / "md"), "--episodes", "1", "--json", str(out)]) == 0
+    assert "crash_rate" in json.loads(out.read_text())
 
 
 def test_config_errors_are_one_line_and_runs_are_not_overwritten(tmp_path):

@@ -28,7 +28,11 @@ def _serve(conn, kwargs: dict[str, Any]) -> None:
         conn.send(("error", traceback.format_exc()))
         return
     while True:
-        method, args = conn.recv()
+        try:
+            method, args = conn.recv()
+        except (EOFError, OSError):  # the parent went away without closing us
+            worker.close()
+            return
         if method == "close":
             worker.close()
             conn.send(("ok", None))
