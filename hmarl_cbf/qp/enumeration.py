@@ -28,12 +28,10 @@ from math import comb
 
 import torch
 
-from .kkt import dual_feasible, row_scale, solve_active_set
+from .kkt import SINGULAR_PIVOT, dual_feasible, row_scale, solve_active_set
 from .planar import solve_planar
 from .status import QPStatus
 
-#: Candidates whose reduced system has (normalised) pivots below this are singular.
-SINGULAR_PIVOT = 1e-12
 #: Largest number of elements of one [chunk, candidates, rows] work tensor.
 MAX_WORK_ELEMENTS = 1 << 24
 #: Batches with at most this many (problem, candidate) pairs take the one-shot dense screen

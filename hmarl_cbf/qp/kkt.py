@@ -15,6 +15,10 @@ from __future__ import annotations
 
 import torch
 
+#: Active sets whose reduced system has (normalised) pivots below this are singular
+#: (enumeration and the two-variable solver).
+SINGULAR_PIVOT = 1e-12
+
 
 def gather_rows(G: torch.Tensor, h: torch.Tensor, idx: torch.Tensor, mask: torch.Tensor):
     """Rows of ``G [B,M,n]`` / ``h [B,M]`` at ``idx [B,k]``; masked-out slots are zero."""
@@ -51,7 +55,7 @@ def _solve_padded(H, GS, mask, top, bottom):
     return sol[:, :n], sol[:, n:] * mask, ok
 
 
-def _scatter(values_S, idx, n_rows: int):
+def scatter_rows(values_S, idx, n_rows: int):
     """Values of the active slots ``[B,k]`` scattered to their rows ``[B, n_rows]``."""
     return values_S.new_zeros(values_S.shape[0], n_rows).scatter_add_(1, idx.clamp(min=0), values_S)
 
@@ -81,7 +85,7 @@ def solve_active_set(H, F, G, h, idx, mask):
     """
     GS, hS = gather_rows(G, h, idx, mask)
     x, lam_S, ok = _solve_padded(H, GS, mask, -F, hS)
-    return x, _scatter(lam_S, idx, G.shape[1]), ok
+    return x, scatter_rows(lam_S, idx, G.shape[1]), ok
 
 
 def kkt_backward(H, G, x, lam, idx, mask, grad_x, solved):
@@ -98,7 +102,7 @@ def kkt_backward(H, G, x, lam, idx, mask, grad_x, solved):
     dx, dy_S, ok = _solve_padded(H, GS, mask, -grad_x, grad_x.new_zeros(B, idx.shape[1]))
     keep = (solved & ok).unsqueeze(-1)
     dx, dy_S = dx * keep, dy_S * keep
-    dy = _scatter(dy_S, idx, M)
+    dy = scatter_rows(dy_S, idx, M)
     grad_H = 0.5 * (dx.unsqueeze(-1) * x.unsqueeze(-2) + x.unsqueeze(-1) * dx.unsqueeze(-2))
     grad_G = lam.unsqueeze(-1) * dx.unsqueeze(-2) + dy.unsqueeze(-1) * x.unsqueeze(-2)
     return grad_H, dx, grad_G, -dy

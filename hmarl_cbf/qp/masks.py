@@ -3,8 +3,8 @@
 On CPU, torch's bool kernels are several times slower than float arithmetic on tensors of
 10⁴–10⁶ elements (measured with torch 2.13 on this project's VM, 67k elements, one thread:
 ``a > b`` into bool 41 µs, ``torch.where`` 260 µs; a comparison written into a float tensor
-8 µs, a multiply 8 µs). The enumeration screens therefore keep their masks as float ``0/1``
-tensors: ``and`` is a product, ``select`` a fused multiply-add on finite values.
+8 µs, a multiply 8 µs). The two-variable dual screen (:mod:`.planar`) therefore keeps its masks
+as float ``0/1`` tensors: ``and`` is a product, ``select`` a linear interpolation of finite values.
 """
 
 from __future__ import annotations

@@ -2,20 +2,22 @@
 
 With ``n = 2`` an active set has at most two rows, so every quantity of the enumeration
 (:mod:`~hmarl_cbf.qp.enumeration`: ``a₀ = −H⁻¹F``, ``W = ḠH⁻¹``, ``P = ḠH⁻¹Ḡᵀ``,
-``r = Ḡa₀ − h̄``) and of every candidate has a closed form, computed for the whole batch in
-float64 with elementwise operations: the single rows on ``[B, M]``, the row pairs on the
-``[B, M, M]`` grid (upper triangle). No batched matrix products or index gathers: on tiny
-matrices those cost more than the arithmetic.
+``r = Ḡa₀ − h̄``) and of every candidate has a closed form: a few elementwise operations on
+contiguous ``[candidate, problem]`` tensors (the ``M`` single rows and the ``M(M−1)/2`` row
+pairs), with no batched matrix products on 2 × 2 blocks and no gathers across strided
+dimensions — on small matrices those cost more than the arithmetic.
 
-1. *Dual screen*: by weak duality the dual-feasible candidate (``λ_S ≥ 0``) of largest cost
-   ``½F·a₀ + ½λ_S·r_S`` is the optimum, so no candidate is checked against the rows.
-2. *Verify* the winner: its point must satisfy every row.
-3. *Fallback* for the problems that fail (infeasible ones, degenerate ties): the residual of
-   row ``l`` at a candidate's point is ``r_l − Σ_{s∈S} λ_s P_sl`` (no points needed), so every
-   candidate is checked against every row; the cheapest primal- and dual-feasible one wins
-   (else the cheapest primal-feasible one); none primal feasible proves infeasibility.
+1. *Dual screen* (float32, float 0/1 masks, see :mod:`.masks`): by weak duality the
+   dual-feasible candidate (``λ_S ≥ 0``) of largest cost ``½F·a₀ + ½λ_S·r_S`` is the optimum,
+   so no candidate is checked against the rows.
+2. *Verify* the winner in float64: its multipliers from the reduced system (a pair's point and
+   multipliers from its two rows by Cramer's rule), primal and dual feasibility.
+3. *Fallback* for the problems that fail (infeasible ones, degenerate ties), float64: the
+   residual of row ``l`` at a candidate's point is ``r_l − Σ_{s∈S} λ_s P_sl`` (no points
+   needed), so every candidate is checked against every row; the cheapest primal- and
+   dual-feasible one wins (else the cheapest primal-feasible one); none primal feasible
+   proves infeasibility.
 """
-
 from __future__ import annotations
 
 from functools import lru_cache
@@ -23,13 +25,11 @@ from functools import lru_cache
 import torch
 
 from . import masks
-from .kkt import dual_feasible
+from .kkt import SINGULAR_PIVOT, dual_feasible, row_scale, scatter_rows
 from .status import QPStatus
 
-#: Pairs whose reduced system has (normalised) pivots below this are singular
-#: (the same threshold as :data:`~hmarl_cbf.qp.enumeration.SINGULAR_PIVOT`).
-SINGULAR_PIVOT = 1e-12
-#: Largest number of elements of one ``[chunk, M, M, M]`` fallback tensor.
+#: Bound on the elements of one fallback chunk's ``[pairs, M, chunk]`` residual tensor
+#: (counted as ``M³ × chunk``).
 MAX_FALLBACK_ELEMENTS = 1 << 23
 
 
@@ -69,15 +69,6 @@ def _vertices(H, F, G, h, idx, x, lam_S):
     return torch.where(keep, xv, x), torch.where(keep, lv, lam_S)
 
 
-def _scatter(lam_S, idx, M: int):
-    return lam_S.new_zeros(lam_S.shape[0], M).scatter_add_(1, idx.clamp(min=0), lam_S * (idx >= 0))
-
-
-def _row_tolerance(G, h, x, tol):
-    """``[B, M]`` allowed residual of each row at points of size ``x`` (the rows' ``row_scale``)."""
-    return tol * (1.0 + h.abs() + G.abs().sum(-1) * (1.0 + x.abs().amax(-1, keepdim=True)))
-
-
 def _fallback(H, F, G, h, tol):
     """Exhaustive primal + dual check of every candidate (float64, candidate-major layout):
     ``(idx [b, 2], lam_S [b, 2], status [b])``. The residual of row ``l`` at a candidate's
@@ -90,7 +81,7 @@ def _fallback(H, F, G, h, tol):
     W0, W1 = W[..., 0].t().contiguous(), W[..., 1].t().contiguous()
     G0, G1 = G[..., 0].t().contiguous(), G[..., 1].t().contiguous()
     P = W0.unsqueeze(1) * G0.unsqueeze(0) + W1.unsqueeze(1) * G1.unsqueeze(0)  # [M, M, b]
-    slack = _row_tolerance(G, h, a0, tol).t() - r  # [M, b]: row l holds at a point iff shift_l ≤ slack_l
+    slack = (tol * row_scale(G, h, a0)).t() - r  # [M, b]: row l holds at a point iff shift_l ≤ slack_l
     p = P.diagonal(dim1=0, dim2=1).t()  # [M, b]
     ok1 = p > tiny
     lam1 = r / p.clamp(min=tiny)
@@ -159,7 +150,7 @@ def _dual_screen(H, G, r, tol):
     ok1 = masks.gt(p, tiny)
     lam1 = rT / p.clamp(min=tiny)
     dual1 = ok1 * masks.ge(lam1, -tol * (1.0 + lam1.abs()))
-    # pairs (in place where possible: the screen is bound by memory traffic, not arithmetic)
+    # pairs, in place where possible (fresh allocations dominate the cost of mid-size ops)
     pi, pj, ri, rj = p.index_select(0, I), p.index_select(0, J), rT.index_select(0, I), rT.index_select(0, J)
     pij = W0.index_select(0, I).mul_(G0.index_select(0, J)).addcmul_(W1.index_select(0, I), G1.index_select(0, J))
     floor = pi * pj
@@ -218,7 +209,7 @@ def solve_planar(H, F, G, h, tol: float = 1e-9):
     lam_S, ok = _multipliers(W, G, r, idx)
     x, lam_S = _vertices(H, F, G, h, idx, _point(a0, W, lam_S, idx), lam_S)
     resid = G[..., 0] * x[:, 0:1] + G[..., 1] * x[:, 1:2] - h
-    good = ok & (resid <= _row_tolerance(G, h, x, tol)).all(-1) & dual_feasible(lam_S, tol)
+    good = ok & (resid <= tol * row_scale(G, h, x)).all(-1) & dual_feasible(lam_S, tol)
     status = torch.full((B,), QPStatus.OPTIMAL, dtype=torch.int8, device=G.device)
     if not good.all():
         rest = (~good).nonzero().squeeze(-1)
@@ -230,5 +221,5 @@ def solve_planar(H, F, G, h, tol: float = 1e-9):
         x_r, lam_r = _vertices(H[rest], F[rest], G[rest], h[rest], idx[rest],
                                _point(a0[rest], W[rest], lam_S[rest], idx[rest]), lam_S[rest])
         x, lam_S = x.index_put((rest,), x_r), lam_S.index_put((rest,), lam_r)
-    ok = torch.ones(B, dtype=torch.bool, device=G.device)
-    return idx, status, x, _scatter(lam_S, idx, M), ok
+    ok = torch.ones(B, dtype=torch.bool, device=G.device)  # every chosen set is nonsingular by construction
+    return idx, status, x, scatter_rows(lam_S, idx, M), ok
