@@ -69,7 +69,7 @@ def row_scale(G: torch.Tensor, h: torch.Tensor, x: torch.Tensor) -> torch.Tensor
 
 def dual_feasible(lam: torch.Tensor, tol: float) -> torch.Tensor:
     """``[B]``: every multiplier ``≥ −tol (1 + max |λ|)``."""
-    return (lam >= -tol * (1.0 + lam.abs().amax(-1, keepdim=True))).all(-1)
+    return lam.amin(-1) >= -tol * (1.0 + lam.abs().amax(-1))
 
 
 def solve_active_set(H, F, G, h, idx, mask):

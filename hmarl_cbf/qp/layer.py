@@ -9,7 +9,7 @@ each has its own active set, status and gradient.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import torch
@@ -25,6 +25,7 @@ from .enumeration import (
 )
 from .interior_point import polish, solve_interior_point
 from .kkt import kkt_backward
+from .planar import planar_backward
 from .problem import QPLayout, bound_values, column_index, compact_rows, live_rows, positive_definite, prepare
 from .status import QPStatus
 
@@ -143,7 +144,7 @@ class _QPFunction(torch.autograd.Function):
     """Autograd node over a flat batch: ``(H, F, Ḡ, h̄) -> (x, λ, status, active)``."""
 
     @staticmethod
-    def forward(ctx, H, F, G, h, method: str, tol: float, max_iter: int, checked: bool, warm=None):
+    def forward(ctx, H, F, G, h, method: str, tol: float, max_iter: int, checked: bool, warm, layout: QPLayout):
         dtype = H.dtype
         H64, F64, G64, h64, broken = _sanitize(H, F, G, h, checked)
         B, M, n = G64.shape
@@ -158,17 +159,22 @@ class _QPFunction(torch.autograd.Function):
             x, lam, idx, mask, status = _interior_point_exact(H64, F64, G64, h64, tol, max_iter)
         status = torch.where(broken, torch.full_like(status, QPStatus.NUMERICAL), status)
         optimal = status == QPStatus.OPTIMAL
-        if not optimal.all():  # the unsolved get the unconstrained minimiser and no multipliers
+        planar = method == "enumerate" and n == 2  # returns the unconstrained point where unsolved
+        if not planar and not optimal.all():  # the unsolved get the unconstrained minimiser, no multipliers
             rest = (~optimal).nonzero().squeeze(-1)
             L, _ = torch.linalg.cholesky_ex(H64[rest])
             x = x.index_put((rest,), torch.cholesky_solve(-F64[rest].unsqueeze(-1), L).squeeze(-1))
             lam = lam.index_put((rest,), lam.new_zeros(rest.shape[0], lam.shape[1]))
+        if not optimal.all():  # ... clipped into the bounds (non-differentiable: zero gradient)
+            n_bounds = len(layout.ub_cols) + len(layout.lb_cols)
+            lb, ub = bound_values(h.to(x.dtype), replace(layout, m=M - n_bounds))  # raw h: ±inf kept
+            x = torch.where(optimal.unsqueeze(-1), x, torch.minimum(torch.maximum(x, lb), ub))
         lam = lam.clamp(min=0.0)
         # padded slots (-1) point at row 0 too: accumulate, so they cannot overwrite a real row 0
         hits = torch.zeros(B, M, dtype=torch.int32, device=G.device)
         active = hits.scatter_add_(1, idx.clamp(min=0), (mask & optimal.unsqueeze(-1)).to(torch.int32)) > 0
         ctx.save_for_backward(H64, G64, x, lam, idx, mask, optimal)
-        ctx.dtype = dtype
+        ctx.dtype, ctx.planar = dtype, planar
         ctx.mark_non_differentiable(status, active)
         return x.to(dtype), lam.to(dtype), status, active
 
@@ -176,10 +182,13 @@ class _QPFunction(torch.autograd.Function):
     def backward(ctx, grad_x, grad_lam, grad_status, grad_active):
         H, G, x, lam, idx, mask, optimal = ctx.saved_tensors
         if grad_x is None:
-            return None, None, None, None, None, None, None, None, None
-        gH, gF, gG, gh = kkt_backward(H, G, x, lam, idx, mask, grad_x.double(), optimal)
+            return (None,) * 10
+        if ctx.planar:
+            gH, gF, gG, gh = planar_backward(H, G, x, lam, idx, grad_x.double(), optimal)
+        else:
+            gH, gF, gG, gh = kkt_backward(H, G, x, lam, idx, mask, grad_x.double(), optimal)
         dt = ctx.dtype
-        return gH.to(dt), gF.to(dt), gG.to(dt), gh.to(dt), None, None, None, None, None
+        return gH.to(dt), gF.to(dt), gG.to(dt), gh.to(dt), None, None, None, None, None, None
 
 
 def solve_qp(
@@ -229,7 +238,6 @@ def solve_qp(
     live = live_rows(Gbar, hbar, layout) if presolve and layout.m and Gbar.shape[0] else None
     warm = _warm_rows(warm_start, layout, Gbar.shape[0])
     x, lam, status, active = _solve_compacted(Hb, Fb, Gbar, hbar, live, layout, *args, warm)
-    x = _clip_unsolved(x, status, hbar, layout)
     return _unflatten(x, lam, status, active, layout)
 
 
@@ -265,28 +273,20 @@ def _solve_compacted(Hb, Fb, Gbar, hbar, live, layout: QPLayout, method, tol, ma
     compact = compact_rows(Gbar, hbar, layout, live) if live is not None else None
     if compact is None:
         method = choose_method(layout.n_rows, layout.n, method, Gbar)
-        return _QPFunction.apply(Hb, Fb, Gbar, hbar, method, tol, max_iter, validate, _warm_index(warm, layout.n))
+        return _QPFunction.apply(Hb, Fb, Gbar, hbar, method, tol, max_iter, validate, _warm_index(warm, layout.n),
+                                 layout)
     Gc, hc, sel = compact
     method = choose_method(Gc.shape[1], layout.n, method, Gc)
     if warm is not None:  # the guess on the kept rows (a guessed row that was dropped cannot bind)
         kept = torch.gather(warm[:, : layout.m], 1, sel) & torch.isfinite(hc[:, : sel.shape[1]])
         warm = torch.cat([kept, warm[:, layout.m :]], 1)
     x, lam_c, status, active_c = _QPFunction.apply(Hb, Fb, Gc, hc, method, tol, max_iter, validate,
-                                                   _warm_index(warm, layout.n))
+                                                   _warm_index(warm, layout.n), layout)
     m, k = layout.m, sel.shape[1]
     lam = torch.cat([lam_c.new_zeros(lam_c.shape[0], m).scatter(1, sel, lam_c[:, :k]), lam_c[:, k:]], 1)
     active = torch.cat([active_c.new_zeros(active_c.shape[0], m).scatter(1, sel, active_c[:, :k]),
                         active_c[:, k:]], 1)
     return x, lam, status, active
-
-
-def _clip_unsolved(x, status, hbar, layout: QPLayout):
-    """Clip the returned point of unsolved problems into the bounds (solved ones untouched)."""
-    unsolved = status != QPStatus.OPTIMAL
-    if not unsolved.any():
-        return x
-    lb, ub = bound_values(hbar.detach(), layout)
-    return torch.where(unsolved.unsqueeze(-1), torch.minimum(torch.maximum(x.detach(), lb), ub), x)
 
 
 def _unflatten(x, lam, status, active, layout: QPLayout) -> QPSolution:

@@ -25,7 +25,8 @@ from functools import lru_cache
 import torch
 
 from . import masks
-from .kkt import SINGULAR_PIVOT, dual_feasible, row_scale, scatter_rows
+from .kkt import SINGULAR_PIVOT, dual_feasible, scatter_rows
+from .scratch import scratch
 from .status import QPStatus
 
 #: Bound on the elements of one fallback chunk's ``[pairs, M, chunk]`` residual tensor
@@ -33,79 +34,128 @@ from .status import QPStatus
 MAX_FALLBACK_ELEMENTS = 1 << 23
 
 
+@lru_cache(maxsize=8)
+def _adjugate_sign(dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """``adj(A) = flip(A)ᵀ ∘ sign`` for 2 × 2 blocks (``[[d, −b], [−c, a]]``)."""
+    return torch.tensor([[1.0, -1.0], [-1.0, 1.0]], dtype=dtype, device=device)
+
+
+def _adjugate(A):
+    """``[B, 2, 2]`` adjugates of ``A [B, 2, 2]`` (``A⁻¹ = adj(A) / det(A)``)."""
+    return A.flip(-1, -2).transpose(1, 2) * _adjugate_sign(A.dtype, A.device)
+
+
+def _det(A):
+    """``[B]`` determinants of ``A [B, 2, 2]``."""
+    return A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0]
+
+
+def matvec(A, v):
+    """``A v`` for ``A [B, k, 2]``, ``v [B, 2]`` -> ``[B, k]`` (two multiply-adds: on CPU a
+    ``bmm`` or a ``sum`` over a dimension of size 2 costs several times more)."""
+    return torch.addcmul(A[..., 0] * v[:, 0:1], A[..., 1], v[:, 1:2])
+
+
+def inverse(H):
+    """``[B, 2, 2]`` inverses of positive-definite ``H [B, 2, 2]`` (closed form)."""
+    return _adjugate(H) / _det(H)[:, None, None]
+
+
 def _factor_points(H, F, G):
     """Closed-form ``a₀ = −H⁻¹F [B,2]`` and ``W = GH⁻¹ [B,M,2]``."""
-    a, b, d = H[:, 0, 0:1], H[:, 0, 1:2], H[:, 1, 1:2]  # [B, 1]
-    inv_det = 1.0 / (a * d - b * b)
-    F0, F1 = F[:, 0:1], F[:, 1:2]
-    a0 = torch.cat([(b * F1 - d * F0) * inv_det, (b * F0 - a * F1) * inv_det], 1)
-    G0, G1 = G[..., 0], G[..., 1]  # [B, M]
-    return a0, torch.stack([(d * G0 - b * G1) * inv_det, (a * G1 - b * G0) * inv_det], -1)
+    Hinv = inverse(H)
+    return -matvec(Hinv, F), torch.stack([matvec(G, Hinv[:, 0]), matvec(G, Hinv[:, 1])], -1)
 
 
-def _point(a0, W, lam_S, idx):
-    """The point ``a₀ − Σ_s λ_s W_s [B, 2]`` of active rows ``idx [B, 2]`` (``-1``: unused, ``λ = 0``)."""
-    W_S = torch.gather(W, 1, idx.clamp(min=0).unsqueeze(-1).expand(-1, -1, 2))  # [B, 2, 2]
-    return a0 - (lam_S.unsqueeze(-1) * W_S).sum(1)
+def kkt_point(H, Hinv, F, G, h, a0, idx):
+    """Point and multipliers of the active rows ``idx [B, 2]`` (ascending, ``-1``: unused),
+    float64, closed form; ``Hinv = H⁻¹``, ``a₀ = −H⁻¹F``.
 
+    No row: ``a₀``. One row ``s``: ``a₀ − λ H⁻¹s`` with ``λ = (s·a₀ − h) / (sᵀH⁻¹s)``. Two rows:
+    their intersection ``G_S x = h_S`` and ``G_Sᵀ λ = −(Hx + F)`` by Cramer's rule (exact to
+    rounding however ill-conditioned ``H`` is, unlike ``a₀ − (H⁻¹G_Sᵀ)λ``).
 
-def _vertices(H, F, G, h, idx, x, lam_S):
-    """Where two rows are active, the point is their intersection ``G_S x = h_S`` and the
-    multipliers solve ``G_Sᵀ λ = −(Hx + F)`` (2 × 2 Cramer's rule: exact to rounding however
-    ill-conditioned ``H`` is, unlike ``a₀ − W_Sᵀλ``); other problems keep ``x``, ``lam_S``."""
-    pair = idx[:, 1] >= 0
-    if not pair.any():
-        return x, lam_S
+    Returns ``x [B, 2]``, ``lam_S [B, 2]`` and ``ok [B]`` (the set's system is nonsingular).
+    """
+    tiny = torch.finfo(G.dtype).tiny ** 0.5
     safe = idx.clamp(min=0)
     G_S = torch.gather(G, 1, safe.unsqueeze(-1).expand(-1, -1, 2))  # [B, 2, 2]
     h_S = torch.gather(h, 1, safe)
-    a, b, c, d = G_S[:, 0, 0], G_S[:, 0, 1], G_S[:, 1, 0], G_S[:, 1, 1]
-    det = a * d - b * c
-    inv = 1.0 / torch.where(pair & (det != 0), det, torch.ones_like(det))
-    xv = torch.stack([(d * h_S[:, 0] - b * h_S[:, 1]) * inv, (a * h_S[:, 1] - c * h_S[:, 0]) * inv], 1)
-    g = (H * xv.unsqueeze(1)).sum(-1) + F
-    lv = torch.stack([(c * g[:, 1] - d * g[:, 0]) * inv, (b * g[:, 0] - a * g[:, 1]) * inv], 1)
-    keep = pair.unsqueeze(1)
-    return torch.where(keep, xv, x), torch.where(keep, lv, lam_S)
+    single, pair = (idx >= 0).unbind(1)
+    # one row
+    s = G_S[:, 0]
+    w = matvec(Hinv, s)  # H⁻¹s
+    p = matvec(s.unsqueeze(1), w).squeeze(1)
+    ok1 = p > tiny
+    lam1 = (matvec(s.unsqueeze(1), a0).squeeze(1) - h_S[:, 0]) / p.clamp(min=tiny)
+    x1 = a0 - lam1.unsqueeze(1) * w
+    # two rows
+    det = _det(G_S)
+    ok2 = det != 0
+    inv = torch.where(ok2, det, 1.0).reciprocal_().unsqueeze(1)
+    adj = _adjugate(G_S)
+    x2 = matvec(adj, h_S).mul_(inv)
+    q = matvec(H, x2).add_(F)
+    lam2 = matvec(adj.transpose(1, 2), q).mul_(-inv)
+    x = torch.where(pair.unsqueeze(1), x2, torch.where(single.unsqueeze(1), x1, a0))
+    lam_S = torch.where(pair.unsqueeze(1), lam2, torch.stack([lam1 * single, torch.zeros_like(lam1)], 1))
+    return x, lam_S, torch.where(pair, ok2, ok1 | ~single)
 
 
-def _fallback(H, F, G, h, tol):
-    """Exhaustive primal + dual check of every candidate (float64, candidate-major layout):
-    ``(idx [b, 2], lam_S [b, 2], status [b])``. The residual of row ``l`` at a candidate's
-    point is ``r_l − Σ_{s∈S} λ_s P_sl``, so no points are formed."""
+def _fallback(H, Hinv, F, G, h, a0, tol):
+    """Exhaustive check of every candidate's point (float64, candidate-major ``[C, b]``).
+
+    Points: ``a₀``; for each row its projection ``a₀ − λH⁻¹g``; for each pair of rows their
+    intersection (Cramer), with multipliers ``G_Sᵀλ = −(Hx + F)``. Every point is checked
+    against every row; of the primal- and dual-feasible candidates the first wins, else the
+    cheapest primal-feasible one (``λ_S·r_S = 2(f(x_S) − f(a₀))``), and no primal-feasible
+    candidate proves infeasibility (a nonempty feasible set contains a vertex, or a line on
+    which some row is active).
+
+    Returns ``idx [b, 2]``, ``x [b, 2]``, ``lam_S [b, 2]``, ``status [b]``.
+    """
     b, M, _ = G.shape
     I, J, table = (t.to(G.device) for t in _pairs_cpu(M))
     tiny = torch.finfo(G.dtype).tiny ** 0.5
-    a0, W = _factor_points(H, F, G)
-    r = (G[..., 0] * a0[:, 0:1] + G[..., 1] * a0[:, 1:2] - h).t().contiguous()  # [M, b]
-    W0, W1 = W[..., 0].t().contiguous(), W[..., 1].t().contiguous()
-    G0, G1 = G[..., 0].t().contiguous(), G[..., 1].t().contiguous()
-    P = W0.unsqueeze(1) * G0.unsqueeze(0) + W1.unsqueeze(1) * G1.unsqueeze(0)  # [M, M, b]
-    slack = (tol * row_scale(G, h, a0)).t() - r  # [M, b]: row l holds at a point iff shift_l ≤ slack_l
-    p = P.diagonal(dim1=0, dim2=1).t()  # [M, b]
+    G0, G1, hT = G[..., 0].t().contiguous(), G[..., 1].t().contiguous(), h.t().contiguous()  # [M, b]
+    ia, ib, id_ = Hinv[:, 0, 0], Hinv[:, 0, 1], Hinv[:, 1, 1]
+    A0, A1 = a0[:, 0], a0[:, 1]
+    # one row: w = H⁻¹g, λ = (g·a₀ − h) / (gᵀH⁻¹g)
+    W0, W1 = torch.addcmul(ia * G0, ib, G1), torch.addcmul(ib * G0, id_, G1)
+    p = torch.addcmul(W0 * G0, W1, G1)
+    r = torch.addcmul(G0 * A0, G1, A1).sub_(hT)
     ok1 = p > tiny
     lam1 = r / p.clamp(min=tiny)
-    P_I, P_J = P.index_select(0, I), P.index_select(0, J)  # [C2, M, b]
-    pi, pj, pij, ri, rj = p[I], p[J], P_I.gather(1, J.view(-1, 1, 1).expand(-1, 1, b)).squeeze(1), r[I], r[J]
-    det = pi * pj - pij * pij
-    ok2 = ok1[I] & ok1[J] & (det > SINGULAR_PIVOT * pi * pj)
-    inv = 1.0 / torch.where(ok2, det, torch.ones_like(det))
-    li, lj = (pj * ri - pij * rj) * inv, (pi * rj - pij * ri) * inv
-    primal0 = (slack >= 0).all(0)
-    primal1 = ok1 & ((-lam1.unsqueeze(1) * P - slack).amax(1) <= 0)
-    primal2 = ok2 & ((-li.unsqueeze(1) * P_I - lj.unsqueeze(1) * P_J - slack).amax(1) <= 0)
-    dual1 = lam1 >= -tol * (1.0 + lam1.abs())
-    dual2 = torch.minimum(li, lj) >= -tol * (1.0 + torch.maximum(li.abs(), lj.abs()))
-    cost = torch.cat([torch.zeros_like(r[:1]), lam1 * r, li * ri + lj * rj])  # [C, b]
-    primal = torch.cat([primal0.unsqueeze(0), primal1, primal2])
-    kkt = primal & torch.cat([torch.ones_like(primal0).unsqueeze(0), dual1, dual2])
-    inf = torch.full_like(cost, torch.inf)
-    best_kkt, pick_kkt = torch.where(kkt, cost, inf).min(0)
-    pick = torch.where(torch.isfinite(best_kkt), pick_kkt, torch.where(primal, cost, inf).argmin(0))
+    # two rows: same singularity test as the screen, det(G_S H⁻¹ G_Sᵀ) > ε p_i p_j
+    gi0, gi1, hi, pi, ri = (t.index_select(0, I) for t in (G0, G1, hT, p, r))
+    gj0, gj1, hj, pj, rj = (t.index_select(0, J) for t in (G0, G1, hT, p, r))
+    det = gi0 * gj1 - gi1 * gj0
+    ok2 = det * det * (ia * id_ - ib * ib) > SINGULAR_PIVOT * pi * pj
+    inv = 1.0 / torch.where(ok2, det, 1.0)
+    X0, X1 = (gj1 * hi - gi1 * hj) * inv, (gi0 * hj - gj0 * hi) * inv
+    q0 = torch.addcmul(H[:, 0, 0] * X0, H[:, 0, 1], X1).add_(F[:, 0])
+    q1 = torch.addcmul(H[:, 0, 1] * X0, H[:, 1, 1], X1).add_(F[:, 1])
+    li, lj = (gj0 * q1 - gj1 * q0) * inv, (gi1 * q0 - gi0 * q1) * inv
+    # every candidate against every row
+    Xa = torch.cat([A0.unsqueeze(0), A0 - lam1 * W0, X0])  # [C, b]
+    Xb = torch.cat([A1.unsqueeze(0), A1 - lam1 * W1, X1])
+    resid = scratch(Xa.shape[0] * M * b, G.dtype, G.device).view(Xa.shape[0], M, b)  # [C, M, b]
+    torch.mul(G0, Xa.unsqueeze(1), out=resid).addcmul_(G1, Xb.unsqueeze(1)).sub_(hT)
+    size = torch.maximum(Xa.abs(), Xb.abs()).add_(1.0).unsqueeze(1)
+    scale = torch.addcmul(hT.abs().add_(1.0), G0.abs().add_(G1.abs()), size).mul_(tol)
+    valid = torch.cat([torch.ones_like(ok1[:1]), ok1, ok2])
+    primal = valid & (resid.sub_(scale).amax(1) <= 0)
+    dual = torch.cat([torch.ones_like(ok1[:1]), lam1 >= -tol * (1.0 + lam1.abs()),
+                      torch.minimum(li, lj) >= -tol * (1.0 + torch.maximum(li.abs(), lj.abs()))])
+    cost = torch.cat([torch.zeros_like(r[:1]), lam1 * r, li * ri + lj * rj])
+    best_kkt, pick_kkt = torch.where(primal & dual, cost, torch.inf).min(0)
+    pick = torch.where(torch.isfinite(best_kkt), pick_kkt, torch.where(primal, cost, torch.inf).argmin(0))
     status = torch.where(primal.any(0), QPStatus.OPTIMAL, QPStatus.INFEASIBLE).to(torch.int8)
-    lam_i = torch.cat([torch.zeros_like(r[:1]), lam1, li]).gather(0, pick.unsqueeze(0)).squeeze(0)
-    lam_j = torch.cat([r.new_zeros(1 + M, b), lj]).gather(0, pick.unsqueeze(0)).squeeze(0)
-    return table[pick], torch.stack([lam_i, lam_j], 1), status
+    at = pick.unsqueeze(0)
+    x = torch.stack([Xa.gather(0, at)[0], Xb.gather(0, at)[0]], 1)
+    lam_i = torch.cat([torch.zeros_like(r[:1]), lam1, li]).gather(0, at)[0]
+    lam_j = torch.cat([r.new_zeros(1 + M, b), lj]).gather(0, at)[0]
+    return table[pick], x, torch.stack([lam_i, lam_j], 1), status
 
 
 @lru_cache(maxsize=32)
@@ -122,73 +172,59 @@ def _pairs_cpu(M: int):
 EXCLUDED = -1e30
 
 
-def _first_max(cost):
+def _first_max(cost, out):
     """Index ``[B]`` of the first maximum along dim 0 of ``cost [C, B]`` (``argmax`` and bool
-    masks are several times slower than this float arithmetic on CPU)."""
+    masks are several times slower than this float arithmetic on CPU); ``out``: scratch
+    ``[C, B]``."""
     C = cost.shape[0]
-    ar = torch.arange(C, dtype=cost.dtype, device=cost.device).unsqueeze(1)
-    at_max = masks.ge(cost, cost.amax(0, keepdim=True))
-    return (C - at_max * (C - ar)).amin(0).long()
+    weight = C - torch.arange(C, dtype=cost.dtype, device=cost.device).unsqueeze(1)  # C − i
+    at_max = torch.ge(cost, cost.amax(0, keepdim=True), out=out).mul_(weight)
+    return (C - at_max.amax(0)).long()
 
 
-def _dual_screen(H, G, r, tol):
+def _dual_screen(Hinv, G, r, tol):
     """Rows ``idx [B, 2]`` of the dual-feasible candidate of largest cost per problem.
 
     Computed in float32 with float masks (the caller recomputes and verifies the winner in
     float64), in candidate-major layout: contiguous ``[candidates, B]`` tensors, so selecting
-    the rows of the pairs is a contiguous copy."""
-    H, G, r, tol = H.float(), G.float(), r.float(), max(tol, 1e-6)
-    M = G.shape[1]
+    the rows of the pairs is a contiguous copy. The pairs' temporaries live in
+    :func:`~hmarl_cbf.qp.scratch.scratch` memory."""
+    Hinv, G, r, tol = Hinv.float(), G.float(), r.float(), max(tol, 1e-6)
+    B, M = G.shape[:2]
     I, J, table = (t.to(G.device) for t in _pairs_cpu(M))
+    C2, C = I.numel(), 1 + M + I.numel()
     tiny = torch.finfo(G.dtype).tiny ** 0.5
-    a, b, d = H[:, 0, 0], H[:, 0, 1], H[:, 1, 1]  # [B]
-    inv_det = 1.0 / (a * d - b * b)
+    a, b, d = Hinv[:, 0, 0], Hinv[:, 0, 1], Hinv[:, 1, 1]  # [B]
     G0, G1 = G[..., 0].t().contiguous(), G[..., 1].t().contiguous()  # [M, B]
-    W0, W1 = (d * G0 - b * G1) * inv_det, (a * G1 - b * G0) * inv_det  # rows of G H⁻¹
+    W0, W1 = torch.addcmul(a * G0, b, G1), torch.addcmul(b * G0, d, G1)  # rows of G H⁻¹
     rT = r.t().contiguous()
-    p = W0 * G0 + W1 * G1  # diag(P)
-    ok1 = masks.gt(p, tiny)
+    p = torch.addcmul(W0 * G0, W1, G1)  # diag(P)
+    work = scratch((8 * C2 + C) * B, G.dtype, G.device)
+    pi, pj, ri, rj, pij, t5, t6, ok2 = work[: 8 * C2 * B].view(8, C2, B).unbind(0)
+    cost = work[8 * C2 * B :].view(C, B)  # 2 × dual cost − Fᵀa₀ per candidate: ∅, rows, pairs
+    # single rows
     lam1 = rT / p.clamp(min=tiny)
-    dual1 = ok1 * masks.ge(lam1, -tol * (1.0 + lam1.abs()))
-    # pairs, in place where possible (fresh allocations dominate the cost of mid-size ops)
-    pi, pj, ri, rj = p.index_select(0, I), p.index_select(0, J), rT.index_select(0, I), rT.index_select(0, J)
-    pij = W0.index_select(0, I).mul_(G0.index_select(0, J)).addcmul_(W1.index_select(0, I), G1.index_select(0, J))
-    floor = pi * pj
-    det = torch.addcmul(floor, pij, pij, value=-1.0)
-    floor.mul_(SINGULAR_PIVOT)
-    ok2 = masks.gt(det, floor).mul_(ok1.index_select(0, I)).mul_(ok1.index_select(0, J))
-    inv = torch.maximum(det, floor).clamp_(min=tiny).reciprocal_()
-    li = torch.addcmul(pj * ri, pij, rj, value=-1.0).mul_(inv)
-    lj = torch.addcmul(pi.mul_(rj), pij, ri, value=-1.0).mul_(inv)
-    bound = torch.maximum(li.abs(), lj.abs()).add_(1.0).mul_(-tol)
-    dual2 = masks.ge(torch.minimum(li, lj), bound).mul_(ok2)
-    cost2 = li.mul_(ri).addcmul_(lj, rj).clamp_(-1e29, 1e29)
-    cost1 = (lam1 * rT).clamp_(-1e29, 1e29)
-    cost = torch.cat([torch.zeros_like(rT[:1]), masks.select(dual1, cost1, EXCLUDED),
-                      masks.select(dual2, cost2, EXCLUDED)])  # 2 × cost − Fᵀa₀
-    return table[_first_max(cost)]
-
-
-def _multipliers(W, G, r, idx):
-    """float64 multipliers ``[B, 2]`` of the active rows ``idx [B, 2]`` (``-1``: unused) from
-    their reduced system ``P_SS λ_S = r_S`` (closed form), and whether it is nonsingular."""
-    tiny = torch.finfo(G.dtype).tiny ** 0.5
-    safe = idx.clamp(min=0)
-    W_S = torch.gather(W, 1, safe.unsqueeze(-1).expand(-1, -1, 2))  # [B, 2, 2]
-    G_S = torch.gather(G, 1, safe.unsqueeze(-1).expand(-1, -1, 2))
-    r_S = torch.gather(r, 1, safe)
-    used = idx >= 0
-    pii, pjj = (W_S[:, 0] * G_S[:, 0]).sum(-1), (W_S[:, 1] * G_S[:, 1]).sum(-1)
-    pij = (W_S[:, 0] * G_S[:, 1]).sum(-1)
-    ri, rj = r_S[:, 0], r_S[:, 1]
-    pair = used[:, 1]
-    det = torch.where(pair, pii * pjj - pij * pij, pii)  # a single row: its 1 × 1 system
-    ok = ~used[:, 0] | ((pii > tiny) & (~pair | ((pjj > tiny) & (det > SINGULAR_PIVOT * pii * pjj))))
-    inv = 1.0 / torch.where(ok & used[:, 0], det, torch.ones_like(det))
-    lam_i = torch.where(pair, pjj * ri - pij * rj, ri) * inv
-    lam_j = (pii * rj - pij * ri) * inv
-    lam_S = torch.stack([lam_i, lam_j], 1) * (used & ok.unsqueeze(1))
-    return lam_S, ok
+    dual1 = masks.gt(p, tiny).mul_(masks.ge(lam1, -tol * (1.0 + lam1.abs())))
+    cost[0].zero_()
+    torch.mul(lam1.mul_(rT).clamp_(-1e29, 1e29), dual1, out=cost[1 : 1 + M]).add_(dual1.sub_(1.0).mul_(-EXCLUDED))
+    # pairs: P_SS λ = r_S by Cramer's rule
+    torch.index_select(p, 0, I, out=pi)
+    torch.index_select(p, 0, J, out=pj)
+    torch.index_select(rT, 0, I, out=ri)
+    torch.index_select(rT, 0, J, out=rj)
+    torch.index_select(W0, 0, I, out=pij).mul_(torch.index_select(G0, 0, J, out=t5))
+    pij.addcmul_(torch.index_select(W1, 0, I, out=t5), torch.index_select(G1, 0, J, out=t6))
+    floor = torch.mul(pi, pj, out=t5)
+    det = torch.addcmul(floor, pij, pij, value=-1.0, out=t6)
+    torch.gt(det, floor.mul_(SINGULAR_PIVOT), out=ok2)  # nonsingular (zero rows: 0 > 0 fails)
+    inv = torch.maximum(det, floor, out=t5).clamp_(min=tiny).reciprocal_()
+    li = torch.mul(pj, ri, out=t6).addcmul_(pij, rj, value=-1.0).mul_(inv)
+    lj = pi.mul_(rj).addcmul_(pij, ri, value=-1.0).mul_(inv)
+    bound = torch.maximum(torch.abs(li, out=pj), torch.abs(lj, out=t5), out=pj).add_(1.0).mul_(-tol)
+    dual2 = torch.ge(torch.minimum(li, lj, out=pij), bound, out=t5).mul_(ok2)
+    cost2 = torch.mul(li, ri, out=cost[1 + M :]).addcmul_(lj, rj).clamp_(-1e29, 1e29).mul_(dual2)
+    cost2.add_(dual2.sub_(1.0).mul_(-EXCLUDED))  # screened-out pairs: EXCLUDED
+    return table[_first_max(cost, work[: C * B].view(C, B) if C <= 8 * C2 else torch.empty_like(cost))]
 
 
 def solve_planar(H, F, G, h, tol: float = 1e-9):
@@ -203,23 +239,64 @@ def solve_planar(H, F, G, h, tol: float = 1e-9):
         :class:`QPStatus`), ``x [B,2]``, ``lam [B,M]`` and ``ok [B]`` (nonsingular system).
     """
     B, M, _ = G.shape
-    a0, W = _factor_points(H, F, G)
-    r = G[..., 0] * a0[:, 0:1] + G[..., 1] * a0[:, 1:2] - h
-    idx = _dual_screen(H, G, r, tol)
-    lam_S, ok = _multipliers(W, G, r, idx)
-    x, lam_S = _vertices(H, F, G, h, idx, _point(a0, W, lam_S, idx), lam_S)
-    resid = G[..., 0] * x[:, 0:1] + G[..., 1] * x[:, 1:2] - h
-    good = ok & (resid <= tol * row_scale(G, h, x)).all(-1) & dual_feasible(lam_S, tol)
+    Hinv = inverse(H)
+    a0 = -matvec(Hinv, F)
+    r = matvec(G, a0).sub_(h)
+    idx = _dual_screen(Hinv, G, r, tol)
+    x, lam_S, ok = kkt_point(H, Hinv, F, G, h, a0, idx)
+    good = ok & _primal_feasible(G, h, x, tol) & dual_feasible(lam_S, tol)
     status = torch.full((B,), QPStatus.OPTIMAL, dtype=torch.int8, device=G.device)
     if not good.all():
         rest = (~good).nonzero().squeeze(-1)
         chunk = max(1, MAX_FALLBACK_ELEMENTS // max(1, M ** 3))
-        outs = [_fallback(H[c], F[c], G[c], h[c], tol) for c in rest.split(chunk)]
-        idx = idx.index_put((rest,), torch.cat([o[0] for o in outs]))
-        lam_S = lam_S.index_put((rest,), torch.cat([o[1] for o in outs]))
-        status = status.index_put((rest,), torch.cat([o[2] for o in outs]))
-        x_r, lam_r = _vertices(H[rest], F[rest], G[rest], h[rest], idx[rest],
-                               _point(a0[rest], W[rest], lam_S[rest], idx[rest]), lam_S[rest])
-        x, lam_S = x.index_put((rest,), x_r), lam_S.index_put((rest,), lam_r)
+        outs = [_fallback(H[c], Hinv[c], F[c], G[c], h[c], a0[c], tol) for c in rest.split(chunk)]
+        idx[rest], x[rest], lam_S[rest], status[rest] = (torch.cat([o[k] for o in outs]) for k in range(4))
+        # unsolved problems: the unconstrained minimiser, no active rows
+        unsolved = (status != QPStatus.OPTIMAL).unsqueeze(1)
+        x = torch.where(unsolved, a0, x)
+        idx = torch.where(unsolved, -1, idx)
+        lam_S = torch.where(unsolved, 0.0, lam_S)
     ok = torch.ones(B, dtype=torch.bool, device=G.device)  # every chosen set is nonsingular by construction
     return idx, status, x, scatter_rows(lam_S, idx, M), ok
+
+
+def _primal_feasible(G, h, x, tol):
+    """``[B]``: ``x`` satisfies every row within ``tol`` × :func:`~hmarl_cbf.qp.kkt.row_scale`
+    (written out for two variables: a reduction over a size-2 dimension is slow on CPU)."""
+    absG = G.abs()
+    scale = torch.addcmul(h.abs().add_(1.0), absG[..., 0].add(absG[..., 1]), x.abs().amax(-1, keepdim=True).add_(1.0))
+    return matvec(G, x).sub_(h).sub_(scale.mul_(tol)).amax(-1) <= 0
+
+
+def planar_backward(H, G, x, lam, idx, grad_x, solved):
+    """Closed-form implicit gradients of two-variable problems (same results as
+    :func:`~hmarl_cbf.qp.kkt.kkt_backward`, which solves the padded 4 × 4 KKT system).
+
+    ``K [dx; dy] = [−g; 0]`` per active set: no row ``dx = −H⁻¹g``; one row ``s``:
+    ``dy = −(sᵀH⁻¹g) / (sᵀH⁻¹s)``, ``dx = −H⁻¹(g + dy s)``; two rows: ``dx = 0``,
+    ``G_Sᵀ dy = −g`` (Cramer). Shapes: H ``[B,2,2]``, G ``[B,M,2]``, x ``[B,2]``, lam ``[B,M]``,
+    idx ``[B,2]`` (``-1``: unused), grad_x ``[B,2]``, solved ``[B]`` (others get zeros).
+    Returns ``(∂L/∂H, ∂L/∂F, ∂L/∂G, ∂L/∂h)``.
+    """
+    B, M, _ = G.shape
+    safe = idx.clamp(min=0)
+    G_S = torch.gather(G, 1, safe.unsqueeze(-1).expand(-1, -1, 2))  # [B, 2, 2]
+    single, pair = (idx >= 0).unbind(1)
+    Hinv = inverse(H)
+    u = matvec(Hinv, grad_x)  # H⁻¹g
+    s = G_S[:, 0]
+    w = matvec(Hinv, s)  # H⁻¹s
+    p = matvec(s.unsqueeze(1), w).squeeze(1)
+    dy1 = matvec(s.unsqueeze(1), u).squeeze(1).div_(torch.where(single, p, 1.0)).neg_() * single
+    dx1 = torch.addcmul(u, dy1.unsqueeze(1), w).neg_()
+    det = _det(G_S)
+    inv = torch.where(pair & (det != 0), det, 1.0).reciprocal_().unsqueeze(1)
+    dy2 = matvec(_adjugate(G_S).transpose(1, 2), grad_x).mul_(-inv)
+    keep = solved.unsqueeze(1)
+    dx = torch.where(pair.unsqueeze(1), 0.0, dx1) * keep
+    dy_S = torch.where(pair.unsqueeze(1), dy2, torch.stack([dy1, torch.zeros_like(dy1)], 1)) * keep
+    dy = scatter_rows(dy_S, idx, M)
+    xdx = dx.unsqueeze(-1) * x.unsqueeze(-2)
+    grad_H = 0.5 * (xdx + xdx.transpose(1, 2))
+    grad_G = torch.addcmul(lam.unsqueeze(-1) * dx.unsqueeze(-2), dy.unsqueeze(-1), x.unsqueeze(-2))
+    return grad_H, dx, grad_G, -dy

@@ -49,6 +49,8 @@ def _as_batched(name: str, t: torch.Tensor, batch_shape: torch.Size, tail: tuple
         raise QPInputError(
             f"{name} has shape {tuple(t.shape)}, expected [..., {', '.join(map(str, tail))}]"
         )
+    if t.shape == (*batch_shape, *tail):
+        return t
     try:
         return t.expand(*batch_shape, *tail)
     except RuntimeError as err:
@@ -152,7 +154,7 @@ def _check_values(H, F, Gbar, hbar, lb, ub) -> None:
         for name, t in (("H", H), ("F", F), ("G", Gbar)):
             if not torch.isfinite(t).all():
                 raise QPInputError(f"{name} contains NaN or inf; QP data must be finite")
-        if torch.isnan(hbar).any() or (hbar == -torch.inf).any():
+        if not bool((hbar > -torch.inf).all()):  # NaN compares False too
             raise QPInputError(
                 "h, lb or ub contains NaN, or h/ub is -inf / lb is +inf; only +inf "
                 "(no constraint) is allowed in h and ub, -inf in lb"
@@ -220,11 +222,19 @@ def live_rows(Gbar: torch.Tensor, hbar: torch.Tensor, layout: QPLayout) -> torch
         lb, ub = bound_values(hbar, layout)
         G, h = Gbar[:, :m], hbar[:, :m]
         if bool(torch.isfinite(lb).all() & torch.isfinite(ub).all()):
-            reach = (G.clamp(min=0) * ub.unsqueeze(1) + G.clamp(max=0) * lb.unsqueeze(1)).sum(-1)
+            # max over the box of g·a = g·c + |g|·w (centre c, half-widths w), column by column:
+            # a reduction over a dimension of 2–6 elements is slow on CPU
+            c, w = (0.5 * (ub + lb)).unsqueeze(1), (0.5 * (ub - lb)).unsqueeze(1)
+            absG = G.abs()
+            reach = G[..., 0] * c[..., 0]
+            for k in range(G.shape[-1]):
+                if k:
+                    reach.addcmul_(G[..., k], c[..., k])
+                reach.addcmul_(absG[..., k], w[..., k])
         else:  # 0 · inf must count as 0
             zero = torch.zeros((), dtype=G.dtype, device=G.device)
             reach = torch.where(G > 0, G * ub.unsqueeze(1), torch.where(G < 0, G * lb.unsqueeze(1), zero)).sum(-1)
-        dead = (h == torch.inf) | (h - reach > 1e-9 * (1.0 + h.abs()))
+        dead = (h - reach > 1e-9 * (1.0 + h.abs())) | (h == torch.inf)
     return ~dead
 
 
