@@ -148,18 +148,17 @@ class _QPFunction(torch.autograd.Function):
         dtype = H.dtype
         H64, F64, G64, h64, broken = _sanitize(H, F, G, h, checked)
         B, M, n = G64.shape
+        planar = method == "enumerate" and n == 2  # returns the unconstrained point where unsolved
         if method == "enumerate":
             idx, status, x, lam, ok = solve_enumeration(H64, F64, G64, h64, tol, warm)
             mask = idx >= 0
-            status = torch.where(
-                (status == QPStatus.OPTIMAL) & ~ok, torch.full_like(status, QPStatus.NUMERICAL),
-                status,
-            )
+            if not planar:  # the two-variable solver only returns nonsingular sets
+                status = torch.where((status == QPStatus.OPTIMAL) & ~ok, QPStatus.NUMERICAL, status)
         else:
             x, lam, idx, mask, status = _interior_point_exact(H64, F64, G64, h64, tol, max_iter)
-        status = torch.where(broken, torch.full_like(status, QPStatus.NUMERICAL), status)
+        if not checked:
+            status = torch.where(broken, QPStatus.NUMERICAL, status)
         optimal = status == QPStatus.OPTIMAL
-        planar = method == "enumerate" and n == 2  # returns the unconstrained point where unsolved
         if not planar and not optimal.all():  # the unsolved get the unconstrained minimiser, no multipliers
             rest = (~optimal).nonzero().squeeze(-1)
             L, _ = torch.linalg.cholesky_ex(H64[rest])

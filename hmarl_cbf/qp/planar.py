@@ -158,6 +158,38 @@ def _fallback(H, Hinv, F, G, h, a0, tol):
     return table[pick], x, torch.stack([lam_i, lam_j], 1), status
 
 
+def _farkas(G, h, idx, excess, tol):
+    """``[b]`` bool: an infeasibility certificate built from a failed winner.
+
+    If the winner's rows ``S`` (``idx [b, 2]``; ``excess [b, M]`` of its point, see
+    :func:`_row_excess`) are the dual-feasible set of
+    largest dual value and the problem is infeasible, every violated row ``l`` is a
+    nonpositive combination ``g_l = Σ r_s g_s`` of them (else one dual active-set step from
+    ``S`` would reach a set of larger dual value). Then ``u = (1, −r) ≥ 0`` has ``Ḡᵀu = 0`` and
+    ``h̄ᵀu = −(g_l·x − h_l) < 0``: Farkas' lemma. Checked for the most violated row, within
+    ``tol``; a problem it does not certify goes to :func:`_fallback`.
+    """
+    l = excess.argmax(-1, keepdim=True)
+    g_l, h_l = torch.gather(G, 1, l.unsqueeze(-1).expand(-1, -1, 2)).squeeze(1), torch.gather(h, 1, l).squeeze(1)
+    safe = idx.clamp(min=0)
+    G_S = torch.gather(G, 1, safe.unsqueeze(-1).expand(-1, -1, 2))  # [b, 2, 2]
+    h_S = torch.gather(h, 1, safe)
+    single, pair = (idx >= 0).unbind(1)
+    # two rows: G_Sᵀ r = g_l; one row s: r = g_l·s / s·s, valid when g_l ∥ s; none: g_l = 0
+    det = _det(G_S)
+    r2 = matvec(_adjugate(G_S).transpose(1, 2), g_l) / torch.where(det != 0, det, torch.nan).unsqueeze(1)
+    s = G_S[:, 0]
+    r1 = matvec(s.unsqueeze(1), g_l).squeeze(1) / matvec(s.unsqueeze(1), s).squeeze(1)
+    parallel = (g_l - r1.unsqueeze(1) * s).abs().amax(-1) <= tol * g_l.abs().amax(-1)
+    r1 = torch.where(parallel, r1, torch.nan)
+    r = torch.where(pair.unsqueeze(1), r2, torch.stack([torch.where(single, r1, 0.0), torch.zeros_like(r1)], 1))
+    rows_or_zero = single | (g_l.abs().amax(-1) == 0)  # no active row: only a violated zero row certifies
+    nonpositive = r.amax(-1) <= tol * (1.0 + r.abs().amax(-1))  # NaN (singular, not parallel) fails
+    rh = r.clamp(max=0.0) * h_S
+    value = h_l - rh[:, 0] - rh[:, 1]
+    return rows_or_zero & nonpositive & (value < -tol * (1.0 + h_l.abs() + rh.abs().amax(-1)))
+
+
 @lru_cache(maxsize=32)
 def _pairs_cpu(M: int):
     """Row pairs ``i < j`` as index vectors ``(I, J)`` and the candidate table ``[1 + M + M(M−1)/2, 2]``
@@ -167,6 +199,11 @@ def _pairs_cpu(M: int):
                        torch.stack([I, J], 1)])
     return I, J, table
 
+
+#: The screen's singular-pair threshold on ``det P_SS / (p_i p_j) = sin²∠(g_i, g_j)`` (H-metric):
+#: float32 rounding leaves ≈ 1e-7 for parallel rows, so pairs within ≈ 0.2° of parallel are
+#: left to the float64 fallback.
+SCREEN_PIVOT = 64 * torch.finfo(torch.float32).eps
 
 #: Cost given to screened-out candidates (finite: the masks are float, see :mod:`.masks`).
 EXCLUDED = -1e30
@@ -216,7 +253,7 @@ def _dual_screen(Hinv, G, r, tol):
     pij.addcmul_(torch.index_select(W1, 0, I, out=t5), torch.index_select(G1, 0, J, out=t6))
     floor = torch.mul(pi, pj, out=t5)
     det = torch.addcmul(floor, pij, pij, value=-1.0, out=t6)
-    torch.gt(det, floor.mul_(SINGULAR_PIVOT), out=ok2)  # nonsingular (zero rows: 0 > 0 fails)
+    torch.gt(det, floor.mul_(SCREEN_PIVOT), out=ok2)  # nonsingular (zero rows: 0 > 0 fails)
     inv = torch.maximum(det, floor, out=t5).clamp_(min=tiny).reciprocal_()
     li = torch.mul(pj, ri, out=t6).addcmul_(pij, rj, value=-1.0).mul_(inv)
     lj = pi.mul_(rj).addcmul_(pij, ri, value=-1.0).mul_(inv)
@@ -244,13 +281,18 @@ def solve_planar(H, F, G, h, tol: float = 1e-9):
     r = matvec(G, a0).sub_(h)
     idx = _dual_screen(Hinv, G, r, tol)
     x, lam_S, ok = kkt_point(H, Hinv, F, G, h, a0, idx)
-    good = ok & _primal_feasible(G, h, x, tol) & dual_feasible(lam_S, tol)
+    excess = _row_excess(G, h, x, tol)
+    good = ok & (excess.amax(-1) <= 0) & dual_feasible(lam_S, tol)
     status = torch.full((B,), QPStatus.OPTIMAL, dtype=torch.int8, device=G.device)
     if not good.all():
         rest = (~good).nonzero().squeeze(-1)
-        chunk = max(1, MAX_FALLBACK_ELEMENTS // max(1, M ** 3))
-        outs = [_fallback(H[c], Hinv[c], F[c], G[c], h[c], a0[c], tol) for c in rest.split(chunk)]
-        idx[rest], x[rest], lam_S[rest], status[rest] = (torch.cat([o[k] for o in outs]) for k in range(4))
+        proven = _farkas(G[rest], h[rest], idx[rest], excess[rest], tol)
+        status[rest[proven]] = QPStatus.INFEASIBLE
+        rest = rest[~proven]
+        if rest.numel():
+            chunk = max(1, MAX_FALLBACK_ELEMENTS // max(1, M ** 3))
+            outs = [_fallback(H[c], Hinv[c], F[c], G[c], h[c], a0[c], tol) for c in rest.split(chunk)]
+            idx[rest], x[rest], lam_S[rest], status[rest] = (torch.cat([o[k] for o in outs]) for k in range(4))
         # unsolved problems: the unconstrained minimiser, no active rows
         unsolved = (status != QPStatus.OPTIMAL).unsqueeze(1)
         x = torch.where(unsolved, a0, x)
@@ -260,12 +302,13 @@ def solve_planar(H, F, G, h, tol: float = 1e-9):
     return idx, status, x, scatter_rows(lam_S, idx, M), ok
 
 
-def _primal_feasible(G, h, x, tol):
-    """``[B]``: ``x`` satisfies every row within ``tol`` × :func:`~hmarl_cbf.qp.kkt.row_scale`
-    (written out for two variables: a reduction over a size-2 dimension is slow on CPU)."""
+def _row_excess(G, h, x, tol):
+    """``[B, M]`` residual of each row at ``x [B, 2]`` beyond ``tol`` × its
+    :func:`~hmarl_cbf.qp.kkt.row_scale` (``≤ 0``: the row holds; written out for two
+    variables: a reduction over a size-2 dimension is slow on CPU)."""
     absG = G.abs()
     scale = torch.addcmul(h.abs().add_(1.0), absG[..., 0].add(absG[..., 1]), x.abs().amax(-1, keepdim=True).add_(1.0))
-    return matvec(G, x).sub_(h).sub_(scale.mul_(tol)).amax(-1) <= 0
+    return matvec(G, x).sub_(h).sub_(scale.mul_(tol))
 
 
 def planar_backward(H, G, x, lam, idx, grad_x, solved):

@@ -124,10 +124,11 @@ def prepare(
             f"G{tuple(G.shape)} h{tuple(h.shape)}"
         ) from err
     B = batch_shape.numel()
-    Hb = _as_batched("H", H, batch_shape, (n, n)).reshape(B, n, n)
-    Fb = _as_batched("F", F, batch_shape, (n,)).reshape(B, n)
-    Gb = _as_batched("G", G, batch_shape, (m, n)).reshape(B, m, n)
-    hb = _as_batched("h", h, batch_shape, (m,)).reshape(B, m)
+    flat = lambda t, *tail: t if t.shape == (B, *tail) else t.reshape(B, *tail)  # noqa: E731 (no view node)
+    Hb = flat(_as_batched("H", H, batch_shape, (n, n)), n, n)
+    Fb = flat(_as_batched("F", F, batch_shape, (n,)), n)
+    Gb = flat(_as_batched("G", G, batch_shape, (m, n)), m, n)
+    hb = flat(_as_batched("h", h, batch_shape, (m,)), m)
     eye = torch.eye(n, dtype=dtype, device=device)
     rows, rhs, cols = [Gb], [hb], {}
     for name, t, sign in (("ub", ub_t, 1.0), ("lb", lb_t, -1.0)):
