@@ -135,10 +135,15 @@ def prepare(
         cols[name] = ()
         if t is None:
             continue
-        tb = _as_batched(name, t, batch_shape, (n,)).reshape(B, n)
-        finite = torch.isfinite(tb).any(0) if tb.shape[0] else torch.zeros(n, dtype=torch.bool)
+        tb = flat(_as_batched(name, t, batch_shape, (n,)), n)
+        # which columns are bounded in some problem (on the caller's tensor: often just [n])
+        small = t.reshape(-1, n)
+        finite = torch.isfinite(small).any(0) if small.shape[0] and B else torch.zeros(n, dtype=torch.bool)
         keep = tuple(int(i) for i in finite.nonzero().flatten().tolist())
-        if keep:
+        if len(keep) == n:
+            rows.append((eye if sign > 0 else -eye).expand(B, n, n))
+            rhs.append(tb if sign > 0 else -tb)
+        elif keep:
             sel = torch.tensor(keep, device=device)
             rows.append((sign * eye[sel]).expand(B, len(keep), n))
             rhs.append(sign * tb.index_select(1, sel))
@@ -153,7 +158,8 @@ def prepare(
 def _check_values(H, F, Gbar, hbar, lb, ub) -> None:
     with torch.no_grad():
         for name, t in (("H", H), ("F", F), ("G", Gbar)):
-            if not torch.isfinite(t).all():
+            # max |t| is non-finite iff some entry is (NaN propagates); cheaper than a bool reduction
+            if t.numel() and not bool(torch.isfinite(t.abs().amax())):
                 raise QPInputError(f"{name} contains NaN or inf; QP data must be finite")
         if not bool((hbar > -torch.inf).all()):  # NaN compares False too
             raise QPInputError(
@@ -162,13 +168,18 @@ def _check_values(H, F, Gbar, hbar, lb, ub) -> None:
             )
         if lb is not None and ub is not None and (lb > ub).any():
             raise QPInputError("lb > ub for some variable; the bounds must satisfy lb <= ub")
-        pd = positive_definite(0.5 * (H + H.transpose(-1, -2)).double())
+        pd = positive_definite((H if is_symmetric(H) else 0.5 * (H + H.transpose(-1, -2))).double())
         if not pd.all():
             bad = int((~pd).nonzero()[0, 0])
             raise QPInputError(
                 f"H is not positive definite (problem {bad} of the flattened batch); "
                 "HMARL-CBF QPs need a strictly convex cost"
             )
+
+
+def is_symmetric(H: torch.Tensor) -> bool:
+    """Every ``H [B, n, n]`` of the batch is exactly symmetric."""
+    return H.numel() == 0 or bool(torch.equal(H, H.transpose(-1, -2)))
 
 
 def positive_definite(H: torch.Tensor) -> torch.Tensor:
