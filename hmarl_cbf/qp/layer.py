@@ -26,7 +26,16 @@ from .enumeration import (
 from .interior_point import polish, solve_interior_point
 from .kkt import kkt_backward
 from .planar import planar_backward
-from .problem import QPLayout, bound_values, column_index, compact_rows, live_rows, positive_definite, prepare
+from .problem import (
+    QPLayout,
+    bound_values,
+    column_index,
+    compact_rows,
+    live_rows,
+    padding_free_rows,
+    positive_definite,
+    prepare,
+)
 from .status import QPStatus
 
 Method = Literal["auto", "enumerate", "interior_point"]
@@ -223,7 +232,9 @@ def solve_qp(
             problems get status ``NUMERICAL`` and a finite ``x`` instead.
         presolve: drop rows that cannot bind inside the bounds (``h = +inf``, or ``h`` above
             the row's maximum over the box) before choosing the method; exact, it only
-            makes the problems smaller (padding slots of CBF rows cost nothing).
+            makes the problems smaller (padding slots of CBF rows cost nothing). With two
+            variables only the ``h = +inf`` rows are dropped: there a finite row that cannot
+            bind costs less in the closed-form enumeration than the test for it.
         warm_start: a previous solution of problems of the same shape (e.g. the last env
             step's): its active sets are tried first and kept where they satisfy the KKT
             conditions (enumeration only; exact, a wrong guess only costs its check).
@@ -234,7 +245,9 @@ def solve_qp(
     """
     Hb, Fb, Gbar, hbar, layout = prepare(H, F, G, h, lb, ub, validate)
     args = (method, tol, max_iter, validate)
-    live = live_rows(Gbar, hbar, layout) if presolve and layout.m and Gbar.shape[0] else None
+    live = None
+    if presolve and layout.m and Gbar.shape[0]:
+        live = live_rows(Gbar, hbar, layout) if layout.n != 2 else padding_free_rows(hbar, layout)
     warm = _warm_rows(warm_start, layout, Gbar.shape[0])
     x, lam, status, active = _solve_compacted(Hb, Fb, Gbar, hbar, live, layout, *args, warm)
     return _unflatten(x, lam, status, active, layout)

@@ -205,7 +205,8 @@ def _pairs_cpu(M: int):
 #: left to the float64 fallback.
 SCREEN_PIVOT = 64 * torch.finfo(torch.float32).eps
 
-#: Cost given to screened-out candidates (finite: the masks are float, see :mod:`.masks`).
+#: Added to the cost of screened-out candidates (finite: the masks are float, see :mod:`.masks`);
+#: costs are clamped to ±1e29, so a screened-out candidate never beats the empty set's 0.
 EXCLUDED = -1e30
 
 
@@ -243,7 +244,7 @@ def _dual_screen(Hinv, G, r, tol):
     lam1 = rT / p.clamp(min=tiny)
     dual1 = masks.gt(p, tiny).mul_(masks.ge(lam1, -tol * (1.0 + lam1.abs())))
     cost[0].zero_()
-    torch.mul(lam1.mul_(rT).clamp_(-1e29, 1e29), dual1, out=cost[1 : 1 + M]).add_(dual1.sub_(1.0).mul_(-EXCLUDED))
+    torch.add(lam1.mul_(rT).clamp_(-1e29, 1e29), dual1.sub_(1.0).mul_(-EXCLUDED), out=cost[1 : 1 + M])
     # pairs: P_SS λ = r_S by Cramer's rule
     torch.index_select(p, 0, I, out=pi)
     torch.index_select(p, 0, J, out=pj)
@@ -257,10 +258,11 @@ def _dual_screen(Hinv, G, r, tol):
     inv = torch.maximum(det, floor, out=t5).clamp_(min=tiny).reciprocal_()
     li = torch.mul(pj, ri, out=t6).addcmul_(pij, rj, value=-1.0).mul_(inv)
     lj = pi.mul_(rj).addcmul_(pij, ri, value=-1.0).mul_(inv)
-    bound = torch.maximum(torch.abs(li, out=pj), torch.abs(lj, out=t5), out=pj).add_(1.0).mul_(-tol)
-    dual2 = torch.ge(torch.minimum(li, lj, out=pij), bound, out=t5).mul_(ok2)
-    cost2 = torch.mul(li, ri, out=cost[1 + M :]).addcmul_(lj, rj).clamp_(-1e29, 1e29).mul_(dual2)
-    cost2.add_(dual2.sub_(1.0).mul_(-EXCLUDED))  # screened-out pairs: EXCLUDED
+    # min(λ) ≥ −tol (1 + max(λ)): the relative dual test of the float64 check (both negative: fails)
+    slack = torch.minimum(li, lj, out=pij).add_(torch.maximum(li, lj, out=pj), alpha=tol)
+    dual2 = torch.ge(slack, -tol, out=t5).mul_(ok2)
+    cost2 = torch.mul(li, ri, out=cost[1 + M :]).addcmul_(lj, rj).clamp_(-1e29, 1e29)
+    cost2.add_(dual2.sub_(1.0).mul_(-EXCLUDED))  # screened out: ≤ EXCLUDED + 1e29, below the empty set's 0
     return table[_first_max(cost, work[: C * B].view(C, B) if C <= 8 * C2 else torch.empty_like(cost))]
 
 
@@ -338,8 +340,11 @@ def planar_backward(H, G, x, lam, idx, grad_x, solved):
     keep = solved.unsqueeze(1)
     dx = torch.where(pair.unsqueeze(1), 0.0, dx1) * keep
     dy_S = torch.where(pair.unsqueeze(1), dy2, torch.stack([dy1, torch.zeros_like(dy1)], 1)) * keep
-    dy = scatter_rows(dy_S, idx, M)
     xdx = dx.unsqueeze(-1) * x.unsqueeze(-2)
     grad_H = 0.5 * (xdx + xdx.transpose(1, 2))
-    grad_G = torch.addcmul(lam.unsqueeze(-1) * dx.unsqueeze(-2), dy.unsqueeze(-1), x.unsqueeze(-2))
-    return grad_H, dx, grad_G, -dy
+    # λ dxᵀ + dy xᵀ is zero off the active rows: formed on the [B, 2] slots, then scattered
+    lam_S = torch.gather(lam, 1, safe) * single.unsqueeze(1)  # single: any row used (padding last)
+    lam_S[:, 1] *= pair
+    grad_G_S = torch.addcmul(lam_S.unsqueeze(-1) * dx.unsqueeze(1), dy_S.unsqueeze(-1), x.unsqueeze(1))
+    grad_G = G.new_zeros(B, M, 2).scatter_add_(1, safe.unsqueeze(-1).expand(-1, -1, 2), grad_G_S)
+    return grad_H, dx, grad_G, scatter_rows(dy_S.neg_(), idx, M)

@@ -250,6 +250,14 @@ def live_rows(Gbar: torch.Tensor, hbar: torch.Tensor, layout: QPLayout) -> torch
     return ~dead
 
 
+def padding_free_rows(hbar: torch.Tensor, layout: QPLayout) -> torch.Tensor | None:
+    """``[B, m]`` bool: rows of ``G`` with a finite ``h`` (``None`` when every row has one)."""
+    h = hbar[:, : layout.m]
+    if not bool(torch.isinf(h).any()):
+        return None
+    return h < torch.inf
+
+
 def compact_rows(Gbar: torch.Tensor, hbar: torch.Tensor, layout: QPLayout, live: torch.Tensor | None = None):
     """Drop the rows of ``G`` that cannot bind (:func:`live_rows`), keeping the bound rows.
 
