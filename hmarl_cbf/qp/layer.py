@@ -31,6 +31,7 @@ from .problem import (
     bound_values,
     column_index,
     compact_rows,
+    is_symmetric,
     live_rows,
     padding_free_rows,
     positive_definite,
@@ -127,7 +128,7 @@ def _sanitize(H, F, G, h, checked: bool):
     are replaced by the trivial problem ``H = I, F = 0, G = 0, h = 1``. ``checked``: the data
     were validated already (finite, PD), so only the ``+inf`` rows need handling.
     """
-    H = 0.5 * (H + H.transpose(1, 2)).double()
+    H = (H if is_symmetric(H) else 0.5 * (H + H.transpose(1, 2))).double()
     F, G, h = F.double(), G.double(), h.double()
     free_row = h == torch.inf
     if free_row.any():
@@ -301,27 +302,29 @@ def _solve_compacted(Hb, Fb, Gbar, hbar, live, layout: QPLayout, method, tol, ma
     return x, lam, status, active
 
 
+def _bound_part(values, layout: QPLayout, cols: tuple[int, ...], start: int):
+    """``[B, n]`` per-variable values of the bound rows ``start : start + len(cols)`` (zero /
+    False for variables without a bound row; a view when every variable has one)."""
+    n, B = layout.n, values.shape[0]
+    part = values[:, start : start + len(cols)]
+    if cols == tuple(range(n)):
+        return part
+    full = values.new_zeros(B, n)
+    if cols:
+        full[:, column_index(cols)] = part
+    return full
+
+
 def _unflatten(x, lam, status, active, layout: QPLayout) -> QPSolution:
     bs, n, m = layout.batch_shape, layout.n, layout.m
-    n_ub = len(layout.ub_cols)
-    lam_ub, lam_lb = lam.new_zeros(lam.shape[0], n), lam.new_zeros(lam.shape[0], n)
-    act_ub = torch.zeros(lam.shape[0], n, dtype=torch.bool, device=lam.device)
-    act_lb = torch.zeros_like(act_ub)
-    if n_ub:
-        cols = column_index(layout.ub_cols)
-        lam_ub[:, cols] = lam[:, m : m + n_ub]
-        act_ub[:, cols] = active[:, m : m + n_ub]
-    if layout.lb_cols:
-        cols = column_index(layout.lb_cols)
-        lam_lb[:, cols] = lam[:, m + n_ub :]
-        act_lb[:, cols] = active[:, m + n_ub :]
+    ub_at, lb_at = m, m + len(layout.ub_cols)
     return QPSolution(
         x=x.reshape(*bs, n),
         lam=lam[:, :m].reshape(*bs, m),
-        lam_lb=lam_lb.reshape(*bs, n),
-        lam_ub=lam_ub.reshape(*bs, n),
+        lam_lb=_bound_part(lam, layout, layout.lb_cols, lb_at).reshape(*bs, n),
+        lam_ub=_bound_part(lam, layout, layout.ub_cols, ub_at).reshape(*bs, n),
         active=active[:, :m].reshape(*bs, m),
         status=status.reshape(bs),
-        active_lb=act_lb.reshape(*bs, n),
-        active_ub=act_ub.reshape(*bs, n),
+        active_lb=_bound_part(active, layout, layout.lb_cols, lb_at).reshape(*bs, n),
+        active_ub=_bound_part(active, layout, layout.ub_cols, ub_at).reshape(*bs, n),
     )

@@ -36,13 +36,14 @@ MAX_FALLBACK_ELEMENTS = 1 << 23
 
 @lru_cache(maxsize=8)
 def _adjugate_sign(dtype: torch.dtype, device: torch.device) -> torch.Tensor:
-    """``adj(A) = flip(A)ᵀ ∘ sign`` for 2 × 2 blocks (``[[d, −b], [−c, a]]``)."""
+    """``adj(A)ᵀ = flip(A) ∘ sign`` for 2 × 2 blocks (``adj(A) = [[d, −b], [−c, a]]``)."""
     return torch.tensor([[1.0, -1.0], [-1.0, 1.0]], dtype=dtype, device=device)
 
 
-def _adjugate(A):
-    """``[B, 2, 2]`` adjugates of ``A [B, 2, 2]`` (``A⁻¹ = adj(A) / det(A)``)."""
-    return A.flip(-1, -2).transpose(1, 2) * _adjugate_sign(A.dtype, A.device)
+def _adjugate_t(A):
+    """``[B, 2, 2]`` transposed adjugates ``adj(A)ᵀ`` of ``A [B, 2, 2]`` (``A⁻ᵀ = adj(A)ᵀ / det A``;
+    contiguous: elementwise ops on transposed views are several times slower on CPU)."""
+    return A.flip(-1, -2) * _adjugate_sign(A.dtype, A.device)
 
 
 def _det(A):
@@ -56,9 +57,14 @@ def matvec(A, v):
     return torch.addcmul(A[..., 0] * v[:, 0:1], A[..., 1], v[:, 1:2])
 
 
+def rmatvec(A, v):
+    """``Aᵀ v`` for ``A [B, 2, 2]``, ``v [B, 2]`` -> ``[B, 2]``."""
+    return torch.addcmul(A[:, 0] * v[:, 0:1], A[:, 1], v[:, 1:2])
+
+
 def inverse(H):
     """``[B, 2, 2]`` inverses of positive-definite ``H [B, 2, 2]`` (closed form)."""
-    return _adjugate(H) / _det(H)[:, None, None]
+    return _adjugate_t(H).div_(_det(H).view(-1, 1, 1))  # symmetric: adj(H) = adj(H)ᵀ
 
 
 def _factor_points(H, F, G):
@@ -75,7 +81,9 @@ def kkt_point(H, Hinv, F, G, h, a0, idx):
     their intersection ``G_S x = h_S`` and ``G_Sᵀ λ = −(Hx + F)`` by Cramer's rule (exact to
     rounding however ill-conditioned ``H`` is, unlike ``a₀ − (H⁻¹G_Sᵀ)λ``).
 
-    Returns ``x [B, 2]``, ``lam_S [B, 2]`` and ``ok [B]`` (the set's system is nonsingular).
+    Returns ``x [B, 2]``, ``lam_S [B, 2]``, ``ok [B]`` (the set's system is nonsingular) and
+    the set's rows ``(G_S [B,2,2], h_S [B,2], adj(G_S)ᵀ, 1/det(G_S) [B,1], det ≠ 0 [B])`` for
+    :func:`_farkas`.
     """
     tiny = torch.finfo(G.dtype).tiny ** 0.5
     safe = idx.clamp(min=0)
@@ -93,13 +101,13 @@ def kkt_point(H, Hinv, F, G, h, a0, idx):
     det = _det(G_S)
     ok2 = det != 0
     inv = torch.where(ok2, det, 1.0).reciprocal_().unsqueeze(1)
-    adj = _adjugate(G_S)
-    x2 = matvec(adj, h_S).mul_(inv)
+    adj_t = _adjugate_t(G_S)
+    x2 = rmatvec(adj_t, h_S).mul_(inv)  # G_S⁻¹ h_S
     q = matvec(H, x2).add_(F)
-    lam2 = matvec(adj.transpose(1, 2), q).mul_(-inv)
+    lam2 = matvec(adj_t, q).mul_(-inv)  # −G_S⁻ᵀ q
     x = torch.where(pair.unsqueeze(1), x2, torch.where(single.unsqueeze(1), x1, a0))
     lam_S = torch.where(pair.unsqueeze(1), lam2, torch.stack([lam1 * single, torch.zeros_like(lam1)], 1))
-    return x, lam_S, torch.where(pair, ok2, ok1 | ~single)
+    return x, lam_S, torch.where(pair, ok2, ok1 | ~single), (G_S, h_S, adj_t, inv, ok2)
 
 
 def _fallback(H, Hinv, F, G, h, a0, tol):
@@ -158,26 +166,23 @@ def _fallback(H, Hinv, F, G, h, a0, tol):
     return table[pick], x, torch.stack([lam_i, lam_j], 1), status
 
 
-def _farkas(G, h, idx, excess, tol):
+def _farkas(G, h, idx, excess, rows, tol):
     """``[b]`` bool: an infeasibility certificate built from a failed winner.
 
-    If the winner's rows ``S`` (``idx [b, 2]``; ``excess [b, M]`` of its point, see
-    :func:`_row_excess`) are the dual-feasible set of
-    largest dual value and the problem is infeasible, every violated row ``l`` is a
-    nonpositive combination ``g_l = Σ r_s g_s`` of them (else one dual active-set step from
-    ``S`` would reach a set of larger dual value). Then ``u = (1, −r) ≥ 0`` has ``Ḡᵀu = 0`` and
+    If the winner's rows ``S`` (``idx [b, 2]``; ``rows`` from :func:`kkt_point`; ``excess
+    [b, M]`` of its point, see :func:`_row_excess`) are the dual-feasible set of largest dual
+    value and the problem is infeasible, every violated row ``l`` is a nonpositive
+    combination ``g_l = Σ r_s g_s`` of them (else one dual active-set step from ``S`` would
+    reach a set of larger dual value). Then ``u = (1, −r) ≥ 0`` has ``Ḡᵀu = 0`` and
     ``h̄ᵀu = −(g_l·x − h_l) < 0``: Farkas' lemma. Checked for the most violated row, within
     ``tol``; a problem it does not certify goes to :func:`_fallback`.
     """
     l = excess.argmax(-1, keepdim=True)
     g_l, h_l = torch.gather(G, 1, l.unsqueeze(-1).expand(-1, -1, 2)).squeeze(1), torch.gather(h, 1, l).squeeze(1)
-    safe = idx.clamp(min=0)
-    G_S = torch.gather(G, 1, safe.unsqueeze(-1).expand(-1, -1, 2))  # [b, 2, 2]
-    h_S = torch.gather(h, 1, safe)
+    G_S, h_S, adj_t, inv, nonsingular = rows
     single, pair = (idx >= 0).unbind(1)
     # two rows: G_Sᵀ r = g_l; one row s: r = g_l·s / s·s, valid when g_l ∥ s; none: g_l = 0
-    det = _det(G_S)
-    r2 = matvec(_adjugate(G_S).transpose(1, 2), g_l) / torch.where(det != 0, det, torch.nan).unsqueeze(1)
+    r2 = torch.where(nonsingular.unsqueeze(1), matvec(adj_t, g_l).mul_(inv), torch.nan)  # G_Sᵀ r = g_l
     s = G_S[:, 0]
     r1 = matvec(s.unsqueeze(1), g_l).squeeze(1) / matvec(s.unsqueeze(1), s).squeeze(1)
     parallel = (g_l - r1.unsqueeze(1) * s).abs().amax(-1) <= tol * g_l.abs().amax(-1)
@@ -282,15 +287,15 @@ def solve_planar(H, F, G, h, tol: float = 1e-9):
     a0 = -matvec(Hinv, F)
     r = matvec(G, a0).sub_(h)
     idx = _dual_screen(Hinv, G, r, tol)
-    x, lam_S, ok = kkt_point(H, Hinv, F, G, h, a0, idx)
+    x, lam_S, ok, rows = kkt_point(H, Hinv, F, G, h, a0, idx)
     excess = _row_excess(G, h, x, tol)
     good = ok & (excess.amax(-1) <= 0) & dual_feasible(lam_S, tol)
     status = torch.full((B,), QPStatus.OPTIMAL, dtype=torch.int8, device=G.device)
     if not good.all():
-        rest = (~good).nonzero().squeeze(-1)
-        proven = _farkas(G[rest], h[rest], idx[rest], excess[rest], tol)
-        status[rest[proven]] = QPStatus.INFEASIBLE
-        rest = rest[~proven]
+        # on every problem: cheaper than selecting the few that need it
+        proven = ~good & _farkas(G, h, idx, excess, rows, tol)
+        status = torch.where(proven, QPStatus.INFEASIBLE, status)
+        rest = (~good & ~proven).nonzero().squeeze(-1)
         if rest.numel():
             chunk = max(1, MAX_FALLBACK_ELEMENTS // max(1, M ** 3))
             outs = [_fallback(H[c], Hinv[c], F[c], G[c], h[c], a0[c], tol) for c in rest.split(chunk)]
@@ -336,15 +341,16 @@ def planar_backward(H, G, x, lam, idx, grad_x, solved):
     dx1 = torch.addcmul(u, dy1.unsqueeze(1), w).neg_()
     det = _det(G_S)
     inv = torch.where(pair & (det != 0), det, 1.0).reciprocal_().unsqueeze(1)
-    dy2 = matvec(_adjugate(G_S).transpose(1, 2), grad_x).mul_(-inv)
+    dy2 = matvec(_adjugate_t(G_S), grad_x).mul_(-inv)  # −G_S⁻ᵀ g
     keep = solved.unsqueeze(1)
     dx = torch.where(pair.unsqueeze(1), 0.0, dx1) * keep
     dy_S = torch.where(pair.unsqueeze(1), dy2, torch.stack([dy1, torch.zeros_like(dy1)], 1)) * keep
-    xdx = dx.unsqueeze(-1) * x.unsqueeze(-2)
-    grad_H = 0.5 * (xdx + xdx.transpose(1, 2))
+    # outer products as 2 × 2 matrix products (broadcast products of [B,2,1] and [B,1,2] are slow)
+    rows = torch.stack([dx, x], 1)  # [B, 2, 2]: rows dxᵀ, xᵀ
+    grad_H = torch.bmm(torch.stack([x, dx], 2), rows).mul_(0.5)  # ½(x dxᵀ + dx xᵀ)
     # λ dxᵀ + dy xᵀ is zero off the active rows: formed on the [B, 2] slots, then scattered
     lam_S = torch.gather(lam, 1, safe) * single.unsqueeze(1)  # single: any row used (padding last)
     lam_S[:, 1] *= pair
-    grad_G_S = torch.addcmul(lam_S.unsqueeze(-1) * dx.unsqueeze(1), dy_S.unsqueeze(-1), x.unsqueeze(1))
+    grad_G_S = torch.bmm(torch.stack([lam_S, dy_S], 2), rows)
     grad_G = G.new_zeros(B, M, 2).scatter_add_(1, safe.unsqueeze(-1).expand(-1, -1, 2), grad_G_S)
     return grad_H, dx, grad_G, scatter_rows(dy_S.neg_(), idx, M)

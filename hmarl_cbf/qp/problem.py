@@ -116,8 +116,9 @@ def prepare(
     m = G.shape[-2]
     shapes = [H.shape[:-2], F.shape[:-1], G.shape[:-2], h.shape[:-1]]
     shapes += [t.shape[:-1] for t in (lb_t, ub_t) if t is not None]
-    try:
-        batch_shape = torch.broadcast_shapes(*shapes)
+    widest = max(shapes, key=len)
+    try:  # the common cases (one batch shape, shared [n] bounds) without torch's slower general rule
+        batch_shape = widest if all(t == widest or not t for t in shapes) else torch.broadcast_shapes(*shapes)
     except RuntimeError as err:
         raise QPInputError(
             f"batch shapes do not broadcast: H{tuple(H.shape)} F{tuple(F.shape)} "
