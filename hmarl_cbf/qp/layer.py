@@ -45,6 +45,10 @@ Method = Literal["auto", "enumerate", "interior_point"]
 #: (measured crossover, see docs/benchmarks.md), else runs the interior-point method.
 ENUMERATION_MAX_CANDIDATES = 300
 
+#: The same for two variables (closed-form enumeration, :mod:`.planar`): measured faster than
+#: the interior point up to 2 347 candidates (64 rows plus the box; docs/benchmarks.md).
+PLANAR_MAX_CANDIDATES = 2400
+
 
 @dataclass
 class QPSolution:
@@ -81,6 +85,8 @@ def choose_method(n_rows: int, n: int, method: Method, G: torch.Tensor | None = 
     small enough for the one-shot dense enumeration is enumerated whatever its size."""
     if method == "auto":
         count = n_candidates(n_rows, n)
+        if n == 2:
+            return "enumerate" if count <= PLANAR_MAX_CANDIDATES else "interior_point"
         if count > ENUMERATION_MAX_CANDIDATES and G is not None and count <= 8 * ENUMERATION_MAX_CANDIDATES:
             count = n_structural_candidates(row_supports(G), n)
         if count <= ENUMERATION_MAX_CANDIDATES:

@@ -26,7 +26,7 @@ import torch
 
 from . import masks
 from .kkt import SINGULAR_PIVOT, dual_feasible, scatter_rows
-from .scratch import scratch
+from .scratch import MAX_KEPT_ELEMENTS, scratch
 from .status import QPStatus
 
 #: Bound on the elements of one fallback chunk's ``[pairs, M, chunk]`` residual tensor
@@ -286,7 +286,13 @@ def solve_planar(H, F, G, h, tol: float = 1e-9):
     Hinv = inverse(H)
     a0 = -matvec(Hinv, F)
     r = matvec(G, a0).sub_(h)
-    idx = _dual_screen(Hinv, G, r, tol)
+    # the screen's scratch memory holds ≈ 9 [pairs, B] tensors: chunks keep it bounded
+    chunk = max(1, MAX_KEPT_ELEMENTS // (9 * (1 + M + M * (M - 1) // 2)))
+    if B <= chunk:
+        idx = _dual_screen(Hinv, G, r, tol)
+    else:
+        idx = torch.cat([_dual_screen(Hinv[i : i + chunk], G[i : i + chunk], r[i : i + chunk], tol)
+                         for i in range(0, B, chunk)])
     x, lam_S, ok, rows = kkt_point(H, Hinv, F, G, h, a0, idx)
     excess = _row_excess(G, h, x, tol)
     good = ok & (excess.amax(-1) <= 0) & dual_feasible(lam_S, tol)
