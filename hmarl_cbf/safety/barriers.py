@@ -55,6 +55,10 @@ class Barrier:
         as_bounds: every row of the family involves a single control (e.g. a wall under the
             double integrator), so it is folded into that control's bounds instead of adding
             QP rows; the CBF relaxation of infeasible QPs still relaxes it.
+        fuse_key: families with the same key (and adjacent in the layer's list) compute the
+            same rows from the same kind of objects, so the layer evaluates them in one call
+            on their concatenated objects, each slot with its own family's gains (fewer tensor
+            operations; the rows are identical). ``None``: evaluated alone.
     """
 
     name: str
@@ -72,6 +76,7 @@ class Barrier:
     as_bounds: bool = False
     learned_orders: tuple[int, ...] | None = None
     learn_shape: bool = True
+    fuse_key: tuple | None = None
 
     def __post_init__(self):
         if self.learned_orders is None:
@@ -360,7 +365,9 @@ def frenet_ellipse_distance(name: str, longitudinal_margin: float = 1.0, lateral
         return -lg, lf + k1 * bdot + k2 * (bdot + k1 * b), b
 
     kw.setdefault("learned_orders", (1,))
-    return Barrier(name, fn, 2, True, 1, _constant_velocity((0, 1), (2, 3)), analytic=analytic, **kw)
+    key = ("frenet_ellipse", longitudinal_margin, lateral_margin, power, class_k, kw.get("share", 1.0),
+           tuple(kw["learned_orders"]))
+    return Barrier(name, fn, 2, True, 1, _constant_velocity((0, 1), (2, 3)), analytic=analytic, fuse_key=key, **kw)
 
 
 def corridor(name: str, index: int = 1, lower: float | None = None, upper: float | None = None,

@@ -125,13 +125,16 @@ class SafetyLayer(torch.nn.Module):
         method: str = "auto",
         h_default: float = 1.0,
         warm_start: bool = True,
+        eliminate_slacks: bool = False,
     ):
         super().__init__()
         self.warm_start, self._last = warm_start, {}
+        self.eliminate_slacks = eliminate_slacks and dynamics.control_dim == 2
         names = [b.name for b in barriers] + [c.name for c in clfs or []]
         if len(set(names)) != len(names):
             raise ValueError(f"barrier / CLF names must be unique, got {names}")
         self.dynamics, self.barriers, self.clfs = dynamics, list(barriers), list(clfs or [])
+        self._groups = self._fuse(self.barriers)
         self.phi_max, self.relax_weight, self.method = phi_max, relax_weight, method
         nu = dynamics.control_dim
         spec = QPParameterSpec(phi_max)
@@ -155,28 +158,33 @@ class SafetyLayer(torch.nn.Module):
         x, dyn = inputs.x, self.dynamics
         B, N, nx = x.shape
         Gs, hs, values = [], [], {}
-        for bar in self.barriers:
+        for group in self._groups:
+            bar = group[0]
             if bar.as_bounds != as_bounds:
                 continue
             ck = get_class_k(bar.class_k)
-            gains = self._gains(bar, phi, x)
-            if bar.n_shape_params and not bar.learn_shape:
-                shape = x.new_tensor(bar.shape_default).expand(B, N, -1)
-            else:
-                shape = phi.get(f"cbf/{bar.name}/shape", x.new_zeros(B, N, 0))
             if bar.needs_other:
-                if bar.name not in inputs.others:
-                    raise KeyError(f"SafetyInputs.others lacks {bar.name!r} (barrier family)")
-                y, mask = inputs.others[bar.name], inputs.masks[bar.name]
+                for b in group:
+                    if b.name not in inputs.others:
+                        raise KeyError(f"SafetyInputs.others lacks {b.name!r} (barrier family)")
+                ys = [inputs.others[b.name] for b in group]
+                Ks = [y.shape[2] for y in ys]
+                y = ys[0] if len(group) == 1 else torch.cat(ys, 2)
+                mask = inputs.masks[bar.name] if len(group) == 1 else torch.cat([inputs.masks[b.name] for b in group], 2)
                 K = y.shape[2]
                 xe = x.unsqueeze(2).expand(B, N, K, nx)
-                gains, shape = gains.unsqueeze(2), shape.unsqueeze(2).expand(B, N, K, -1)
+                if len(group) == 1:
+                    gains = self._gains(bar, phi, x).unsqueeze(2)
+                else:  # each slot with its own family's gains
+                    gains = torch.cat([self._gains(b, phi, x).unsqueeze(2).expand(B, N, k, -1)
+                                       for b, k in zip(group, Ks, strict=True)], 2)
+                shape = self._shape(bar, phi, x).unsqueeze(2).expand(B, N, K, -1)
             else:
-                y, xe = inputs.context.get(bar.name), x
+                gains, shape = self._gains(bar, phi, x).unsqueeze(2), self._shape(bar, phi, x)
+                y, xe, Ks = inputs.context.get(bar.name), x, [bar.n_values]
                 mask = inputs.masks.get(bar.name)
                 if mask is None:
                     mask = torch.ones(B, N, bar.n_values, dtype=torch.bool, device=x.device)
-                gains = gains.unsqueeze(2)  # broadcast over the family's values
 
             rows = bar.analytic(xe, y, shape, dyn, gains) if bar.analytic is not None else None
             if rows is None:
@@ -189,10 +197,32 @@ class SafetyLayer(torch.nn.Module):
                 h = bar.share * h
             Gs.append(torch.where(mask.unsqueeze(-1), G, torch.zeros_like(G)))
             hs.append(torch.where(mask, h, torch.full_like(h, torch.inf)))
-            values[bar.name] = torch.where(mask, b.detach(), torch.full_like(b, torch.inf))
+            b = torch.where(mask, b.detach(), torch.full_like(b, torch.inf))
+            values.update(zip((m.name for m in group), b.split(Ks, 2) if len(group) > 1 else [b], strict=True))
         if not Gs:
             return x.new_zeros(B, N, 0, dyn.control_dim), x.new_zeros(B, N, 0), values
         return torch.cat(Gs, dim=2), torch.cat(hs, dim=2), values
+
+    @staticmethod
+    def _shape(bar: Barrier, phi: dict[str, torch.Tensor], x: torch.Tensor) -> torch.Tensor:
+        """``[B, N, n_shape]`` shape parameters: learned from ``φ`` or the fixed defaults."""
+        B, N = x.shape[:2]
+        if bar.n_shape_params and not bar.learn_shape:
+            return x.new_tensor(bar.shape_default).expand(B, N, -1)
+        return phi.get(f"cbf/{bar.name}/shape", x.new_zeros(B, N, 0))
+
+    @staticmethod
+    def _fuse(barriers: list[Barrier]) -> list[list[Barrier]]:
+        """Adjacent families with the same ``fuse_key`` (pairwise, no learned shape) as groups."""
+        groups: list[list[Barrier]] = []
+        for b in barriers:
+            prev = groups[-1][0] if groups else None
+            if (prev is not None and b.fuse_key is not None and b.fuse_key == prev.fuse_key and b.needs_other
+                    and prev.needs_other and b.as_bounds == prev.as_bounds and not b.n_shape_params):
+                groups[-1].append(b)
+            else:
+                groups.append([b])
+        return groups
 
     @staticmethod
     def _gains(bar: Barrier, phi: dict[str, torch.Tensor], x: torch.Tensor) -> torch.Tensor:
@@ -311,9 +341,15 @@ class SafetyLayer(torch.nn.Module):
 
         start = time.perf_counter()
         flat = lambda t: t.reshape(B * N, *t.shape[2:])  # noqa: E731
-        sol = self._solve_warm("clf" if use_clfs else "filter", flat(H), flat(F), flat(G), flat(h), flat(lb_h),
-                               flat(ub_h), method=self.method, validate=False)
-        z, status = sol.x, sol.status
+        if nc and self.eliminate_slacks:
+            c = flat(clf_G[..., :nu])
+            u_r, status = self._solve_slacks_eliminated(flat(H_u), flat(F_u), c, flat(clf_h), flat(slack_w),
+                                                       flat(Gc), flat(hc), flat(lb_t), flat(ub_t))
+            z = torch.cat([u_r, torch.einsum("ajx,ax->aj", c, u_r).sub(flat(clf_h)).clamp(min=0.0)], -1)
+        else:
+            sol = self._solve_warm("clf" if use_clfs else "filter", flat(H), flat(F), flat(G), flat(h),
+                                   flat(lb_h), flat(ub_h), method=self.method, validate=False)
+            z, status = sol.x, sol.status
         status = torch.where(flat(crossed), torch.full_like(status, QPStatus.INFEASIBLE), status)
         unsolved = status != QPStatus.OPTIMAL
         relaxed = torch.zeros_like(unsolved)
@@ -361,6 +397,46 @@ class SafetyLayer(torch.nn.Module):
             solve_ms=solve_ms,
         )
         return u, info
+
+    def _solve_slacks_eliminated(self, H_u, F_u, c, d, w, G, h, lb, ub):
+        """The hard QP with its CLF slacks eliminated (exact): controls ``[A, nu]``, status ``[A]``.
+
+        At the optimum each slack is ``e_j = max(0, c_j·u − d_j)`` (rows ``c_j·u − e_j ≤ d_j``,
+        cost ``½ w_j e_j²``, ``e`` free), so the QP over ``[u, e]`` is the convex, piecewise
+        quadratic ``min ½uᵀH_u u + F_uᵀu + Σ_j ½ w_j max(0, c_j·u − d_j)²`` over ``u`` with the
+        same hard rows. Each activity pattern ``P`` of the CLFs gives one QP over ``u`` alone
+        (``H_u + Σ_{j∈P} w_j c_j c_jᵀ``, ``F_u − Σ_{j∈P} w_j d_j c_j``); they are all hard-feasible
+        or none is, and the solution of smallest true cost is the optimum. With two controls
+        that is ``2^n_clf`` two-variable QPs (closed-form enumeration) instead of one QP with
+        ``2 + n_clf`` variables. Gradients flow through the chosen pattern. The patterns' costs
+        are formed in float64 (``w c cᵀ`` can dwarf ``H_u``).
+
+        Shapes (``A`` agents): H_u ``[A,nu,nu]``, F_u ``[A,nu]``, c ``[A,nc,nu]``, d, w ``[A,nc]``,
+        G ``[A,M,nu]``, h ``[A,M]``, lb, ub ``[A,nu]``.
+        """
+        A, nc, nu = c.shape
+        dtype = H_u.dtype
+        H_u, F_u, c, d, w, G, h, lb, ub = (t.double() for t in (H_u, F_u, c, d, w, G, h, lb, ub))
+        P = self._patterns(nc, c)  # [K, nc] 0/1
+        K = P.shape[0]
+        wc = w.unsqueeze(-1) * c  # [A, nc, nu]
+        H_P = H_u.unsqueeze(1) + torch.einsum("kj,ajx,ajy->akxy", P, wc, c)
+        F_P = F_u.unsqueeze(1) - torch.einsum("kj,ajx->akx", P, wc * d.unsqueeze(-1))
+        rep = lambda t: t.unsqueeze(1).expand(A, K, *t.shape[1:])  # noqa: E731
+        sol = solve_qp(H_P, F_P, rep(G), rep(h), rep(lb), rep(ub), method=self.method, validate=False)
+        u = sol.x  # [A, K, nu]
+        excess = (torch.einsum("akx,ajx->akj", u, c) - d.unsqueeze(1)).clamp(min=0.0)
+        cost = (0.5 * torch.einsum("akx,axy,aky->ak", u, H_u, u) + torch.einsum("akx,ax->ak", u, F_u)
+                + 0.5 * (w.unsqueeze(1) * excess * excess).sum(-1))
+        best = torch.where(sol.status == QPStatus.OPTIMAL, cost.detach(), torch.inf).argmin(1)  # none: 0
+        u_best = u.gather(1, best.view(A, 1, 1).expand(A, 1, nu)).squeeze(1)
+        return u_best.to(dtype), sol.status.gather(1, best.unsqueeze(1)).squeeze(1)
+
+    @staticmethod
+    def _patterns(nc: int, like: torch.Tensor) -> torch.Tensor:
+        """``[2^nc, nc]`` every 0/1 activity pattern of ``nc`` CLFs (dtype / device of ``like``)."""
+        bits = torch.arange(1 << nc, device=like.device).unsqueeze(1) >> torch.arange(nc, device=like.device)
+        return (bits & 1).to(like.dtype)
 
     def _bounds(self, inputs: SafetyInputs, x: torch.Tensor, nc: int):
         B, N, _ = x.shape

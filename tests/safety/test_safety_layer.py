@@ -422,3 +422,66 @@ def test_discrete_time_distance_rows_keep_the_hocbf_invariant_for_the_euler_step
             return 2 * (dp @ dv) + k1 * ((dp @ dp) - R * R)
 
         assert float(psi(x1)) == pytest.approx((1 - k2 * dt) * float(psi(x)), abs=1e-10)
+
+
+def _driving_layer_and_inputs(seed=0, B=3, N=6, **layer_kw):
+    """A MetaDrive-like layer (two ellipse families, road edges, speed and heading CLFs) on
+    random Frenet inputs, float64."""
+    from hmarl_cbf.safety import frenet_ellipse_distance, lateral_heading_tracking
+
+    g = torch.Generator().manual_seed(seed)
+    u = lambda *s: torch.rand(*s, generator=g, dtype=D64)  # noqa: E731
+    x = torch.stack([20 * u(B, N), 2 * u(B, N) - 1, 0.4 * u(B, N) - 0.2, 12 * u(B, N), 0.02 * (u(B, N) - 0.5)], -1)
+
+    def objects(K):  # 7–15 m ahead or behind along the lane, anywhere across it, at about the ego's speed
+        ahead = torch.where(u(B, N, K) < 0.5, -1.0, 1.0)
+        p = x[..., :1] + ahead * (7 + 8 * u(B, N, K))
+        return torch.stack([p, 7 * u(B, N, K) - 3.5, x[..., 3:4] + 4 * u(B, N, K) - 2, 0.4 * u(B, N, K) - 0.2,
+                            4 + u(B, N, K), 1.8 + 0.2 * u(B, N, K)], -1)
+
+    others = {"vehicles": objects(4), "obstacles": objects(2)}
+    masks = {"vehicles": u(B, N, 4) < 0.8, "obstacles": u(B, N, 2) < 0.6, "road": torch.ones(B, N, 2, dtype=torch.bool)}
+    edges = torch.stack([-4 - u(B, N), 4 + u(B, N)], -1)
+    targets = {"speed": 15 * u(B, N, 1), "heading": 2 * u(B, N, 1) - 1}
+    dyn = FrenetBicycle(wheelbase=2.47)
+    barriers = [frenet_ellipse_distance("vehicles", 1.0, 0.3, alpha_default=2.0),
+                frenet_ellipse_distance("obstacles", 1.0, 0.3, alpha_default=3.0),
+                corridor("road", index=1, learned_orders=(1,))]
+    clfs = [state_tracking("speed", (3,), slack_weight_default=8.0),
+            lateral_heading_tracking("heading", slack_weight_default=8.0)]
+    layer = SafetyLayer(dyn, barriers, clfs, **layer_kw)
+    inputs = SafetyInputs(x, others, masks, context={"road": edges}, targets=targets)
+    phi = layer.spec.squash(torch.randn(B, N, layer.spec.dim, generator=g, dtype=D64))
+    return layer, inputs, phi
+
+
+def test_eliminated_clf_slacks_give_the_same_controls_and_gradients():
+    """Four two-variable QPs per agent (one per CLF activity pattern) solve the QP over
+    [u, e] exactly: same controls, slacks, statuses and parameter gradients."""
+    outs = []
+    for eliminate in (False, True):
+        layer, inputs, phi = _driving_layer_and_inputs(eliminate_slacks=eliminate, warm_start=False)
+        phi = phi.detach().requires_grad_(True)
+        u, info = layer(inputs, phi)
+        (grad,) = torch.autograd.grad((u * torch.linspace(-1, 1, u.numel(), dtype=D64).view_as(u)).sum(), phi)
+        outs.append((u, info, grad))
+    (u0, i0, g0), (u1, i1, g1) = outs
+    assert torch.equal(i0.status, i1.status) and (i0.status == QPStatus.OPTIMAL).float().mean() > 0.5
+    assert (u0 - u1).abs().max() < 1e-9 and (i0.clf_slack - i1.clf_slack).abs().max() < 1e-8
+    assert (i0.clf_slack > 1e-6).any()  # some CLF is active, so the patterns matter
+    assert (g0 - g1).abs().max() < 1e-7 * (1 + g0.abs().max())
+
+
+def test_fused_barrier_families_give_the_same_rows():
+    """Adjacent families with one fuse key are evaluated in one call: same rows and values."""
+    import dataclasses
+
+    layer, inputs, phi = _driving_layer_and_inputs()
+    assert [len(g) for g in layer._groups] == [2, 1]
+    separate = SafetyLayer(layer.dynamics, [dataclasses.replace(b, fuse_key=None) for b in layer.barriers], layer.clfs)
+    assert [len(g) for g in separate._groups] == [1, 1, 1]
+    p = layer.spec.split(phi)
+    G0, h0, v0 = layer.constraint_rows(inputs, p)
+    G1, h1, v1 = separate.constraint_rows(inputs, p)
+    assert torch.equal(G0, G1) and torch.equal(h0, h1)
+    assert v0.keys() == v1.keys() and all(torch.equal(v0[k], v1[k]) for k in v0)
