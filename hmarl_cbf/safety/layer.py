@@ -169,8 +169,8 @@ class SafetyLayer(torch.nn.Module):
                         raise KeyError(f"SafetyInputs.others lacks {b.name!r} (barrier family)")
                 ys = [inputs.others[b.name] for b in group]
                 Ks = [y.shape[2] for y in ys]
-                y = ys[0] if len(group) == 1 else torch.cat(ys, 2)
-                mask = inputs.masks[bar.name] if len(group) == 1 else torch.cat([inputs.masks[b.name] for b in group], 2)
+                masks = [inputs.masks[b.name] for b in group]
+                y, mask = (ys[0], masks[0]) if len(group) == 1 else (torch.cat(ys, 2), torch.cat(masks, 2))
                 K = y.shape[2]
                 xe = x.unsqueeze(2).expand(B, N, K, nx)
                 if len(group) == 1:
