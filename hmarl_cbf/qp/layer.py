@@ -25,7 +25,7 @@ from .enumeration import (
 )
 from .interior_point import polish, solve_interior_point
 from .kkt import kkt_backward
-from .planar import planar_backward
+from .planar import inverse, planar_backward, solve_planar
 from .problem import (
     QPLayout,
     bound_values,
@@ -165,8 +165,12 @@ class _QPFunction(torch.autograd.Function):
         H64, F64, G64, h64, broken = _sanitize(H, F, G, h, checked)
         B, M, n = G64.shape
         planar = method == "enumerate" and n == 2  # returns the unconstrained point where unsolved
+        Hinv = inverse(H64) if planar else H64.new_zeros(0)  # kept for the closed-form backward
         if method == "enumerate":
-            idx, status, x, lam, ok = solve_enumeration(H64, F64, G64, h64, tol, warm)
+            if planar and warm is None:
+                idx, status, x, lam, ok = solve_planar(H64, F64, G64, h64, tol, Hinv)
+            else:
+                idx, status, x, lam, ok = solve_enumeration(H64, F64, G64, h64, tol, warm)
             mask = idx >= 0
             if not planar:  # the two-variable solver only returns nonsingular sets
                 status = torch.where((status == QPStatus.OPTIMAL) & ~ok, QPStatus.NUMERICAL, status)
@@ -188,18 +192,18 @@ class _QPFunction(torch.autograd.Function):
         # padded slots (-1) point at row 0 too: accumulate, so they cannot overwrite a real row 0
         hits = torch.zeros(B, M, dtype=torch.int32, device=G.device)
         active = hits.scatter_add_(1, idx.clamp(min=0), (mask & optimal.unsqueeze(-1)).to(torch.int32)) > 0
-        ctx.save_for_backward(H64, G64, x, lam, idx, mask, optimal)
+        ctx.save_for_backward(H64, G64, x, lam, idx, mask, optimal, Hinv)
         ctx.dtype, ctx.planar = dtype, planar
         ctx.mark_non_differentiable(status, active)
         return x.to(dtype), lam.to(dtype), status, active
 
     @staticmethod
     def backward(ctx, grad_x, grad_lam, grad_status, grad_active):
-        H, G, x, lam, idx, mask, optimal = ctx.saved_tensors
+        H, G, x, lam, idx, mask, optimal, Hinv = ctx.saved_tensors
         if grad_x is None:
             return (None,) * 10
         if ctx.planar:
-            gH, gF, gG, gh = planar_backward(H, G, x, lam, idx, grad_x.double(), optimal)
+            gH, gF, gG, gh = planar_backward(Hinv, G, x, lam, idx, grad_x.double(), optimal)
         else:
             gH, gF, gG, gh = kkt_backward(H, G, x, lam, idx, mask, grad_x.double(), optimal)
         dt = ctx.dtype
@@ -325,7 +329,7 @@ def _unflatten(x, lam, status, active, layout: QPLayout) -> QPSolution:
     bs, n, m = layout.batch_shape, layout.n, layout.m
     ub_at, lb_at = m, m + len(layout.ub_cols)
     return QPSolution(
-        x=x.reshape(*bs, n),
+        x=x if x.shape == (*bs, n) else x.reshape(*bs, n),  # no view node when already shaped
         lam=lam[:, :m].reshape(*bs, m),
         lam_lb=_bound_part(lam, layout, layout.lb_cols, lb_at).reshape(*bs, n),
         lam_ub=_bound_part(lam, layout, layout.ub_cols, ub_at).reshape(*bs, n),

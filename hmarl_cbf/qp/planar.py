@@ -215,13 +215,18 @@ SCREEN_PIVOT = 64 * torch.finfo(torch.float32).eps
 EXCLUDED = -1e30
 
 
+@lru_cache(maxsize=32)
+def _first_weights(C: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """``[C, 1]`` weights ``C − i`` of :func:`_first_max`."""
+    return C - torch.arange(C, dtype=dtype, device=device).unsqueeze(1)
+
+
 def _first_max(cost, out):
     """Index ``[B]`` of the first maximum along dim 0 of ``cost [C, B]`` (``argmax`` and bool
     masks are several times slower than this float arithmetic on CPU); ``out``: scratch
     ``[C, B]``."""
     C = cost.shape[0]
-    weight = C - torch.arange(C, dtype=cost.dtype, device=cost.device).unsqueeze(1)  # C − i
-    at_max = torch.ge(cost, cost.amax(0, keepdim=True), out=out).mul_(weight)
+    at_max = torch.ge(cost, cost.amax(0, keepdim=True), out=out).mul_(_first_weights(C, cost.dtype, cost.device))
     return (C - at_max.amax(0)).long()
 
 
@@ -271,19 +276,20 @@ def _dual_screen(Hinv, G, r, tol):
     return table[_first_max(cost, work[: C * B].view(C, B) if C <= 8 * C2 else torch.empty_like(cost))]
 
 
-def solve_planar(H, F, G, h, tol: float = 1e-9):
+def solve_planar(H, F, G, h, tol: float = 1e-9, Hinv=None):
     """Optimal active set and KKT point of every two-variable problem (module docstring).
 
     Args:
         H ``[B,2,2]`` (PD, symmetric), F ``[B,2]``, G ``[B,M,2]``, h ``[B,M]``, float64.
         tol: relative primal / dual feasibility tolerance.
+        Hinv: ``H⁻¹`` when the caller has it (e.g. to keep it for :func:`planar_backward`).
 
     Returns:
         ``idx [B,2]`` (active rows, ascending, ``-1`` padded), ``status [B]`` (int8
         :class:`QPStatus`), ``x [B,2]``, ``lam [B,M]`` and ``ok [B]`` (nonsingular system).
     """
     B, M, _ = G.shape
-    Hinv = inverse(H)
+    Hinv = inverse(H) if Hinv is None else Hinv
     a0 = -matvec(Hinv, F)
     r = matvec(G, a0).sub_(h)
     # the screen's scratch memory holds ≈ 9 [pairs, B] tensors: chunks keep it bounded
@@ -324,13 +330,13 @@ def _row_excess(G, h, x, tol):
     return matvec(G, x).sub_(h).sub_(scale.mul_(tol))
 
 
-def planar_backward(H, G, x, lam, idx, grad_x, solved):
+def planar_backward(Hinv, G, x, lam, idx, grad_x, solved):
     """Closed-form implicit gradients of two-variable problems (same results as
     :func:`~hmarl_cbf.qp.kkt.kkt_backward`, which solves the padded 4 × 4 KKT system).
 
     ``K [dx; dy] = [−g; 0]`` per active set: no row ``dx = −H⁻¹g``; one row ``s``:
     ``dy = −(sᵀH⁻¹g) / (sᵀH⁻¹s)``, ``dx = −H⁻¹(g + dy s)``; two rows: ``dx = 0``,
-    ``G_Sᵀ dy = −g`` (Cramer). Shapes: H ``[B,2,2]``, G ``[B,M,2]``, x ``[B,2]``, lam ``[B,M]``,
+    ``G_Sᵀ dy = −g`` (Cramer). Shapes: Hinv = H⁻¹ ``[B,2,2]``, G ``[B,M,2]``, x ``[B,2]``, lam ``[B,M]``,
     idx ``[B,2]`` (``-1``: unused), grad_x ``[B,2]``, solved ``[B]`` (others get zeros).
     Returns ``(∂L/∂H, ∂L/∂F, ∂L/∂G, ∂L/∂h)``.
     """
@@ -338,7 +344,6 @@ def planar_backward(H, G, x, lam, idx, grad_x, solved):
     safe = idx.clamp(min=0)
     G_S = torch.gather(G, 1, safe.unsqueeze(-1).expand(-1, -1, 2))  # [B, 2, 2]
     single, pair = (idx >= 0).unbind(1)
-    Hinv = inverse(H)
     u = matvec(Hinv, grad_x)  # H⁻¹g
     s = G_S[:, 0]
     w = matvec(Hinv, s)  # H⁻¹s

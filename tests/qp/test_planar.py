@@ -27,7 +27,7 @@ def test_closed_form_backward_matches_the_kkt_solve():
     solved = status == QPStatus.OPTIMAL
     assert all(int(((sizes == k) & solved).sum()) > 20 for k in (0, 1, 2)) and int((~solved).sum()) >= 40
     g = torch.randn(600, 2, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
-    ours = planar.planar_backward(H, G, x, lam, idx, g, solved)
+    ours = planar.planar_backward(planar.inverse(H), G, x, lam, idx, g, solved)
     ref = kkt_backward(H, G, x, lam, idx, idx >= 0, g, solved)
     for a, b in zip(ours, ref, strict=True):
         assert (a - b).abs().max() < 1e-9 * (1.0 + b.abs().max())
