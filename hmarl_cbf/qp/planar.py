@@ -7,16 +7,20 @@ contiguous ``[candidate, problem]`` tensors (the ``M`` single rows and the ``M(M
 pairs), with no batched matrix products on 2 × 2 blocks and no gathers across strided
 dimensions — on small matrices those cost more than the arithmetic.
 
-1. *Dual screen* (float32, float 0/1 masks, see :mod:`.masks`): by weak duality the
-   dual-feasible candidate (``λ_S ≥ 0``) of largest cost ``½F·a₀ + ½λ_S·r_S`` is the optimum,
-   so no candidate is checked against the rows.
-2. *Verify* the winner in float64: its multipliers from the reduced system (a pair's point and
-   multipliers from its two rows by Cramer's rule), primal and dual feasibility.
-3. *Fallback* for the problems that fail (infeasible ones, degenerate ties), float64: the
-   residual of row ``l`` at a candidate's point is ``r_l − Σ_{s∈S} λ_s P_sl`` (no points
-   needed), so every candidate is checked against every row; the cheapest primal- and
-   dual-feasible one wins (else the cheapest primal-feasible one); none primal feasible
-   proves infeasibility.
+1. *Dual screen* (float32, float 0/1 masks, see :mod:`.masks`; temporaries in
+   :mod:`.scratch` memory, in chunks of bounded size): by weak duality the dual-feasible
+   candidate (``λ_S ≥ 0``) of largest cost ``½F·a₀ + ½λ_S·r_S`` is the optimum, so no
+   candidate is checked against the rows.
+2. *Verify* the winner in float64 (:func:`kkt_point`): one row's projection of ``a₀``, or a
+   pair's point and multipliers from its two rows by Cramer's rule; primal and dual
+   feasibility.
+3. *Farkas certificate* (:func:`_farkas`) for winners that fail: an infeasible problem's
+   dual-max winner proves its infeasibility from its most violated row.
+4. *Fallback* (:func:`_fallback`) for what is left (degenerate ties, mostly), float64: every
+   candidate's point against every row; the first primal- and dual-feasible candidate wins
+   (else the cheapest primal-feasible one); none primal feasible proves infeasibility.
+
+The backward pass (:func:`planar_backward`) is the closed form of the KKT solve.
 """
 from __future__ import annotations
 
