@@ -71,10 +71,12 @@ def inverse(H):
     return _adjugate_t(H).div_(_det(H).view(-1, 1, 1))  # symmetric: adj(H) = adj(H)ᵀ
 
 
-def _factor_points(H, F, G):
-    """Closed-form ``a₀ = −H⁻¹F [B,2]`` and ``W = GH⁻¹ [B,M,2]``."""
-    Hinv = inverse(H)
-    return -matvec(Hinv, F), torch.stack([matvec(G, Hinv[:, 0]), matvec(G, Hinv[:, 1])], -1)
+def _row_products(Hinv, G0, G1):
+    """Candidate-major rows ``W = GH⁻¹`` (``W0, W1 [M, B]``) and ``p = diag(GH⁻¹Gᵀ) [M, B]``
+    from the columns ``G0, G1 [M, B]`` of ``G`` and ``Hinv [B, 2, 2]``."""
+    a, b, d = Hinv[:, 0, 0], Hinv[:, 0, 1], Hinv[:, 1, 1]
+    W0, W1 = torch.addcmul(a * G0, b, G1), torch.addcmul(b * G0, d, G1)
+    return W0, W1, torch.addcmul(W0 * G0, W1, G1)
 
 
 def kkt_point(H, Hinv, F, G, h, a0, idx):
@@ -130,11 +132,9 @@ def _fallback(H, Hinv, F, G, h, a0, tol):
     I, J, table = (t.to(G.device) for t in _pairs_cpu(M))
     tiny = torch.finfo(G.dtype).tiny ** 0.5
     G0, G1, hT = G[..., 0].t().contiguous(), G[..., 1].t().contiguous(), h.t().contiguous()  # [M, b]
-    ia, ib, id_ = Hinv[:, 0, 0], Hinv[:, 0, 1], Hinv[:, 1, 1]
     A0, A1 = a0[:, 0], a0[:, 1]
     # one row: w = H⁻¹g, λ = (g·a₀ − h) / (gᵀH⁻¹g)
-    W0, W1 = torch.addcmul(ia * G0, ib, G1), torch.addcmul(ib * G0, id_, G1)
-    p = torch.addcmul(W0 * G0, W1, G1)
+    W0, W1, p = _row_products(Hinv, G0, G1)
     r = torch.addcmul(G0 * A0, G1, A1).sub_(hT)
     ok1 = p > tiny
     lam1 = r / p.clamp(min=tiny)
@@ -142,7 +142,7 @@ def _fallback(H, Hinv, F, G, h, a0, tol):
     gi0, gi1, hi, pi, ri = (t.index_select(0, I) for t in (G0, G1, hT, p, r))
     gj0, gj1, hj, pj, rj = (t.index_select(0, J) for t in (G0, G1, hT, p, r))
     det = gi0 * gj1 - gi1 * gj0
-    ok2 = det * det * (ia * id_ - ib * ib) > SINGULAR_PIVOT * pi * pj
+    ok2 = det * det * _det(Hinv) > SINGULAR_PIVOT * pi * pj  # det(G_S H⁻¹ G_Sᵀ) = det(G_S)² det(H⁻¹)
     inv = 1.0 / torch.where(ok2, det, 1.0)
     X0, X1 = (gj1 * hi - gi1 * hj) * inv, (gi0 * hj - gj0 * hi) * inv
     q0 = torch.addcmul(H[:, 0, 0] * X0, H[:, 0, 1], X1).add_(F[:, 0])
@@ -246,11 +246,9 @@ def _dual_screen(Hinv, G, r, tol):
     I, J, table = (t.to(G.device) for t in _pairs_cpu(M))
     C2, C = I.numel(), 1 + M + I.numel()
     tiny = torch.finfo(G.dtype).tiny ** 0.5
-    a, b, d = Hinv[:, 0, 0], Hinv[:, 0, 1], Hinv[:, 1, 1]  # [B]
     G0, G1 = G[..., 0].t().contiguous(), G[..., 1].t().contiguous()  # [M, B]
-    W0, W1 = torch.addcmul(a * G0, b, G1), torch.addcmul(b * G0, d, G1)  # rows of G H⁻¹
+    W0, W1, p = _row_products(Hinv, G0, G1)
     rT = r.t().contiguous()
-    p = torch.addcmul(W0 * G0, W1, G1)  # diag(P)
     work = scratch((8 * C2 + C) * B, G.dtype, G.device)
     pi, pj, ri, rj, pij, t5, t6, ok2 = work[: 8 * C2 * B].view(8, C2, B).unbind(0)
     cost = work[8 * C2 * B :].view(C, B)  # 2 × dual cost − Fᵀa₀ per candidate: ∅, rows, pairs

@@ -113,6 +113,10 @@ class SafetyLayer(torch.nn.Module):
         relax_weight: weight ``ρ`` of the CBF relaxation used only for infeasible QPs.
         method: QP method passed to :func:`~hmarl_cbf.qp.solve_qp`.
         warm_start: try the previous call's active sets first (see the module docstring).
+        eliminate_slacks: two controls only; solve the CLF slacks in closed form (one
+            two-variable QP per CLF activity pattern, :meth:`_solve_slacks_eliminated`) instead
+            of one QP over ``[u, e]``. The same solution; faster with two CLFs (MetaDrive), slower
+            with one (LiDAR), see docs/benchmarks.md. Not warm-started.
     """
 
     def __init__(
@@ -129,7 +133,10 @@ class SafetyLayer(torch.nn.Module):
     ):
         super().__init__()
         self.warm_start, self._last = warm_start, {}
-        self.eliminate_slacks = eliminate_slacks and dynamics.control_dim == 2
+        if eliminate_slacks and dynamics.control_dim != 2:
+            raise ValueError(f"eliminate_slacks needs two controls (two-variable QPs), {type(dynamics).__name__} "
+                             f"has {dynamics.control_dim}; use eliminate_slacks=False")
+        self.eliminate_slacks = eliminate_slacks
         names = [b.name for b in barriers] + [c.name for c in clfs or []]
         if len(set(names)) != len(names):
             raise ValueError(f"barrier / CLF names must be unique, got {names}")
@@ -217,8 +224,9 @@ class SafetyLayer(torch.nn.Module):
         groups: list[list[Barrier]] = []
         for b in barriers:
             prev = groups[-1][0] if groups else None
-            if (prev is not None and b.fuse_key is not None and b.fuse_key == prev.fuse_key and b.needs_other
-                    and prev.needs_other and b.as_bounds == prev.as_bounds and not b.n_shape_params):
+            if (prev is not None and b.fuse_key is not None and b.fuse_key == prev.fuse_key
+                    and b.needs_other and prev.needs_other and b.as_bounds == prev.as_bounds
+                    and not b.n_shape_params and not prev.n_shape_params):
                 groups[-1].append(b)
             else:
                 groups.append([b])
@@ -308,7 +316,6 @@ class SafetyLayer(torch.nn.Module):
         nc, Mc, Mb = len(clfs), Gc.shape[2], Gb.shape[2]
         n = nu + nc
         pad = lambda t: torch.cat([t, x.new_zeros(*t.shape[:3], nc)], dim=-1)  # noqa: E731
-        G, h = pad(Gc), hc
         clf_G, clf_h = x.new_zeros(B, N, 0, n), x.new_zeros(B, N, 0)
         if nc:
             rows, rhs = [], []
@@ -323,9 +330,6 @@ class SafetyLayer(torch.nn.Module):
                 rows.append(torch.cat([lg, e_col], -1))
                 rhs.append(r)
             clf_G, clf_h = torch.stack(rows, 2), torch.stack(rhs, 2)
-            # CLF rows first: they are never dropped by the presolve, so they keep their slot
-            # in every problem and enumeration can skip structurally singular active sets
-            G, h = torch.cat([clf_G, G], dim=2), torch.cat([clf_h, h], dim=2)
             slack_w = torch.cat([p[f"clf/{c.name}/slack"] for c in clfs], -1)
             H = torch.cat([torch.cat([H_u, x.new_zeros(B, N, nu, nc)], -1),
                            torch.cat([x.new_zeros(B, N, nc, nu), torch.diag_embed(slack_w)], -1)], -2)
@@ -337,16 +341,19 @@ class SafetyLayer(torch.nn.Module):
         # agents with empty folded bounds are solved with the plain bounds, then relaxed below
         lb_t = torch.where(crossed.unsqueeze(-1), lb[..., :nu], lb_t)
         ub_t = torch.where(crossed.unsqueeze(-1), ub[..., :nu], ub_t)
-        lb_h, ub_h = torch.cat([lb_t, lb[..., nu:]], -1), torch.cat([ub_t, ub[..., nu:]], -1)
 
         start = time.perf_counter()
         flat = lambda t: t.reshape(B * N, *t.shape[2:])  # noqa: E731
         if nc and self.eliminate_slacks:
-            c = flat(clf_G[..., :nu])
-            u_r, status = self._solve_slacks_eliminated(flat(H_u), flat(F_u), c, flat(clf_h), flat(slack_w),
-                                                       flat(Gc), flat(hc), flat(lb_t), flat(ub_t))
-            z = torch.cat([u_r, torch.einsum("ajx,ax->aj", c, u_r).sub(flat(clf_h)).clamp(min=0.0)], -1)
+            u_r, e_r, status = self._solve_slacks_eliminated(
+                flat(H_u), flat(F_u), flat(clf_G[..., :nu]), flat(clf_h), flat(slack_w), flat(Gc), flat(hc),
+                flat(lb_t), flat(ub_t))
+            z = torch.cat([u_r, e_r], -1)
         else:
+            # CLF rows first: they are never dropped by the presolve, so they keep their slot
+            # in every problem and enumeration can skip structurally singular active sets
+            G, h = (torch.cat([clf_G, pad(Gc)], 2), torch.cat([clf_h, hc], 2)) if nc else (Gc, hc)
+            lb_h, ub_h = torch.cat([lb_t, lb[..., nu:]], -1), torch.cat([ub_t, ub[..., nu:]], -1)
             sol = self._solve_warm("clf" if use_clfs else "filter", flat(H), flat(F), flat(G), flat(h),
                                    flat(lb_h), flat(ub_h), method=self.method, validate=False)
             z, status = sol.x, sol.status
@@ -399,7 +406,8 @@ class SafetyLayer(torch.nn.Module):
         return u, info
 
     def _solve_slacks_eliminated(self, H_u, F_u, c, d, w, G, h, lb, ub):
-        """The hard QP with its CLF slacks eliminated (exact): controls ``[A, nu]``, status ``[A]``.
+        """The hard QP with its CLF slacks eliminated (exact): controls ``[A, nu]``, slacks
+        ``[A, nc]`` and status ``[A]``.
 
         At the optimum each slack is ``e_j = max(0, c_j·u − d_j)`` (rows ``c_j·u − e_j ≤ d_j``,
         cost ``½ w_j e_j²``, ``e`` free), so the QP over ``[u, e]`` is the convex, piecewise
@@ -429,8 +437,8 @@ class SafetyLayer(torch.nn.Module):
         cost = (0.5 * torch.einsum("akx,axy,aky->ak", u, H_u, u) + torch.einsum("akx,ax->ak", u, F_u)
                 + 0.5 * (w.unsqueeze(1) * excess * excess).sum(-1))
         best = torch.where(sol.status == QPStatus.OPTIMAL, cost.detach(), torch.inf).argmin(1)  # none: 0
-        u_best = u.gather(1, best.view(A, 1, 1).expand(A, 1, nu)).squeeze(1)
-        return u_best.to(dtype), sol.status.gather(1, best.unsqueeze(1)).squeeze(1)
+        pick = lambda t: t.gather(1, best.view(A, 1, 1).expand(A, 1, t.shape[2])).squeeze(1)  # noqa: E731
+        return pick(u).to(dtype), pick(excess).to(dtype), sol.status.gather(1, best.unsqueeze(1)).squeeze(1)
 
     @staticmethod
     def _patterns(nc: int, like: torch.Tensor) -> torch.Tensor:

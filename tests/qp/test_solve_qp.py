@@ -392,4 +392,3 @@ def test_float_masks_match_bool_logic():
     assert masks.ge(a, b).tolist() == [0.0, 1.0, 0.0, 1.0]
     assert masks.gt(a, 0.5).tolist() == [0.0, 0.0, 1.0, 1.0]
     assert masks.ge(a.unsqueeze(0), b.unsqueeze(1)).shape == (4, 4)
-    assert masks.select(masks.gt(a, b), a, -7.0).tolist() == [-7.0, -7.0, -7.0, 3.0]

@@ -485,3 +485,14 @@ def test_fused_barrier_families_give_the_same_rows():
     G1, h1, v1 = separate.constraint_rows(inputs, p)
     assert torch.equal(G0, G1) and torch.equal(h0, h1)
     assert v0.keys() == v1.keys() and all(torch.equal(v0[k], v1[k]) for k in v0)
+
+
+def test_slack_elimination_needs_two_controls():
+    from hmarl_cbf.safety.dynamics import ControlAffineDynamics
+
+    class Scalar(ControlAffineDynamics):  # ẋ = u
+        state_dim, control_dim = 1, 1
+
+    with pytest.raises(ValueError, match="eliminate_slacks needs two controls.*Scalar has 1"):
+        SafetyLayer(Scalar(), [], [state_tracking("speed", (0,))], eliminate_slacks=True)
+    SafetyLayer(Scalar(), [], [state_tracking("speed", (0,))])  # the joint QP is fine
