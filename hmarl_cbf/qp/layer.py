@@ -14,6 +14,7 @@ from typing import Literal
 
 import torch
 
+from . import active_set
 from .enumeration import (
     DENSE_MAX_PAIRS,
     DENSE_MAX_VARIABLES,
@@ -39,7 +40,7 @@ from .problem import (
 )
 from .status import QPStatus
 
-Method = Literal["auto", "enumerate", "interior_point"]
+Method = Literal["auto", "enumerate", "interior_point", "active_set"]
 
 #: ``method="auto"`` enumerates active sets when there are at most this many candidates
 #: (measured crossover, see docs/benchmarks.md), else runs the interior-point method.
@@ -97,8 +98,21 @@ def choose_method(n_rows: int, n: int, method: Method, G: torch.Tensor | None = 
                  and G.shape[0] * count <= DENSE_MAX_PAIRS)
         return "enumerate" if small else "interior_point"
     if method not in ("enumerate", "interior_point"):
-        raise ValueError(f"unknown QP method {method!r}; use 'auto', 'enumerate' or 'interior_point'")
+        raise ValueError(f"unknown QP method {method!r}; use 'auto', 'enumerate', 'interior_point' or 'active_set'")
     return method
+
+
+def uses_active_set(method: Method, *tensors) -> bool:
+    """Whether :func:`solve_qp` runs the compiled forward-only solver (:mod:`.active_set`):
+    asked for, or ``"auto"`` with every tensor on the CPU and no gradient to propagate."""
+    if method == "active_set":
+        return True
+    if method != "auto" or not active_set.available():
+        return False
+    ts = [t for t in tensors if isinstance(t, torch.Tensor)]
+    if any(t.device.type != "cpu" for t in ts):
+        return False
+    return not (torch.is_grad_enabled() and any(t.requires_grad for t in ts))
 
 
 #: Problems the interior-point method leaves unsettled are enumerated when a problem has at
@@ -233,9 +247,10 @@ def solve_qp(
         G: ``[..., m, n]`` inequality rows (``None``: bounds only). h: ``[..., m]``; a ``+inf``
             entry disables its row.
         lb, ub: ``[..., n]`` (or scalar) bounds, ``None`` for unbounded.
-        method: ``"auto"`` (enumeration for small problems, else interior point),
-            ``"enumerate"`` or ``"interior_point"``. Both are exact in float64
-            (see docs/architecture.md).
+        method: ``"auto"``, ``"enumerate"``, ``"interior_point"`` or ``"active_set"``, all exact
+            in float64 (see docs/architecture.md). ``"auto"``: without gradients on the CPU (env
+            rollouts) the compiled dual active-set method (:mod:`.active_set`, forward only);
+            otherwise enumeration for small problems and the interior point for large ones.
         tol: relative feasibility / optimality tolerance of the float64 computation.
         max_iter: interior-point iteration cap.
         validate: raise :class:`~hmarl_cbf.qp.problem.QPInputError` on bad data
@@ -249,12 +264,15 @@ def solve_qp(
         warm_start: a previous solution of problems of the same shape (e.g. the last env
             step's): its active sets are tried first and kept where they satisfy the KKT
             conditions (enumeration only; exact, a wrong guess only costs its check).
+            The active-set method ignores it (it starts from the unconstrained minimiser).
 
     Batch dimensions broadcast (a parameter shared by all problems gets the *sum* of the
     per-problem gradients). Inputs may be float32 or float64; the computation runs in
     float64 on the inputs' device and results come back in the input dtype.
     """
     Hb, Fb, Gbar, hbar, layout = prepare(H, F, G, h, lb, ub, validate)
+    if uses_active_set(method, H, F, G, h, lb, ub):
+        return _unflatten(*_solve_active_set(Hb, Fb, Gbar, hbar, layout, tol, H.dtype), layout)
     args = (method, tol, max_iter, validate)
     live = None
     if presolve and layout.m and Gbar.shape[0]:
@@ -262,6 +280,23 @@ def solve_qp(
     warm = _warm_rows(warm_start, layout, Gbar.shape[0])
     x, lam, status, active = _solve_compacted(Hb, Fb, Gbar, hbar, live, layout, *args, warm)
     return _unflatten(x, lam, status, active, layout)
+
+
+def _solve_active_set(Hb, Fb, Gbar, hbar, layout: QPLayout, tol: float, dtype):
+    """:func:`.active_set.solve_active_set` on the stacked rows; unsolved problems clipped into
+    their bounds as in the torch path. Returns ``x, lam, status, active`` over the rows of ``Ḡ``."""
+    if any(t.requires_grad for t in (Hb, Fb, Gbar, hbar)) and torch.is_grad_enabled():
+        raise ValueError("method='active_set' is forward only (no gradient); use 'auto', 'enumerate' or "
+                         "'interior_point' where gradients are needed, or call it under torch.no_grad()")
+    if Hb.device.type != "cpu":
+        raise ValueError(f"method='active_set' runs on the CPU, got tensors on {Hb.device}; use 'auto'")
+    x, lam, status = active_set.solve_active_set(Hb, Fb, Gbar, hbar, tol)
+    optimal = status == QPStatus.OPTIMAL
+    if not bool(optimal.all()):
+        lb, ub = bound_values(hbar.detach().double(), layout)
+        lb, ub = lb.nan_to_num(nan=-torch.inf), ub.nan_to_num(nan=torch.inf)  # broken data: no clip
+        x = torch.where(optimal.unsqueeze(-1), x, torch.minimum(torch.maximum(x, lb), ub))
+    return x.to(dtype), lam.to(dtype), status, lam > 0
 
 
 def _warm_rows(sol: QPSolution | None, layout: QPLayout, B: int) -> torch.Tensor | None:

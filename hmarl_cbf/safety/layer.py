@@ -33,6 +33,7 @@ from dataclasses import dataclass, field, replace
 import torch
 
 from ..qp import QPStatus, solve_qp
+from ..qp.layer import uses_active_set
 from .barriers import Barrier
 from .class_k import get_class_k
 from .clf import CLF
@@ -344,7 +345,9 @@ class SafetyLayer(torch.nn.Module):
 
         start = time.perf_counter()
         flat = lambda t: t.reshape(B * N, *t.shape[2:])  # noqa: E731
-        if nc and self.eliminate_slacks:
+        # the compiled active-set solver (rollouts) is fastest on the joint QP
+        compiled = uses_active_set(self.method, H, F, Gc, hc, clf_G, clf_h, lb_t, ub_t)
+        if nc and self.eliminate_slacks and not compiled:
             u_r, e_r, status = self._solve_slacks_eliminated(
                 flat(H_u), flat(F_u), flat(clf_G[..., :nu]), flat(clf_h), flat(slack_w), flat(Gc), flat(hc),
                 flat(lb_t), flat(ub_t))

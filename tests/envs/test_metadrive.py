@@ -138,8 +138,16 @@ def test_frenet_features_match_metadrive_lane_geometry(scenario):
                 err = min(abs(c[0] - pj) + abs(-c[1] - dj) for c in coords)
                 assert err < 0.05 * (1 + abs(pj - p)), (scenario, err)
                 checked += 1
+            speed = float(np.dot(v.velocity, [math.cos(v.heading_theta), math.sin(v.heading_theta)]))
+            assert out["x"][s, 3] == pytest.approx(speed, abs=1e-6)
             lo, hi = out["edges"][s]
             assert lo < out["x"][s, 1] + 1.0 and out["x"][s, 1] - 1.0 < hi
+            # the cached road edges equal MetaDrive's geometry at this very place
+            start, end, _ = v.lane_index
+            lanes = w.env.current_map.road_network.graph[start][end]
+            fresh = SlotWorker._edges(lane, lanes, v.position)
+            assert out["edges"][s] == pytest.approx(fresh[:2], abs=1e-6)
+            assert tuple(out["marked"][s]) == fresh[2:]
         assert checked > 5
     finally:
         w.close()

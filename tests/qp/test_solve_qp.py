@@ -10,6 +10,8 @@ from hmarl_cbf.qp import QPInputError, QPStatus, solve_qp
 from hmarl_cbf.qp.reference import solve_reference
 
 METHODS = ["enumerate", "interior_point", "auto"]
+#: ... and the compiled forward-only solver (what "auto" runs without gradients on the CPU)
+FORWARD_METHODS = [*METHODS, "active_set"]
 
 
 def random_qps(B, n, m, seed, dtype=torch.float64, degenerate=False):
@@ -46,7 +48,7 @@ def assert_matches_reference(H, F, G, h, lb, ub, sol, rtol=1e-6):
     return n_checked
 
 
-@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("method", FORWARD_METHODS)
 @pytest.mark.parametrize("n,m", [(2, 8), (3, 6), (4, 8)])
 def test_matches_reference_solver(method, n, m):
     H, F, G, h = random_qps(400, n, m, seed=n * 100 + m)
@@ -54,7 +56,7 @@ def test_matches_reference_solver(method, n, m):
     assert assert_matches_reference(H, F, G, h, -1.0, 1.0, sol) > 100
 
 
-@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("method", FORWARD_METHODS)
 def test_degenerate_instances(method):
     H, F, G, h = random_qps(600, 2, 8, seed=7, degenerate=True)
     sol = solve_qp(H, F, G, h, lb=-1.0, ub=1.0, method=method)
@@ -338,7 +340,7 @@ def test_warm_started_solutions_have_the_same_gradients():
     assert torch.allclose(grads[0][0], grads[1][0], atol=1e-9) and torch.allclose(grads[0][1], grads[1][1], atol=1e-9)
 
 
-@pytest.mark.parametrize("method", ["enumerate", "interior_point"])
+@pytest.mark.parametrize("method", ["enumerate", "interior_point", "active_set"])
 def test_active_flags_include_row_zero(method):
     # row 0 binds (a₀ = 1); rows 1, 2 do not: the padded slots of the active set must not hide row 0
     H = torch.eye(2, dtype=torch.float64).expand(4, 2, 2)

@@ -496,3 +496,22 @@ def test_slack_elimination_needs_two_controls():
     with pytest.raises(ValueError, match="eliminate_slacks needs two controls.*Scalar has 1"):
         SafetyLayer(Scalar(), [], [state_tracking("speed", (0,))], eliminate_slacks=True)
     SafetyLayer(Scalar(), [], [state_tracking("speed", (0,))])  # the joint QP is fine
+
+
+def test_rollout_path_gives_the_same_controls_as_the_differentiable_path():
+    """Without gradients the layer solves its joint QP with the compiled active-set solver
+    (rollouts); it returns what the torch path returns: controls, statuses, slacks, relaxed
+    and fallback flags (some agents are squeezed until their hard QP is infeasible)."""
+    layer, inputs, phi = _driving_layer_and_inputs(seed=3, B=4, N=8, warm_start=False)
+    inputs.others["vehicles"][:, ::3, :, 0] = inputs.x[:, ::3, None, 0] + 6.0  # right ahead, slower
+    inputs.others["vehicles"][:, ::3, :, 1] = inputs.x[:, ::3, None, 1]
+    inputs.others["vehicles"][:, ::3, :, 2] = 0.0
+    torch_path = SafetyLayer(layer.dynamics, layer.barriers, layer.clfs, method="enumerate", warm_start=False)
+    with torch.no_grad():
+        u0, i0 = torch_path(inputs, phi)
+        u1, i1 = layer(inputs, phi)
+    assert i0.infeasible.any() and (i0.status == QPStatus.OPTIMAL).any()
+    assert torch.equal(i0.status, i1.status) and torch.equal(i0.relaxed, i1.relaxed)
+    assert torch.equal(i0.fallback, i1.fallback)
+    assert (u0 - u1).abs().max() < 1e-7 and (i0.clf_slack - i1.clf_slack).abs().max() < 1e-6
+    assert (i0.relaxation - i1.relaxation).abs().max() < 1e-6

@@ -123,7 +123,9 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
 
         if c.torch_threads > 0:
             torch.set_num_threads(c.torch_threads)
-        self.pool = WorkerPool([worker_kwargs] * num_envs, processes=c.processes)
+        float_dtype = {torch.float32: "<f4", torch.float64: "<f8"}[dtype]
+        self.pool = WorkerPool([worker_kwargs] * num_envs, processes=c.processes, shared=("reset", "step"),
+                               shared_float_dtype=float_dtype)
         self.seed(seed)
         self._episode_seeds = [seed * 1000 + k for k in range(num_envs)]
         self._data: list[dict[str, Any]] = [{}] * num_envs
@@ -208,15 +210,9 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         return {"lane_polylines": lanes, "vehicle_length": VEHICLE_LENGTH, "vehicle_width": VEHICLE_WIDTH}
 
     def _stack(self) -> None:
-        keys = [k for k, v in self._data[0].items() if isinstance(v, np.ndarray)]
-        t = {}
-        for k in keys:
-            arr = np.stack([d[k] for d in self._data])
-            t[k] = torch.as_tensor(arr, device=self.device)
-            if t[k].is_floating_point():
-                t[k] = t[k].to(self.dtype)
-        self._t = t
-        self.states = t["x"]
+        """The workers' arrays (``[B, ...]``, floats already in ``self.dtype``) as tensors."""
+        self._t = {k: torch.from_numpy(v).to(self.device) for k, v in self.pool.arrays().items()}
+        self.states = self._t["x"]
 
     # ------------------------------------------------------------------ views
     @property

@@ -28,7 +28,6 @@ Per step it returns (``N`` slots, ``K`` neighbours, ``O`` obstacles):
 
 from __future__ import annotations
 
-import math
 import time
 from typing import Any
 
@@ -78,6 +77,8 @@ class SlotWorker:
         self.odometer = np.zeros(n_slots)
         self.booths = np.zeros((0, 5))
         self.obs_dim = 0
+        self.speed = np.zeros(n_slots)  # of the last features (the state the next action acts on)
+        self._lane_cache: dict[int, tuple[np.ndarray, Any]] = {}  # id(lane) -> (frame, edges or None)
 
     # ------------------------------------------------------------------ episode control
     def reset(self, seed: int) -> dict[str, Any]:
@@ -88,6 +89,7 @@ class SlotWorker:
         self.slot_of, self.vehicle_in = {}, [None] * self.n_slots
         self.odometer[:] = 0.0
         self.spawned = 0
+        self._lane_cache = {}  # lane objects may be rebuilt with the map
         new = self._assign(obs)
         self.booths = self._booths()
         out = self._features(obs, new)
@@ -107,9 +109,7 @@ class SlotWorker:
 
     def step(self, controls: np.ndarray) -> dict[str, Any]:
         """Apply QP controls ``[N, 2]`` = ``(tan δ, a)`` (empty slots ignored) for one env step."""
-        agents = self.env.agents  # (a property that builds a new dict on every access)
-        speed = np.array([self._speed(agents[a]) if a in agents else 0.0 for a in self.vehicle_in])
-        normalized = self.action_map.to_metadrive(controls, speed)
+        normalized = self.action_map.to_metadrive(controls, self.speed)  # nothing moved since the features
         actions = {aid: normalized[s] for aid, s in self.slot_of.items()}
         start = time.perf_counter()
         obs, rew, term, trunc, info = self.env.step(actions)
@@ -209,13 +209,6 @@ class SlotWorker:
         return finished
 
     # ------------------------------------------------------------------ features
-    @staticmethod
-    def _speed(vehicle) -> float:
-        """Forward speed [m/s] (negative when reversing)."""
-        v = np.asarray(vehicle.velocity, dtype=float)
-        th = vehicle.heading_theta
-        return float(v[0] * math.cos(th) + v[1] * math.sin(th))
-
     def _booths(self) -> np.ndarray:
         """``[O, 5]`` tollgate booths: centre, heading, length, width."""
         rows = []
@@ -254,32 +247,33 @@ class SlotWorker:
         if not slots:
             return out
         idx = np.array([s for s, _, _ in slots])
+        self_index = np.array([index_of[id(v)] for _, _, v in slots])
+        ego, ego_head = pos[self_index], head[self_index]
+        ego_speed = (vel[self_index] * np.stack([np.cos(ego_head), np.sin(ego_head)], -1)).sum(-1)
         frames = np.zeros((len(slots), 8))
         for r, (s, aid, veh) in enumerate(slots):
             lane = veh.lane
-            frames[r] = frenet.lane_frame(lane)
-            p, lat = lane.local_coordinates(veh.position)
-            psi = frenet.wrap_angle(veh.heading_theta - lane.heading_theta_at(p))
-            out["x"][s, :4] = (p, -lat, psi, self._speed(veh))
+            where = ego[r]
+            p, lat = lane.local_coordinates(where)
+            psi = frenet.wrap_angle(ego_head[r] - lane.heading_theta_at(p))
+            out["x"][s, :4] = (p, -lat, psi, ego_speed[r])
             start, end, lane_idx = veh.lane_index
             lanes = net.graph[start][end] if start in net.graph and end in net.graph[start] else [lane]
             out["lane"][s] = (lane_idx, len(lanes), lane.width, hash((start, end)) % 1_000_003)
-            lo, hi, lo_marked, hi_marked = self._edges(lane, lanes, veh.position)
-            out["edges"][s] = (lo, hi)
-            out["marked"][s] = (lo_marked, hi_marked)
+            frames[r], edges = self._lane_geometry(lane, lanes, where)
+            out["edges"][s], out["marked"][s] = edges[:2], edges[2:]
             if aid in obs:
                 out["obs"][s] = obs[aid]
             out["alive"][s] = True
         out["x"][idx, 4] = frenet.curvature(frames)
-        ego = pos[[index_of[id(v)] for _, _, v in slots]]
-        out["position"][idx], out["heading"][idx] = ego, head[[index_of[id(v)] for _, _, v in slots]]
-        out["speed"][idx] = out["x"][idx, 3]
+        out["position"][idx], out["heading"][idx] = ego, ego_head
+        out["speed"][idx] = ego_speed
+        self.speed = out["speed"].copy()
         x = out["x"][idx]
         # road margin of the body: lateral half-extent of the rotated rectangle
         half = 0.5 * (VEHICLE_WIDTH * np.abs(np.cos(x[:, 2])) + VEHICLE_LENGTH * np.abs(np.sin(x[:, 2])))
         out["clearance_road"][idx] = np.minimum(out["edges"][idx, 1] - x[:, 1], x[:, 1] - out["edges"][idx, 0]) - half
         # neighbouring vehicles
-        self_index = np.array([index_of[id(v)] for _, _, v in slots])
         dist = np.linalg.norm(ego[:, None] - pos[None], axis=-1)  # [n, M]
         dist[np.arange(len(slots)), self_index] = np.inf
         self._fill_objects(out, "others", "clearance_vehicles", idx, frames, x, ego, out["heading"][idx], dist,
@@ -324,6 +318,21 @@ class SlotWorker:
                                      pos[near_order], head[near_order], length[near_order], width[near_order])
         sep = np.where(near < VEHICLE_LENGTH + length[near_order] + 1.0, sep, near)  # far: centre distance bounds it
         out[clear_key][idx] = sep.min(1)
+
+    def _lane_geometry(self, lane, lanes, position) -> tuple[np.ndarray, tuple]:
+        """``(frame, (d_lo, d_hi, lo_marked, hi_marked))`` of ``lane`` at ``position``, cached per
+        lane (reset clears it): the frame always; the edges where they do not depend on where
+        along the lane the vehicle is (parallel straight or concentric circular lanes: checked
+        at two places on first use), else recomputed every time."""
+        hit = self._lane_cache.get(id(lane))
+        if hit is None:
+            edges = self._edges(lane, lanes, position)
+            there = self._edges(lane, lanes, lane.position(0.5 * lane.length, 0.0))
+            constant = abs(edges[0] - there[0]) < 1e-9 and abs(edges[1] - there[1]) < 1e-9 and edges[2:] == there[2:]
+            self._lane_cache[id(lane)] = (frenet.lane_frame(lane), edges if constant else None)
+            return self._lane_cache[id(lane)][0], edges
+        frame, edges = hit
+        return frame, edges if edges is not None else self._edges(lane, lanes, position)
 
     @staticmethod
     def _edges(lane, lanes, position) -> tuple[float, float, bool, bool]:

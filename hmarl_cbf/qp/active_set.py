@@ -1,0 +1,327 @@
+"""Compiled dual active-set solver (Goldfarb–Idnani) for rollouts: forward only, CPU.
+
+The torch solvers (:mod:`.planar`, :mod:`.enumeration`, :mod:`.interior_point`) are
+vectorised over the batch and differentiable; at the batch sizes of an env step (tens of
+agents) their time is the per-operation overhead of eager torch, not arithmetic. Rollouts
+need no gradient, so :func:`~hmarl_cbf.qp.solve_qp` (``method="auto"``, no input requiring
+a gradient, CPU tensors) sends them here: one numba-compiled loop over the problems, each
+solved by the dual method of Goldfarb & Idnani (1983) on the stacked rows ``Ḡ a ≤ h̄``:
+
+1. start at the unconstrained minimiser ``a = −H⁻¹F`` with no active rows;
+2. pick the most violated row ``p`` (relative violation above ``tol``; none: optimal);
+3. raise its multiplier along the direction that keeps the active rows tight
+   (``z = −H⁻¹(Ḡ_pᵀ + Ḡ_Aᵀ r)``, ``Ḡ_A z = 0``): a *full* step makes ``p`` tight and active, a
+   *partial* step stops where an active multiplier reaches zero and drops that row;
+4. if ``Ḡ_p`` depends on the active rows and no active multiplier can shrink, the dual is
+   unbounded: the problem is infeasible.
+
+Every iterate is dual feasible (multipliers ≥ 0, stationarity exact), so the first
+primal-feasible one is optimal; the final active set is re-solved in one KKT solve. Active
+rows stay linearly independent, so at most ``n`` are active and the linear algebra is
+``n × n``. The solution is the same unique optimum the torch solvers find (strictly
+convex problems); tests compare them. Broken problems (non-finite data, ``H`` not positive
+definite) get status ``NUMERICAL``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+try:
+    import numba
+except ImportError:  # pragma: no cover - numba is a core dependency; a platform without it uses torch
+    numba = None
+
+from .status import QPStatus
+
+OPTIMAL, INFEASIBLE, MAX_ITER, NUMERICAL = (int(s) for s in QPStatus)
+#: ``Ḡ_p`` counts as dependent on the active rows when the step ``z`` it gives is below this
+#: fraction of the terms it is summed from (its rounding error is ~1e-16 of them).
+DEPENDENT = 1e-10
+#: An ``OPTIMAL`` point violates no row by more than this (relative); else ``NUMERICAL``.
+VERIFY = 1e-6
+
+
+def available() -> bool:
+    """Whether the compiled solver can run (numba importable)."""
+    return numba is not None
+
+
+def _jit(fn):
+    return numba.njit(cache=True, nogil=True)(fn) if numba is not None else fn
+
+
+@_jit
+def _cholesky(A, L, n) -> bool:
+    """Lower ``L`` with ``L Lᵀ = A`` (``n × n`` leading block); False if ``A`` is not PD."""
+    for j in range(n):
+        s = A[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if not s > 0.0:  # also NaN
+            return False
+        L[j, j] = math.sqrt(s)
+        for i in range(j + 1, n):
+            t = A[i, j]
+            for k in range(j):
+                t -= L[i, k] * L[j, k]
+            L[i, j] = t / L[j, j]
+        for i in range(j):
+            L[i, j] = 0.0
+    return True
+
+
+@_jit
+def _chol_solve(L, b, out, n) -> None:
+    """``out = (L Lᵀ)⁻¹ b`` for the leading ``n × n`` block of ``L``."""
+    for i in range(n):
+        s = b[i]
+        for k in range(i):
+            s -= L[i, k] * out[k]
+        out[i] = s / L[i, i]
+    for i in range(n - 1, -1, -1):
+        s = out[i]
+        for k in range(i + 1, n):
+            s -= L[k, i] * out[k]
+        out[i] = s / L[i, i]
+
+
+@_jit
+def _direction(Hinv, G, act, q, p, S, Ls, rhs, r, d, z, n) -> float:
+    """Step of raising row ``p``'s multiplier: ``z [n]`` (primal) and ``r [q]`` (change of the
+    active multipliers) with ``H z + Ḡ_Aᵀ r = −Ḡ_pᵀ``, ``Ḡ_A z = 0``. Returns the magnitude of
+    the terms of ``z`` (``z`` below :data:`DEPENDENT` times it is zero), −1 if ``S`` is singular."""
+    for i in range(n):  # d = H⁻¹ Ḡ_pᵀ
+        s = 0.0
+        for k in range(n):
+            s += Hinv[i, k] * G[p, k]
+        d[i] = s
+    if q:
+        for a in range(q):  # S = Ḡ_A H⁻¹ Ḡ_Aᵀ, rhs = −Ḡ_A d
+            ra = act[a]
+            s = 0.0
+            for k in range(n):
+                s += G[ra, k] * d[k]
+            rhs[a] = -s
+            for b in range(a + 1):
+                rb = act[b]
+                s = 0.0
+                for i in range(n):
+                    gi = G[ra, i]
+                    if gi != 0.0:
+                        for k in range(n):
+                            s += gi * Hinv[i, k] * G[rb, k]
+                S[a, b] = s
+                S[b, a] = s
+        if not _cholesky(S, Ls, q):
+            return -1.0
+        _chol_solve(Ls, rhs, r, q)
+    zscale = 0.0  # magnitude of the terms summed into z: its rounding error is ~eps times this
+    for i in range(n):  # z = −(d + H⁻¹ Ḡ_Aᵀ r)
+        s, mag = d[i], abs(d[i])
+        for a in range(q):
+            ra = act[a]
+            for k in range(n):
+                term = Hinv[i, k] * G[ra, k] * r[a]
+                s += term
+                mag += abs(term)
+        z[i] = -s
+        zscale = max(zscale, mag)
+    return zscale
+
+
+@_jit
+def _violation(G, h, x, n, M) -> float:
+    """Largest relative violation ``(Ḡ_i x − h_i) / (1 + |h_i| + Σ_k |Ḡ_ik x_k|)`` over the rows."""
+    worst = -math.inf
+    for i in range(M):
+        if h[i] == math.inf:
+            continue
+        s, scale = -h[i], 1.0 + abs(h[i])
+        for k in range(n):
+            gx = G[i, k] * x[k]
+            s += gx
+            scale += abs(gx)
+        worst = max(worst, s / scale)
+    return worst
+
+
+@_jit
+def _solve_one(H, F, G, h, tol, max_iter, x, lam, Hs, L, Hinv, S, Ls, rhs, r, d, z, act, u, e, flag) -> int:
+    """One problem: fills ``x [n]``, ``lam [M]``; returns the status code."""
+    n, M = H.shape[0], G.shape[0]
+    for i in range(M):
+        lam[i] = 0.0
+        flag[i] = False
+    finite = True
+    for i in range(n):
+        finite = finite and math.isfinite(F[i])
+        for k in range(n):
+            finite = finite and math.isfinite(H[i, k])
+            Hs[i, k] = 0.5 * (H[i, k] + H[k, i])
+    for i in range(M):
+        if h[i] == math.inf:
+            continue
+        finite = finite and not math.isnan(h[i]) and h[i] != -math.inf
+        for k in range(n):
+            finite = finite and math.isfinite(G[i, k])
+    if not finite or not _cholesky(Hs, L, n):
+        for i in range(n):
+            x[i] = 0.0
+        return NUMERICAL
+    for j in range(n):  # H⁻¹, column by column
+        for i in range(n):
+            e[i] = 1.0 if i == j else 0.0
+        _chol_solve(L, e, d, n)
+        for i in range(n):
+            Hinv[i, j] = d[i]
+    for i in range(n):
+        s = 0.0
+        for k in range(n):
+            s -= Hinv[i, k] * F[k]
+        x[i] = s
+    for i in range(n):  # e: the unconstrained minimiser from here on
+        e[i] = x[i]
+    q, it = 0, 0
+    status = OPTIMAL
+    while True:
+        p, worst = -1, tol
+        for i in range(M):  # most violated inactive row (relative to the row's magnitude)
+            if h[i] == math.inf or flag[i]:
+                continue
+            s, scale = -h[i], 1.0 + abs(h[i])
+            for k in range(n):
+                gx = G[i, k] * x[k]
+                s += gx
+                scale += abs(gx)
+            if s / scale > worst:
+                p, worst = i, s / scale
+        if p < 0:
+            break
+        up = 0.0
+        added = False
+        while not added:
+            it += 1
+            if it > max_iter:
+                status = MAX_ITER
+                break
+            zscale = _direction(Hinv, G, act, q, p, S, Ls, rhs, r, d, z, n)
+            if zscale < 0.0:
+                status = NUMERICAL
+                break
+            schur, znorm = 0.0, 0.0
+            for k in range(n):
+                schur -= G[p, k] * z[k]
+                znorm = max(znorm, abs(z[k]))
+            t1, block = math.inf, -1  # partial step: an active multiplier reaches zero
+            for a in range(q):
+                if r[a] < 0.0 and u[a] / -r[a] < t1:
+                    t1, block = u[a] / -r[a], a
+            t2 = math.inf  # full step: row p becomes tight
+            if q < n and znorm > DEPENDENT * zscale and schur > 0.0:  # n active rows span every row
+                viol = -h[p]
+                for k in range(n):
+                    viol += G[p, k] * x[k]
+                t2 = max(viol, 0.0) / schur
+            t = min(t1, t2)
+            if t == math.inf:
+                status = INFEASIBLE
+                break
+            if t2 < math.inf:
+                for k in range(n):
+                    x[k] += t * z[k]
+            for a in range(q):
+                u[a] += t * r[a]
+            up += t
+            if t2 <= t1:
+                act[q], u[q], flag[p] = p, up, True
+                q += 1
+                added = True
+            else:  # drop the blocking row, keep raising p
+                flag[act[block]] = False
+                for a in range(block, q - 1):
+                    act[a], u[a] = act[a + 1], u[a + 1]
+                q -= 1
+        if status != OPTIMAL:
+            break
+    if status != OPTIMAL:
+        for i in range(n):
+            x[i] = e[i]
+        for i in range(M):
+            lam[i] = 0.0
+        return status
+    # polish: the final active set's KKT system in one solve (no accumulated rounding)
+    if q:
+        for a in range(q):
+            s = h[act[a]]
+            for i in range(n):
+                s -= G[act[a], i] * e[i]
+            rhs[a] = -s  # S λ = −(h_A + Ḡ_A H⁻¹ F)
+        for a in range(q):
+            for b in range(a + 1):
+                s = 0.0
+                for i in range(n):
+                    for k in range(n):
+                        s += G[act[a], i] * Hinv[i, k] * G[act[b], k]
+                S[a, b] = s
+                S[b, a] = s
+        if _cholesky(S, Ls, q):
+            _chol_solve(Ls, rhs, r, q)
+            for i in range(n):
+                s = e[i]
+                for a in range(q):
+                    for k in range(n):
+                        s -= Hinv[i, k] * G[act[a], k] * max(r[a], 0.0)
+                z[i] = s
+            if _violation(G, h, z, n, M) <= max(_violation(G, h, x, n, M), tol):  # keep the better point
+                for i in range(n):
+                    x[i] = z[i]
+                for a in range(q):
+                    u[a] = max(r[a], 0.0)
+    if _violation(G, h, x, n, M) > VERIFY:  # rounding broke it (near-dependent rows): never a wrong OPTIMAL
+        for i in range(n):
+            x[i] = e[i]
+        return NUMERICAL
+    for a in range(q):
+        lam[act[a]] = u[a]
+    return OPTIMAL
+
+
+@_jit
+def _solve_batch(H, F, G, h, tol, max_iter, x, lam, status) -> None:
+    B, n, M = H.shape[0], H.shape[1], G.shape[1]
+    Hs, L, Hinv = np.empty((n, n)), np.empty((n, n)), np.empty((n, n))
+    S, Ls = np.empty((n + 1, n + 1)), np.empty((n + 1, n + 1))
+    rhs, r, d, z, u, e = (np.empty(n + 1), np.empty(n + 1), np.empty(n), np.empty(n), np.empty(n + 1),
+                          np.empty(n))
+    act, flag = np.empty(n + 1, np.int64), np.empty(M, np.bool_)
+    for b in range(B):
+        status[b] = _solve_one(H[b], F[b], G[b], h[b], tol, max_iter, x[b], lam[b], Hs, L, Hinv, S, Ls, rhs, r,
+                               d, z, act, u, e, flag)
+
+
+def solve_active_set(H: torch.Tensor, F: torch.Tensor, G: torch.Tensor, h: torch.Tensor, tol: float = 1e-9,
+                     max_iter: int | None = None):
+    """Solve ``min ½ aᵀHa + Fᵀa  s.t.  G a ≤ h`` for a flat batch (no gradient).
+
+    Args:
+        H ``[B, n, n]``, F ``[B, n]``, G ``[B, M, n]``, h ``[B, M]`` (``+inf``: row unused),
+        CPU tensors of any float dtype (solved in float64).
+        tol: relative violation a row may keep at the solution.
+        max_iter: cap on the solver's steps per problem (default ``10 (n + M) + 10``).
+
+    Returns ``x [B, n]``, ``lam [B, M]`` (float64; zero off the active set) and ``status [B]``
+    (int8 :class:`QPStatus`). Unsolved problems get ``x`` = the unconstrained minimiser
+    (``NUMERICAL``: zero) and no multipliers.
+    """
+    if numba is None:
+        raise RuntimeError("the compiled QP solver needs numba: pip install numba")
+    as_np = lambda t: np.ascontiguousarray(t.detach().to(torch.float64).numpy())  # noqa: E731
+    Hn, Fn, Gn, hn = as_np(H), as_np(F), as_np(G), as_np(h)
+    B, M, n = Gn.shape
+    x, lam, status = np.empty((B, n)), np.empty((B, M)), np.empty(B, np.int8)
+    _solve_batch(Hn, Fn, Gn, hn, float(tol), int(max_iter or 10 * (n + M) + 10), x, lam, status)
+    return torch.from_numpy(x), torch.from_numpy(lam), torch.from_numpy(status)
