@@ -303,6 +303,87 @@ def _solve_batch(H, F, G, h, tol, max_iter, x, lam, status) -> None:
                                d, z, act, u, e, flag)
 
 
+@_jit
+def _stack_bounds(G, h, lb, ub, Gs, hs) -> None:
+    """``Gs, hs`` = the rows ``[G; I; −I]``, ``[h; ub; −lb]`` (infinite bounds: unused rows)."""
+    M, n = G.shape
+    for i in range(M):
+        hs[i] = h[i]
+        for k in range(n):
+            Gs[i, k] = G[i, k]
+    for j in range(n):
+        for k in range(n):
+            Gs[M + j, k] = 1.0 if k == j else 0.0
+            Gs[M + n + j, k] = -1.0 if k == j else 0.0
+        hs[M + j] = ub[j]
+        hs[M + n + j] = -lb[j]
+
+
+@_jit
+def _solve_relaxable_batch(H, F, G, h, lb, ub, relax, rho, tol, x, status, relaxed, sigma) -> None:
+    B, n, M = H.shape[0], H.shape[1], G.shape[1]
+    Mt = M + 2 * n
+    Gs, hs, lam = np.empty((Mt, n)), np.empty(Mt), np.empty(Mt + 1)
+    Hr, Fr = np.zeros((n + 1, n + 1)), np.zeros(n + 1)
+    Gr, hr, xr = np.zeros((Mt + 1, n + 1)), np.empty(Mt + 1), np.empty(n + 1)
+    Hs, L, Hinv = np.empty((n + 1, n + 1)), np.empty((n + 1, n + 1)), np.empty((n + 1, n + 1))
+    S, Ls = np.empty((n + 2, n + 2)), np.empty((n + 2, n + 2))
+    rhs, r, u = np.empty(n + 2), np.empty(n + 2), np.empty(n + 2)
+    d, z, e = np.empty(n + 1), np.empty(n + 1), np.empty(n + 1)
+    act, flag = np.empty(n + 2, np.int64), np.empty(Mt + 1, np.bool_)
+    for b in range(B):
+        _stack_bounds(G[b], h[b], lb[b], ub[b], Gs, hs)
+        st = _solve_one(H[b], F[b], Gs, hs, tol, 10 * (n + Mt) + 10, x[b], lam, Hs, L, Hinv, S, Ls, rhs, r, d, z,
+                        act, u, e, flag)
+        status[b], relaxed[b], sigma[b] = st, False, 0.0
+        if st == OPTIMAL or rho <= 0.0:
+            continue
+        # every relaxable row softened by one shared slack σ ≥ 0 costing ½ ρ σ²
+        for i in range(n):
+            Fr[i] = F[b, i]
+            for k in range(n):
+                Hr[i, k] = H[b, i, k]
+        Hr[n, n] = rho
+        for i in range(Mt):
+            hr[i] = hs[i]
+            for k in range(n):
+                Gr[i, k] = Gs[i, k]
+            Gr[i, n] = -1.0 if i < M and relax[i] else 0.0
+        Gr[Mt, n], hr[Mt] = -1.0, 0.0
+        if _solve_one(Hr, Fr, Gr, hr, tol, 10 * (n + Mt) + 20, xr, lam, Hs, L, Hinv, S, Ls, rhs, r, d, z, act, u, e,
+                      flag) == OPTIMAL:
+            for i in range(n):
+                x[b, i] = xr[i]
+            relaxed[b], sigma[b] = True, xr[n]
+
+
+def solve_relaxable(H: torch.Tensor, F: torch.Tensor, G: torch.Tensor, h: torch.Tensor, lb: torch.Tensor,
+                    ub: torch.Tensor, relax: torch.Tensor, relax_weight: float, tol: float = 1e-9):
+    """The safety layer's QPs with its infeasibility policy, in one compiled pass (no gradient).
+
+    Solves ``min ½ aᵀHa + Fᵀa  s.t.  G a ≤ h,  lb ≤ a ≤ ub``; where that fails, the same with
+    the rows flagged in ``relax`` softened by one shared slack ``σ ≥ 0`` costing
+    ``½ relax_weight σ²`` (``relax_weight ≤ 0``: no second solve).
+
+    Args:
+        H ``[B, n, n]``, F ``[B, n]``, G ``[B, M, n]``, h ``[B, M]`` (``+inf``: row unused),
+        lb, ub ``[B, n]`` (``∓inf``: unbounded), relax ``[M]`` bool.
+    Returns ``x [B, n]`` (float64; the relaxed solution where ``relaxed``), ``status [B]`` of
+    the hard QP (int8 :class:`QPStatus`), ``relaxed [B]`` bool and ``sigma [B]``. Where neither
+    is solved ``x`` is the unconstrained minimiser (zero for broken data).
+    """
+    if numba is None:
+        raise RuntimeError("the compiled QP solver needs numba: pip install numba")
+    as_np = lambda t: np.ascontiguousarray(t.detach().to(torch.float64).numpy())  # noqa: E731
+    Hn, Fn, Gn, hn, lbn, ubn = (as_np(t) for t in (H, F, G, h, lb, ub))
+    B, M, n = Gn.shape
+    x, status = np.empty((B, n)), np.empty(B, np.int8)
+    relaxed, sigma = np.empty(B, np.bool_), np.empty(B)
+    _solve_relaxable_batch(Hn, Fn, Gn, hn, lbn, ubn, np.ascontiguousarray(relax.numpy(), dtype=np.bool_),
+                           float(relax_weight), float(tol), x, status, relaxed, sigma)
+    return torch.from_numpy(x), torch.from_numpy(status), torch.from_numpy(relaxed), torch.from_numpy(sigma)
+
+
 def solve_active_set(H: torch.Tensor, F: torch.Tensor, G: torch.Tensor, h: torch.Tensor, tol: float = 1e-9,
                      max_iter: int | None = None):
     """Solve ``min ½ aᵀHa + Fᵀa  s.t.  G a ≤ h`` for a flat batch (no gradient).

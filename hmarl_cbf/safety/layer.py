@@ -32,7 +32,7 @@ from dataclasses import dataclass, field, replace
 
 import torch
 
-from ..qp import QPStatus, solve_qp
+from ..qp import QPStatus, active_set, solve_qp
 from ..qp.layer import uses_active_set
 from .barriers import Barrier
 from .class_k import get_class_k
@@ -256,10 +256,7 @@ class SafetyLayer(torch.nn.Module):
         """
         if G.shape[2] == 0:
             return lb, ub, torch.zeros(lb.shape[:2], dtype=torch.bool, device=lb.device)
-        nonzero = G != 0
-        if (nonzero.sum(-1) > 1).any():
-            raise ValueError("a barrier family with as_bounds=True produced a row that involves "
-                             "several controls; use as_bounds=False for it")
+        nonzero = SafetyLayer._check_bound_rows(G)
         ratio = h.unsqueeze(-1) / torch.where(nonzero, G, torch.ones_like(G))  # [B, N, M, nu]
         inf = torch.full_like(ratio, torch.inf)
         ub = torch.minimum(ub, torch.where(G > 0, ratio, inf).amin(2))
@@ -267,6 +264,15 @@ class SafetyLayer(torch.nn.Module):
         # a row no control can change (G = 0) is infeasible when it asks 0 ≤ h < 0
         stuck = (~nonzero.any(-1) & (h < 0)).any(-1)
         return lb, ub, (lb > ub).any(-1) | stuck
+
+    @staticmethod
+    def _check_bound_rows(G: torch.Tensor) -> torch.Tensor:
+        """``G != 0`` of the as-bounds rows, after checking each involves one control at most."""
+        nonzero = G != 0
+        if G.shape[2] and (nonzero.sum(-1) > 1).any():
+            raise ValueError("a barrier family with as_bounds=True produced a row that involves "
+                             "several controls; use as_bounds=False for it")
+        return nonzero
 
     # --------------------------------------------------------------- forward
     def reset_warm_start(self) -> None:
@@ -314,7 +320,7 @@ class SafetyLayer(torch.nn.Module):
         Gb, hb, values_b = self.constraint_rows(inputs, p, as_bounds=True)
         values.update(values_b)
         clfs = self.clfs if use_clfs else []
-        nc, Mc, Mb = len(clfs), Gc.shape[2], Gb.shape[2]
+        nc = len(clfs)
         n = nu + nc
         pad = lambda t: torch.cat([t, x.new_zeros(*t.shape[:3], nc)], dim=-1)  # noqa: E731
         clf_G, clf_h = x.new_zeros(B, N, 0, n), x.new_zeros(B, N, 0)
@@ -338,16 +344,73 @@ class SafetyLayer(torch.nn.Module):
         else:
             H, F = H_u, F_u
         lb, ub = self._bounds(inputs, x, nc)
+        start = time.perf_counter()
+        if uses_active_set(self.method, H, F, Gc, hc, Gb, hb, clf_G, clf_h, lb, ub):
+            z, status, relaxed, fallback, relaxation = self._solve_compiled(x, H, F, clf_G, clf_h, Gc, hc, Gb, hb,
+                                                                            lb, ub, pad)
+        else:
+            z, status, relaxed, fallback, relaxation = self._solve_torch(x, H, F, H_u, F_u, clf_G, clf_h, Gc, hc, Gb,
+                                                                         hb, lb, ub, pad, use_clfs,
+                                                                         slack_w if nc else None)
+        solve_ms = (time.perf_counter() - start) * 1000.0
+
+        u = z[:, :nu].reshape(B, N, nu)
+        mins = [v.amin(-1) for v in values.values() if v.shape[-1]]
+        min_b = torch.stack(mins, -1).amin(-1) if mins else x.new_full((B, N), torch.inf)
+        info = SafetyInfo(
+            barrier_values=values,
+            min_barrier=min_b,
+            status=status.reshape(B, N),
+            infeasible=(status == QPStatus.INFEASIBLE).reshape(B, N),
+            relaxed=relaxed.reshape(B, N),
+            relaxation=relaxation.reshape(B, N),
+            fallback=fallback.reshape(B, N),
+            clf_slack=z[:, nu:n].detach().reshape(B, N, nc),
+            solve_ms=solve_ms,
+        )
+        return u, info
+
+    def _fallback(self, x, lb, ub, idx):
+        """``[len(idx), nu]`` the dynamics model's emergency control for agents ``idx`` of the flat
+        batch, within the bounds (a fallback computed from a broken (NaN) state: zero control)."""
+        nu = self.dynamics.control_dim
+        u_fb = torch.nan_to_num(self.dynamics.fallback_control(x[idx]), nan=0.0, posinf=0.0, neginf=0.0)
+        return torch.maximum(torch.minimum(u_fb, ub[idx, :nu]), lb[idx, :nu])
+
+    def _solve_compiled(self, x, H, F, clf_G, clf_h, Gc, hc, Gb, hb, lb, ub, pad):
+        """No gradient, CPU: the joint QP and its CBF relaxation in one compiled pass
+        (:func:`~hmarl_cbf.qp.active_set.solve_relaxable`); the as-bounds families are plain rows.
+        Returns flat ``z, status, relaxed, fallback, relaxation``."""
+        B, N, _ = x.shape
+        nc = clf_G.shape[2]
+        self._check_bound_rows(Gb)  # the same configuration error as on the folding path
+        flat = lambda t: t.reshape(B * N, *t.shape[2:])  # noqa: E731
+        G, h = torch.cat([clf_G, pad(Gc), pad(Gb)], 2), torch.cat([clf_h, hc, hb], 2)
+        relax = torch.ones(G.shape[2], dtype=torch.bool)
+        relax[:nc] = False  # CLF rows have slacks of their own
+        z, status, relaxed, sigma = active_set.solve_relaxable(flat(H), flat(F), flat(G), flat(h), flat(lb), flat(ub),
+                                                               relax, self.relax_weight)
+        z = z.to(x.dtype)
+        fallback = (status != QPStatus.OPTIMAL) & ~relaxed
+        if fallback.any():
+            idx = fallback.nonzero().squeeze(-1)
+            z[idx] = torch.cat([self._fallback(flat(x), flat(lb), flat(ub), idx), z.new_zeros(idx.numel(), nc)], -1)
+        return z, status, relaxed, fallback, sigma.to(x.dtype)
+
+    def _solve_torch(self, x, H, F, H_u, F_u, clf_G, clf_h, Gc, hc, Gb, hb, lb, ub, pad, use_clfs, slack_w):
+        """The differentiable path: as-bounds families folded into the bounds, the hard QP by
+        :func:`~hmarl_cbf.qp.solve_qp` (or with eliminated slacks), then the CBF-relaxed QP for the
+        agents it leaves unsolved. Returns flat ``z, status, relaxed, fallback, relaxation``."""
+        B, N, _ = x.shape
+        nc, nu, Mc, Mb = clf_G.shape[2], self.dynamics.control_dim, Gc.shape[2], Gb.shape[2]
+        n = nu + nc
         lb_t, ub_t, crossed = self.fold_into_bounds(lb[..., :nu], ub[..., :nu], Gb, hb)
         # agents with empty folded bounds are solved with the plain bounds, then relaxed below
         lb_t = torch.where(crossed.unsqueeze(-1), lb[..., :nu], lb_t)
         ub_t = torch.where(crossed.unsqueeze(-1), ub[..., :nu], ub_t)
 
-        start = time.perf_counter()
         flat = lambda t: t.reshape(B * N, *t.shape[2:])  # noqa: E731
-        # the compiled active-set solver (rollouts) is fastest on the joint QP
-        compiled = uses_active_set(self.method, H, F, Gc, hc, clf_G, clf_h, lb_t, ub_t)
-        if nc and self.eliminate_slacks and not compiled:
+        if nc and self.eliminate_slacks:
             u_r, e_r, status = self._solve_slacks_eliminated(
                 flat(H_u), flat(F_u), flat(clf_G[..., :nu]), flat(clf_h), flat(slack_w), flat(Gc), flat(hc),
                 flat(lb_t), flat(ub_t))
@@ -379,9 +442,7 @@ class SafetyLayer(torch.nn.Module):
                              torch.nn.functional.pad(flat(ub)[idx], (0, 1), value=torch.inf),
                              method=self.method, validate=False)
             ok = sol_r.status == QPStatus.OPTIMAL
-            # a fallback computed from a broken (NaN) state is replaced by zero control
-            u_fb = torch.nan_to_num(dyn.fallback_control(flat(x)[idx]), nan=0.0, posinf=0.0, neginf=0.0)
-            u_fb = torch.maximum(torch.minimum(u_fb, flat(ub)[idx, :nu]), flat(lb)[idx, :nu])
+            u_fb = self._fallback(flat(x), flat(lb), flat(ub), idx)
             u_fix = torch.where(ok.unsqueeze(-1), sol_r.x[:, :nu], u_fb)
             z_fix = torch.cat([u_fix, torch.where(ok.unsqueeze(-1), sol_r.x[:, nu:n],
                                                   torch.zeros_like(sol_r.x[:, nu:n]))], -1)
@@ -390,23 +451,7 @@ class SafetyLayer(torch.nn.Module):
             fallback = fallback.index_put((idx,), ~ok)
             relaxation = relaxation.index_put((idx,), torch.where(ok, sol_r.x[:, -1].detach(),
                                                                   torch.zeros_like(ok, dtype=x.dtype)))
-        solve_ms = (time.perf_counter() - start) * 1000.0
-
-        u = z[:, :nu].reshape(B, N, nu)
-        mins = [v.amin(-1) for v in values.values() if v.shape[-1]]
-        min_b = torch.stack(mins, -1).amin(-1) if mins else x.new_full((B, N), torch.inf)
-        info = SafetyInfo(
-            barrier_values=values,
-            min_barrier=min_b,
-            status=status.reshape(B, N),
-            infeasible=(status == QPStatus.INFEASIBLE).reshape(B, N),
-            relaxed=relaxed.reshape(B, N),
-            relaxation=relaxation.reshape(B, N),
-            fallback=fallback.reshape(B, N),
-            clf_slack=z[:, nu:n].detach().reshape(B, N, nc),
-            solve_ms=solve_ms,
-        )
-        return u, info
+        return z, status, relaxed, fallback, relaxation
 
     def _solve_slacks_eliminated(self, H_u, F_u, c, d, w, G, h, lb, ub):
         """The hard QP with its CLF slacks eliminated (exact): controls ``[A, nu]``, slacks

@@ -153,6 +153,37 @@ def test_frenet_features_match_metadrive_lane_geometry(scenario):
         w.close()
 
 
+def test_rectangle_separation_matches_sampled_boundaries():
+    """The compiled rectangle distance (true clearances) against dense boundary sampling:
+    the distance of disjoint rectangles, and a negative value for overlapping ones, crossing
+    ones (no corner inside the other) included."""
+    from hmarl_cbf.envs.metadrive.frenet import rect_corners, rect_separation
+
+    rng = np.random.default_rng(0)
+    c1, c2 = rng.normal(size=(300, 2)) * 4, rng.normal(size=(300, 2)) * 4
+    h1, h2 = rng.uniform(-3, 3, 300), rng.uniform(-3, 3, 300)
+    l2, w2 = rng.uniform(2, 6, 300), rng.uniform(1, 3, 300)
+    sep = rect_separation(c1, h1, 4.5, 1.8, c2, h2, l2, w2)
+
+    def boundary(c, h, length, width):  # [P, 2] points on the rectangle's edges
+        k = rect_corners(c, h, length, width)
+        t = np.linspace(0, 1, 400)[:, None]
+        return np.concatenate([k[i] + t * (k[(i + 1) % 4] - k[i]) for i in range(4)])
+
+    apart = 0
+    for i in range(300):
+        a, b = boundary(c1[i], h1[i], 4.5, 1.8), boundary(c2[i], h2[i], l2[i], w2[i])
+        sampled = np.linalg.norm(a[:, None] - b[None], axis=-1).min()
+        if sep[i] > 0:
+            assert sep[i] == pytest.approx(sampled, abs=0.02)
+            apart += 1
+        else:  # overlapping: the boundaries cross (or one lies inside the other)
+            assert sampled < 0.02 or np.linalg.norm(c1[i] - c2[i]) < 3.0
+    assert 100 < apart < 300
+    cross = rect_separation(np.zeros(2), 0.0, 4.5, 1.8, np.zeros(2), np.pi / 2, 4.5, 1.8)  # a plus sign
+    assert cross == pytest.approx(-(2.25 + 0.9))
+
+
 def test_action_map_matches_the_simulator():
     """Commanded vs realised acceleration and yaw rate (the map identified from MetaDrive)."""
     w = SlotWorker("merging", 1, horizon=400)

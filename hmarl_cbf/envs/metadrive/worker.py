@@ -295,8 +295,7 @@ class SlotWorker:
         n, M = dist.shape
         if M == 0 or cap == 0:
             return
-        P = np.broadcast_to(pos, (n, M, 2))
-        dp, d, pd, dd = frenet.relative_frenet(frames, ego, P, np.broadcast_to(vel, (n, M, 2)))
+        dp, d, pd, dd = frenet.relative_frenet(frames, ego, pos, vel)
         # half extents of both bodies along / across the ego's lane (rotated rectangles)
         lane_heading = ego_head - x[:, 2]
         rel = head[None] - lane_heading[:, None]
