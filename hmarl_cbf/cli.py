@@ -81,7 +81,7 @@ def _cmd_bench_env(args) -> int:
 
     if get_env_entry(args.env).suite == "metadrive":
         run_metadrive_benchmark(args.env, processes=args.processes, modes=args.modes, n_steps=args.steps or 100,
-                                json_path=args.json, env_args=_parse_env_args(args.env_arg))
+                                json_path=args.json, env_args=_parse_env_args(args.env_arg), repeats=args.repeats)
         return 0
     run_env_benchmark(args.env, batches=args.batches, modes=args.modes, n_steps=args.steps or 20, json_path=args.json,
                       env_args=_parse_env_args(args.env_arg), repeats=args.repeats)

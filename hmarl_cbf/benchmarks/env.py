@@ -91,20 +91,22 @@ def run_env_benchmark(env_name: str, batches=(1, 64, 1024), modes=("raw", "safet
 
 
 def bench_metadrive(env_name: str, processes: int, mode: str, n_steps: int = 100, warmup: int = 10, seed: int = 0,
-                    env_args: dict | None = None) -> dict:
+                    env_args: dict | None = None, repeats: int = 3) -> dict:
     """One record of a MetaDrive env with ``processes`` worker processes (one env each).
 
     *raw*: MetaDrive's own ``step`` with a constant action for every vehicle, in the workers,
-    nothing else. *safety*: our whole step (adapter, features, skills, the CBF-QP layer). The
-    safety record also splits its time: ``metadrive_share`` is the fraction spent inside
-    MetaDrive's ``step`` on the same steps, so ``overhead = 1 / metadrive_share − 1`` is the
-    extra time per env step measured side by side, independent of traffic differences."""
+    nothing else. *safety*: our whole step (adapter, features, skills, the CBF-QP layer). Both
+    are timed in ``repeats`` consecutive blocks of ``n_steps`` and the fastest block is kept
+    (timeit's convention: the least disturbed by other load on the machine). The safety record
+    also splits that block's time: ``metadrive_share`` is the fraction spent inside MetaDrive's
+    ``step`` on the same steps, so ``overhead = 1 / metadrive_share − 1`` is the extra time per
+    env step measured side by side, independent of traffic differences."""
     env_args = dict(env_args or {})
     if mode == "raw":
         env = make_env(env_name, num_envs=processes, seed=seed, **env_args)
         pool, N = env.pool, env.n_agents
         action = [(np.tile([0.0, 0.3], (N, 1)),)] * processes
-        dt = _time_steps(lambda: pool.call("raw_step", action), n_steps, warmup, 1)
+        dt = _time_steps(lambda: pool.call("raw_step", action), n_steps, warmup, repeats)
         env.close()
         return {"env": env_name, "processes": processes, "n_agents": N, "mode": mode,
                 "env_steps_per_s": processes / dt, "agent_steps_per_s": processes * N / dt}
@@ -129,24 +131,28 @@ def bench_metadrive(env_name: str, processes: int, mode: str, n_steps: int = 100
             env.reset(env_mask=res.done)
             state["ended"][res.done] = True
 
+    blocks = []
     with torch.no_grad():
         for _ in range(warmup):
             step()
-        state["metadrive_s"] = state["layer_s"] = 0.0
-        start = time.perf_counter()
-        for _ in range(n_steps):
-            step()
-        total = time.perf_counter() - start
+        for _ in range(repeats):
+            state["metadrive_s"] = state["layer_s"] = 0.0
+            start = time.perf_counter()
+            for _ in range(n_steps):
+                step()
+            blocks.append((time.perf_counter() - start, state["metadrive_s"], state["layer_s"]))
     env.close()
-    share = state["metadrive_s"] / total
+    total, metadrive_s, layer_s = min(blocks)
+    share = metadrive_s / total
     return {"env": env_name, "processes": processes, "n_agents": env.n_agents, "mode": mode,
             "env_steps_per_s": processes * n_steps / total,
             "agent_steps_per_s": processes * env.n_agents * n_steps / total,
-            "metadrive_share": share, "overhead": 1.0 / share - 1.0, "layer_ms": 1000 * state["layer_s"] / n_steps}
+            "metadrive_share": share, "overhead": 1.0 / share - 1.0, "layer_ms": 1000 * layer_s / n_steps,
+            "overhead_per_block": [t / m - 1.0 if m else None for t, m, _ in blocks]}
 
 
 def run_metadrive_benchmark(env_name: str, processes=(1, 2), modes=("raw", "safety"), n_steps: int = 100,
-                            json_path: str | None = None, env_args: dict | None = None) -> dict:
+                            json_path: str | None = None, env_args: dict | None = None, repeats: int = 3) -> dict:
     """Raw MetaDrive vs adapter + safety layer, with 1 and 2 processes, side by side in one run;
     prints the ratios the issue's targets are stated in and optionally writes JSON."""
     records = []
@@ -154,7 +160,7 @@ def run_metadrive_benchmark(env_name: str, processes=(1, 2), modes=("raw", "safe
           f"{'overhead':>9}")
     for mode in modes:
         for p in processes:
-            rec = bench_metadrive(env_name, p, mode, n_steps=n_steps, env_args=env_args)
+            rec = bench_metadrive(env_name, p, mode, n_steps=n_steps, env_args=env_args, repeats=repeats)
             records.append(rec)
             over = f"{rec['overhead']:>8.1%}" if "overhead" in rec else ""
             print(f"{env_name:<26} {p:>4} {rec['n_agents']:>6} {mode:>7} {rec['env_steps_per_s']:>12.1f} "
@@ -172,8 +178,8 @@ def run_metadrive_benchmark(env_name: str, processes=(1, 2), modes=("raw", "safe
     from ..envs.metadrive.assets import asset_mode, metadrive_version
 
     result = {"records": records, "ratios": ratios,
-              "timing": f"{n_steps} steps after 10 warm-up steps; overhead = time per step outside MetaDrive's "
-                        "step / time inside it, on the same steps",
+              "timing": f"fastest of {repeats} blocks of {n_steps} steps after 10 warm-up steps; overhead = time "
+                        "per step outside MetaDrive's step / time inside it, on the same steps",
               "machine": {"platform": platform.platform(), "processor": platform.processor(),
                           "torch": torch.__version__, "metadrive": metadrive_version(),
                           "metadrive_assets": asset_mode(), "threads": torch.get_num_threads()}}

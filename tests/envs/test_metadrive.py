@@ -302,11 +302,12 @@ def test_rollout_render_report_and_bench_commands(tmp_path, capsys):
     assert main(["report", "--rollouts", str(out), "--out", str(tmp_path / "rep")]) == 0
     assert "metadrive-merging" in (tmp_path / "rep" / "rollouts.md").read_text()
     bench = tmp_path / "bench.json"
-    assert main(["bench", "env", "--env", "metadrive-merging", "--steps", "3", "--processes", "1",
+    assert main(["bench", "env", "--env", "metadrive-merging", "--steps", "3", "--processes", "1", "--repeats", "2",
                  "--env-arg", "n_agents=4", "--json", str(bench)]) == 0
     b = json.loads(bench.read_text())
     modes = {(r["mode"], r["processes"]) for r in b["records"]}
     assert modes == {("raw", 1), ("safety", 1)} and "raw_over_safety_sps_1_processes" in b["ratios"]
     safety = next(r for r in b["records"] if r["mode"] == "safety")
     assert 0 < safety["metadrive_share"] < 1 and safety["overhead"] > 0
+    assert len(safety["overhead_per_block"]) == 2 and min(safety["overhead_per_block"]) > 0
     assert b["machine"]["metadrive"] == "0.4.3"
