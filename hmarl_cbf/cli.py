@@ -318,7 +318,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, help="timed steps per block (default 20; MetaDrive: 100)")
     p.add_argument("--processes", type=int, nargs="+", default=[1, 2],
                    help="MetaDrive only: worker processes (one env each) to measure")
-    p.add_argument("--repeats", type=int, default=3, help="timed blocks per configuration (the best is kept)")
+    p.add_argument("--repeats", type=int, default=3,
+                   help="timed blocks per configuration (the best is kept; MetaDrive: all are timed)")
     p.add_argument("--env-arg", action="append", metavar="KEY=VALUE", help="env argument (repeatable)")
     p.set_defaults(fn=_cmd_bench_env)
 

@@ -96,17 +96,18 @@ def bench_metadrive(env_name: str, processes: int, mode: str, n_steps: int = 100
 
     *raw*: MetaDrive's own ``step`` with a constant action for every vehicle, in the workers,
     nothing else. *safety*: our whole step (adapter, features, skills, the CBF-QP layer). Both
-    are timed in ``repeats`` consecutive blocks of ``n_steps`` and the fastest block is kept
-    (timeit's convention: the least disturbed by other load on the machine). The safety record
-    also splits that block's time: ``metadrive_share`` is the fraction spent inside MetaDrive's
-    ``step`` on the same steps, so ``overhead = 1 / metadrive_share − 1`` is the extra time per
-    env step measured side by side, independent of traffic differences."""
+    run ``repeats`` consecutive blocks of ``n_steps`` and report their whole time (not the
+    fastest block: MetaDrive's cost per step follows how many vehicles are alive, so a "fastest
+    block" would pick the emptiest traffic). The safety record also splits its time:
+    ``metadrive_share`` is the fraction spent inside MetaDrive's ``step`` on the same steps, so
+    ``overhead = 1 / metadrive_share − 1`` is the extra time per env step measured side by side,
+    independent of traffic differences; ``overhead_per_block`` shows its spread."""
     env_args = dict(env_args or {})
     if mode == "raw":
         env = make_env(env_name, num_envs=processes, seed=seed, **env_args)
         pool, N = env.pool, env.n_agents
         action = [(np.tile([0.0, 0.3], (N, 1)),)] * processes
-        dt = _time_steps(lambda: pool.call("raw_step", action), n_steps, warmup, repeats)
+        dt = _time_steps(lambda: pool.call("raw_step", action), n_steps * repeats, warmup, 1)
         env.close()
         return {"env": env_name, "processes": processes, "n_agents": N, "mode": mode,
                 "env_steps_per_s": processes / dt, "agent_steps_per_s": processes * N / dt}
@@ -142,12 +143,12 @@ def bench_metadrive(env_name: str, processes: int, mode: str, n_steps: int = 100
                 step()
             blocks.append((time.perf_counter() - start, state["metadrive_s"], state["layer_s"]))
     env.close()
-    total, metadrive_s, layer_s = min(blocks)
+    total, metadrive_s, layer_s = (sum(b[i] for b in blocks) for i in range(3))
     share = metadrive_s / total
     return {"env": env_name, "processes": processes, "n_agents": env.n_agents, "mode": mode,
-            "env_steps_per_s": processes * n_steps / total,
-            "agent_steps_per_s": processes * env.n_agents * n_steps / total,
-            "metadrive_share": share, "overhead": 1.0 / share - 1.0, "layer_ms": 1000 * layer_s / n_steps,
+            "env_steps_per_s": processes * n_steps * repeats / total,
+            "agent_steps_per_s": processes * env.n_agents * n_steps * repeats / total,
+            "metadrive_share": share, "overhead": 1.0 / share - 1.0, "layer_ms": 1000 * layer_s / (n_steps * repeats),
             "overhead_per_block": [t / m - 1.0 if m else None for t, m, _ in blocks]}
 
 
@@ -178,7 +179,7 @@ def run_metadrive_benchmark(env_name: str, processes=(1, 2), modes=("raw", "safe
     from ..envs.metadrive.assets import asset_mode, metadrive_version
 
     result = {"records": records, "ratios": ratios,
-              "timing": f"fastest of {repeats} blocks of {n_steps} steps after 10 warm-up steps; overhead = time "
+              "timing": f"{repeats} blocks of {n_steps} steps after 10 warm-up steps, all timed; overhead = time "
                         "per step outside MetaDrive's step / time inside it, on the same steps",
               "machine": {"platform": platform.platform(), "processor": platform.processor(),
                           "torch": torch.__version__, "metadrive": metadrive_version(),
