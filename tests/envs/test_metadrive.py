@@ -311,3 +311,39 @@ def test_rollout_render_report_and_bench_commands(tmp_path, capsys):
     assert 0 < safety["metadrive_share"] < 1 and safety["overhead"] > 0
     assert len(safety["overhead_per_block"]) == 2 and min(safety["overhead_per_block"]) > 0
     assert b["machine"]["metadrive"] == "0.4.3"
+
+
+def test_shared_arrays_round_trip_between_processes():
+    """The features' shared-memory block: a row written by another process is read back
+    exactly (floats cast to the layout's dtype), snapshots are copies, a wrong shape fails."""
+    import multiprocessing as mp
+
+    from hmarl_cbf.envs.metadrive.pool import SharedArrays, array_layout
+
+    result = {"x": np.arange(6.0).reshape(3, 2), "alive": np.array([True, False, True]), "n": 3}
+    layout = array_layout(result, "<f4")
+    assert layout == {"x": ((3, 2), "<f4"), "alive": ((3,), "|b1")}
+    block = SharedArrays(layout, 2)
+    ctx = mp.get_context("spawn")
+    proc = ctx.Process(target=_write_row_one, args=(block.name, layout))
+    proc.start()
+    proc.join(timeout=60)
+    assert proc.exitcode == 0
+    block.write(0, dict(result))
+    snap = block.snapshot()
+    assert snap["x"].dtype == np.float32 and snap["x"].shape == (2, 3, 2)
+    assert np.array_equal(snap["x"][0], result["x"]) and np.array_equal(snap["x"][1], -result["x"])
+    assert snap["alive"][1].tolist() == [False, True, False]
+    block.write(0, {"x": np.zeros((3, 2)), "alive": np.zeros(3, bool)})
+    assert snap["x"][0, 1, 1] == 3.0  # the snapshot is a copy
+    with pytest.raises(ValueError, match="shape"):
+        block.write(0, {"x": np.zeros((4, 2)), "alive": np.zeros(3, bool)})
+    block.close()
+
+
+def _write_row_one(name, layout):
+    from hmarl_cbf.envs.metadrive.pool import SharedArrays
+
+    block = SharedArrays(layout, 2, name=name, create=False)
+    block.write(1, {"x": -np.arange(6.0).reshape(3, 2), "alive": np.array([False, True, False])})
+    block.close()

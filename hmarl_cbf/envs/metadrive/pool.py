@@ -47,7 +47,7 @@ class SharedArrays:
             self.offsets[key] = size
             size += -(-n_rows * int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize // 8) * 8
         self.size = max(size, 8)
-        self.shm = None
+        self.shm, self._owner = None, create
         if create:
             self.shm = shared_memory.SharedMemory(create=True, size=self.size)
             buf = self.shm.buf
@@ -84,13 +84,17 @@ class SharedArrays:
         """Every key's ``[n_rows, *shape]`` array, from one copy of the buffer."""
         return self._views(self._raw.copy())
 
-    def close(self, unlink: bool = False) -> None:
-        self.views, self._raw = {}, None
+    def close(self) -> None:
+        """Release the buffer (the creating process also removes the shared block)."""
+        self.views, self._raw = {}, None  # first: no view of the mapping may outlive it
         if self.shm is not None:
             self.shm.close()
-            if unlink:
+            if self._owner:
                 self.shm.unlink()
             self.shm = None
+
+    def __del__(self):  # an env garbage-collected without close()
+        self.close()
 
 
 def array_layout(result: dict[str, Any], float_dtype: str) -> dict[str, tuple[tuple[int, ...], str]]:
@@ -238,7 +242,7 @@ class WorkerPool:
 
     def close(self) -> None:
         if self._shared is not None:
-            self._shared.close(unlink=self.processes)
+            self._shared.close()
             self._shared = None
         if not self.processes:
             for w in self._local:
