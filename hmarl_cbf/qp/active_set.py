@@ -150,7 +150,67 @@ def _violation(G, h, x, n, M) -> float:
 
 
 @_jit
-def _solve_one(H, F, G, h, tol, max_iter, x, lam, Hs, L, Hinv, S, Ls, rhs, r, d, z, act, u, e, flag) -> int:
+def _lu_solve(K, piv, b, out, m) -> None:
+    """``out = K⁻¹ b`` from the in-place LU factors of :func:`_kkt_solve`."""
+    for i in range(m):
+        out[i] = b[piv[i]]
+    for i in range(m):
+        for k in range(i):
+            out[i] -= K[i, k] * out[k]
+    for i in range(m - 1, -1, -1):
+        for k in range(i + 1, m):
+            out[i] -= K[i, k] * out[k]
+        out[i] /= K[i, i]
+
+
+@_jit
+def _kkt_solve(H, F, G, h, act, q, n, K, Kc, piv, kb, ks, kr) -> bool:
+    """``ks = [x; λ_A]`` of ``[[H, Ḡ_Aᵀ], [Ḡ_A, 0]] [x; λ] = [−F; h_A]`` by LU with partial
+    pivoting and one step of iterative refinement; False if a pivot vanishes."""
+    m = n + q
+    for i in range(m):
+        for k in range(m):
+            v = 0.0
+            if i < n and k < n:
+                v = 0.5 * (H[i, k] + H[k, i])
+            elif i < n:
+                v = G[act[k - n], i]
+            elif k < n:
+                v = G[act[i - n], k]
+            K[i, k] = v
+            Kc[i, k] = v
+        kb[i] = -F[i] if i < n else h[act[i - n]]
+        piv[i] = i
+    for j in range(m):  # Doolittle with row pivoting, in place
+        p, best = j, abs(K[j, j])
+        for i in range(j + 1, m):
+            if abs(K[i, j]) > best:
+                p, best = i, abs(K[i, j])
+        if not best > 0.0:
+            return False
+        if p != j:
+            for k in range(m):
+                K[j, k], K[p, k] = K[p, k], K[j, k]
+            piv[j], piv[p] = piv[p], piv[j]
+        for i in range(j + 1, m):
+            K[i, j] /= K[j, j]
+            for k in range(j + 1, m):
+                K[i, k] -= K[i, j] * K[j, k]
+    _lu_solve(K, piv, kb, ks, m)
+    for i in range(m):  # refinement: the residual of the first solve, solved again
+        s = kb[i]
+        for k in range(m):
+            s -= Kc[i, k] * ks[k]
+        kr[i] = s
+    _lu_solve(K, piv, kr, kb, m)
+    for i in range(m):
+        ks[i] += kb[i]
+    return True
+
+
+@_jit
+def _solve_one(H, F, G, h, tol, max_iter, x, lam, Hs, L, Hinv, S, Ls, rhs, r, d, z, act, u, e, flag,
+               K, Kc, piv, kb, ks, kr) -> int:
     """One problem: fills ``x [n]``, ``lam [M]``; returns the status code."""
     n, M = H.shape[0], G.shape[0]
     for i in range(M):
@@ -253,34 +313,16 @@ def _solve_one(H, F, G, h, tol, max_iter, x, lam, Hs, L, Hinv, S, Ls, rhs, r, d,
         for i in range(M):
             lam[i] = 0.0
         return status
-    # polish: the final active set's KKT system in one solve (no accumulated rounding)
-    if q:
-        for a in range(q):
-            s = h[act[a]]
+    # polish: the final active set's full KKT system, LU + one refinement step (not the
+    # normal equations Ḡ_A H⁻¹ Ḡ_Aᵀ, which square the conditioning of near-parallel rows)
+    if q and _kkt_solve(H, F, G, h, act, q, n, K, Kc, piv, kb, ks, kr):
+        for i in range(n):
+            z[i] = ks[i]
+        if _violation(G, h, z, n, M) <= max(_violation(G, h, x, n, M), tol):  # keep the better point
             for i in range(n):
-                s -= G[act[a], i] * e[i]
-            rhs[a] = -s  # S λ = −(h_A + Ḡ_A H⁻¹ F)
-        for a in range(q):
-            for b in range(a + 1):
-                s = 0.0
-                for i in range(n):
-                    for k in range(n):
-                        s += G[act[a], i] * Hinv[i, k] * G[act[b], k]
-                S[a, b] = s
-                S[b, a] = s
-        if _cholesky(S, Ls, q):
-            _chol_solve(Ls, rhs, r, q)
-            for i in range(n):
-                s = e[i]
-                for a in range(q):
-                    for k in range(n):
-                        s -= Hinv[i, k] * G[act[a], k] * max(r[a], 0.0)
-                z[i] = s
-            if _violation(G, h, z, n, M) <= max(_violation(G, h, x, n, M), tol):  # keep the better point
-                for i in range(n):
-                    x[i] = z[i]
-                for a in range(q):
-                    u[a] = max(r[a], 0.0)
+                x[i] = z[i]
+            for a in range(q):
+                u[a] = max(ks[n + a], 0.0)
     if _violation(G, h, x, n, M) > VERIFY:  # rounding broke it (near-dependent rows): never a wrong OPTIMAL
         for i in range(n):
             x[i] = e[i]
@@ -298,9 +340,17 @@ def _solve_batch(H, F, G, h, tol, max_iter, x, lam, status) -> None:
     rhs, r, d, z, u, e = (np.empty(n + 1), np.empty(n + 1), np.empty(n), np.empty(n), np.empty(n + 1),
                           np.empty(n))
     act, flag = np.empty(n + 1, np.int64), np.empty(M, np.bool_)
+    K, Kc, piv, kb, ks, kr = _kkt_work(n)
     for b in range(B):
         status[b] = _solve_one(H[b], F[b], G[b], h[b], tol, max_iter, x[b], lam[b], Hs, L, Hinv, S, Ls, rhs, r,
-                               d, z, act, u, e, flag)
+                               d, z, act, u, e, flag, K, Kc, piv, kb, ks, kr)
+
+
+@_jit
+def _kkt_work(n):
+    """Work arrays of :func:`_kkt_solve` for up to ``n`` variables (and ``n`` active rows)."""
+    m = 2 * n
+    return np.empty((m, m)), np.empty((m, m)), np.empty(m, np.int64), np.empty(m), np.empty(m), np.empty(m)
 
 
 @_jit
@@ -331,10 +381,11 @@ def _solve_relaxable_batch(H, F, G, h, lb, ub, relax, rho, tol, x, status, relax
     rhs, r, u = np.empty(n + 2), np.empty(n + 2), np.empty(n + 2)
     d, z, e = np.empty(n + 1), np.empty(n + 1), np.empty(n + 1)
     act, flag = np.empty(n + 2, np.int64), np.empty(Mt + 1, np.bool_)
+    K, Kc, piv, kb, ks, kr = _kkt_work(n + 1)
     for b in range(B):
         _stack_bounds(G[b], h[b], lb[b], ub[b], Gs, hs)
         st = _solve_one(H[b], F[b], Gs, hs, tol, 10 * (n + Mt) + 10, x[b], lam, Hs, L, Hinv, S, Ls, rhs, r, d, z,
-                        act, u, e, flag)
+                        act, u, e, flag, K, Kc, piv, kb, ks, kr)
         status[b], relaxed[b], sigma[b] = st, False, 0.0
         if st == OPTIMAL or rho <= 0.0:
             continue
@@ -351,7 +402,7 @@ def _solve_relaxable_batch(H, F, G, h, lb, ub, relax, rho, tol, x, status, relax
             Gr[i, n] = -1.0 if i < M and relax[i] else 0.0
         Gr[Mt, n], hr[Mt] = -1.0, 0.0
         if _solve_one(Hr, Fr, Gr, hr, tol, 10 * (n + Mt) + 20, xr, lam, Hs, L, Hinv, S, Ls, rhs, r, d, z, act, u, e,
-                      flag) == OPTIMAL:
+                      flag, K, Kc, piv, kb, ks, kr) == OPTIMAL:
             for i in range(n):
                 x[b, i] = xr[i]
             relaxed[b], sigma[b] = True, xr[n]

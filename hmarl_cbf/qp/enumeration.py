@@ -219,6 +219,15 @@ def _factor(H, F, G, h):
     return a0, W, P, r, 0.5 * (F * a0).sum(-1)
 
 
+def proof_tolerance(tol: float) -> float:
+    """Relative violation under which a candidate point still counts as feasible where a check
+    *proves infeasibility*: candidate points come from the reduced (normal-equation) systems,
+    whose rounding grows with their conditioning — a relaxed CBF-QP with slack weight 1e4 and
+    near-parallel rows (condition ~1e10) put the optimum's point 1e-7 off, and a tight
+    tolerance then "proved" a feasible problem infeasible."""
+    return max(tol, 1e-6)
+
+
 def _select(best_obj, best, k, obj, sel, maximize: bool):
     """Fold the candidates of size ``k`` into the running best ``(k, index)`` (in place)."""
     if obj.shape[-1] == 0:  # every set of this size is structurally singular
@@ -291,10 +300,13 @@ def _scaled_rows(G, h, a0, r, tol):
 
 
 def _solve_chunk(H, F, G, h, tol, supports=None):
-    """Exhaustive primal + dual check of every candidate (exact fallback; detects infeasibility)."""
+    """Exhaustive primal + dual check of every candidate (exact fallback; detects infeasibility).
+    Candidates count as primal feasible within :func:`proof_tolerance`: the caller re-solves
+    the chosen set's KKT system, and infeasibility is only concluded when no point is close.
+    Dual feasibility keeps ``tol`` (relative to the largest multiplier, it is loose already)."""
     b, M, n = G.shape
     a0, W, P, r, obj0 = _factor(H, F, G, h)
-    Gt_scaled, h_scaled, feasible0 = _scaled_rows(G, h, a0, r, tol)
+    Gt_scaled, h_scaled, feasible0 = _scaled_rows(G, h, a0, r, proof_tolerance(tol))
     inf = torch.full_like(obj0, torch.inf)
 
     best_obj = torch.where(feasible0, obj0, inf)  # primal + dual feasible candidates
@@ -304,7 +316,7 @@ def _solve_chunk(H, F, G, h, tol, supports=None):
     for k in range(1, min(n, M) + 1):
         lam, ok, a, r_S = _candidates(k, M, P, r, a0, W, G.device, supports=supports)
         viol = torch.baddbmm(-h_scaled, a, Gt_scaled).amax(-1)  # [b, C]
-        primal = ok & (viol <= tol)
+        primal = ok & (viol <= proof_tolerance(tol))
         dual = dual_feasible(lam, tol)
         obj = obj0.unsqueeze(1) + 0.5 * (lam * r_S).sum(-1)
         _select(best_obj, best, k, obj, primal & dual, False)
@@ -323,8 +335,10 @@ def _solve_chunk(H, F, G, h, tol, supports=None):
 
 
 def _any_feasible_chunk(H, F, G, h, tol, supports=None):
-    """``[b]`` bool: some candidate KKT point is primal feasible. False proves infeasibility:
-    a feasible strictly convex QP has its optimum at one of the candidates."""
+    """``[b]`` bool: some candidate KKT point is primal feasible (within :func:`proof_tolerance`).
+    False proves infeasibility: a feasible strictly convex QP has its optimum at one of the
+    candidates."""
+    tol = proof_tolerance(tol)
     b, M, n = G.shape
     a0, W, P, r, _ = _factor(H, F, G, h)
     Gt_scaled, h_scaled, found = _scaled_rows(G, h, a0, r, tol)
@@ -396,11 +410,12 @@ def _dense_choice(H, F, G, h, tol, supports):
     Wp = torch.nn.functional.pad(W, (0, 0, 0, 1))  # a zero row for the padding index
     a = a0.unsqueeze(1) - (lam.unsqueeze(-1) * Wp[:, S]).sum(-2)  # [B, C, n]
     Gt_scaled, h_scaled, _ = _scaled_rows(G, h, a0, r, tol)
-    primal = ok & (torch.baddbmm(-h_scaled, a, Gt_scaled).amax(-1) <= tol)
+    viol = torch.baddbmm(-h_scaled, a, Gt_scaled).amax(-1)
+    primal = ok & (viol <= tol)
     valid = primal & dual_feasible(lam, tol)
     pick = valid.to(torch.int8).argmax(-1)  # first valid candidate
     idx = torch.where(real[pick], S[pick], -1)
-    return idx, valid.any(-1), primal.any(-1)
+    return idx, valid.any(-1), (ok & (viol <= proof_tolerance(tol))).any(-1)
 
 
 def _chunked(fn, H, F, G, h, tol, per_problem: int, supports):

@@ -68,7 +68,11 @@ def test_near_dependent_rows_are_infeasible_not_a_wrong_optimum():
 
 def test_relaxed_cbf_qp_with_large_slack_weight_is_solved():
     """The CBF-relaxed QP of an infeasible MetaDrive step (controls, two CLF slacks, σ with
-    weight 1e4): always feasible. The active-set solver and the interior point agree on it."""
+    weight 1e4): always feasible, and ill-conditioned (near-parallel rows; the optimum's
+    reduced system has condition ~1e10). Every method solves it — the enumeration once
+    "proved" it infeasible with a tolerance below its own rounding — with or without gradients:
+    the same controls and σ, and the same cost to 1e-9 (the cost is ~1e8, so the enumeration's
+    candidates can tie on a CLF slack that changes it by 1e-2; the exact methods agree on it)."""
     H = torch.diag(torch.tensor([1.0, 1.0, 8.0, 8.0, 1e4], dtype=torch.float64))
     F = torch.zeros(5, dtype=torch.float64)
     G = torch.tensor([[0.0, -4.4848723, -1.0, 0.0, 0.0], [-0.1979985, 0.0, 0.0, -1.0, 0.0],
@@ -79,11 +83,18 @@ def test_relaxed_cbf_qp_with_large_slack_weight_is_solved():
                      dtype=torch.float64)
     lb = torch.tensor([-0.5775409, -8.0, -torch.inf, -torch.inf, 0.0], dtype=torch.float64)
     ub = torch.tensor([0.5775409, 2.909, torch.inf, torch.inf, torch.inf], dtype=torch.float64)
-    a = solve_qp(H, F, G, h, lb, ub, method="active_set")
     b = solve_qp(H, F, G, h, lb, ub, method="interior_point")
-    assert a.status == b.status == QPStatus.OPTIMAL
-    assert (a.x - b.x).abs().max() < 1e-6 * (1 + b.x.abs().max())
-    assert (G @ a.x - h).max() < 1e-7 * h.abs().max()
+    assert b.status == QPStatus.OPTIMAL
+    cost = lambda x: 0.5 * x @ H @ x + F @ x  # noqa: E731
+    Fg = F.clone().requires_grad_(True)
+    exact = solve_qp(H, F, G, h, lb, ub, method="active_set")
+    assert (exact.x - b.x).abs().max() < 1e-6 * (1 + b.x.abs().max())
+    for a in (exact, solve_qp(H, F, G, h, lb, ub, method="enumerate"), solve_qp(H, Fg, G, h, lb, ub)):
+        x = a.x.detach()
+        assert a.status == QPStatus.OPTIMAL
+        assert (x[[0, 1, 4]] - b.x[[0, 1, 4]]).abs().max() < 1e-6 * (1 + b.x.abs().max())
+        assert abs(cost(x) - cost(exact.x)) < 1e-9 * cost(exact.x)  # (the interior point's: 1e-6)
+        assert (G @ x - h).max() < 1e-7 * h.abs().max() and (x >= lb - 1e-9).all() and (x <= ub + 1e-9).all()
 
 
 def test_broken_data_and_unused_rows():
