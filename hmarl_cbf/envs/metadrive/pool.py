@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import select
 import time
 import traceback
 from multiprocessing import shared_memory
@@ -193,9 +194,11 @@ class WorkerPool:
         return len(self._local) if not self.processes else len(self._conns)
 
     def _answer(self, conn):
-        if self.spin:
+        if self.spin:  # a poll object made once (Connection.poll builds a selector per call)
+            poller = select.poll()
+            poller.register(conn.fileno(), select.POLLIN)
             deadline = time.perf_counter() + SPIN_S
-            while not conn.poll() and time.perf_counter() < deadline:
+            while not poller.poll(0) and time.perf_counter() < deadline:
                 pass
         try:
             status, value = conn.recv()
