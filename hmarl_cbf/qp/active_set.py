@@ -134,18 +134,23 @@ def _direction(Hinv, G, act, q, p, S, Ls, rhs, r, d, z, n) -> float:
 
 
 @_jit
+def _row_violation(G, h, x, i, n) -> float:
+    """Relative violation ``(Ḡ_i x − h_i) / (1 + |h_i| + Σ_k |Ḡ_ik x_k|)`` of row ``i``."""
+    s, scale = -h[i], 1.0 + abs(h[i])
+    for k in range(n):
+        gx = G[i, k] * x[k]
+        s += gx
+        scale += abs(gx)
+    return s / scale
+
+
+@_jit
 def _violation(G, h, x, n, M) -> float:
-    """Largest relative violation ``(Ḡ_i x − h_i) / (1 + |h_i| + Σ_k |Ḡ_ik x_k|)`` over the rows."""
+    """Largest :func:`_row_violation` over the used rows."""
     worst = -math.inf
     for i in range(M):
-        if h[i] == math.inf:
-            continue
-        s, scale = -h[i], 1.0 + abs(h[i])
-        for k in range(n):
-            gx = G[i, k] * x[k]
-            s += gx
-            scale += abs(gx)
-        worst = max(worst, s / scale)
+        if h[i] != math.inf:
+            worst = max(worst, _row_violation(G, h, x, i, n))
     return worst
 
 
@@ -252,13 +257,9 @@ def _solve_one(H, F, G, h, tol, max_iter, x, lam, Hs, L, Hinv, S, Ls, rhs, r, d,
         for i in range(M):  # most violated inactive row (relative to the row's magnitude)
             if h[i] == math.inf or flag[i]:
                 continue
-            s, scale = -h[i], 1.0 + abs(h[i])
-            for k in range(n):
-                gx = G[i, k] * x[k]
-                s += gx
-                scale += abs(gx)
-            if s / scale > worst:
-                p, worst = i, s / scale
+            v = _row_violation(G, h, x, i, n)
+            if v > worst:
+                p, worst = i, v
         if p < 0:
             break
         up = 0.0
