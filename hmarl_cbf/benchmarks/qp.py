@@ -702,7 +702,8 @@ def run_qp_benchmark(
 def run_method_crossover(json_path: str | None = None, batch: int = 1024, repeats: int = 5,
                          seed: int = 0) -> list[dict]:
     """Forward + backward median ms of each ``solve_qp`` method on the CBF workload, per
-    ``(n, m)``: the measurements behind ``method="auto"``. Returns (and writes) records
+    ``(n, m)``: the measurements behind ``method="auto"`` (the compiled active-set method on
+    the CPU; enumeration or the interior point elsewhere). Returns (and writes) records
     ``{"batch", "n", "m", "method", "candidates", "median_ms"}``."""
     from ..qp import solve_qp
     from ..qp.enumeration import n_candidates
@@ -712,7 +713,7 @@ def run_method_crossover(json_path: str | None = None, batch: int = 1024, repeat
     for n, m in configs:
         wl = make_cbf_workload(batch, n, m, "float64", seed)
         cand = n_candidates(m + 2 * n, n)
-        for method in ("enumerate", "interior_point"):
+        for method in ("active_set", "enumerate", "interior_point"):
             times = []
             for _ in range(repeats + 1):
                 H, F, G, h = (wl[k].clone().requires_grad_(True) for k in ("H", "F", "G", "h"))

@@ -330,11 +330,13 @@ def _solve_one(H, F, G, h, tol, max_iter, x, lam, Hs, L, Hinv, S, Ls, rhs, r, d,
         return NUMERICAL
     for a in range(q):
         lam[act[a]] = u[a]
+    for a in range(q, act.shape[0]):  # act: the final active set, −1 padded
+        act[a] = -1
     return OPTIMAL
 
 
 @_jit
-def _solve_batch(H, F, G, h, tol, max_iter, x, lam, status) -> None:
+def _solve_batch(H, F, G, h, tol, max_iter, x, lam, status, idx) -> None:
     B, n, M = H.shape[0], H.shape[1], G.shape[1]
     Hs, L, Hinv = np.empty((n, n)), np.empty((n, n)), np.empty((n, n))
     S, Ls = np.empty((n + 1, n + 1)), np.empty((n + 1, n + 1))
@@ -345,6 +347,8 @@ def _solve_batch(H, F, G, h, tol, max_iter, x, lam, status) -> None:
     for b in range(B):
         status[b] = _solve_one(H[b], F[b], G[b], h[b], tol, max_iter, x[b], lam[b], Hs, L, Hinv, S, Ls, rhs, r,
                                d, z, act, u, e, flag, K, Kc, piv, kb, ks, kr)
+        for a in range(n):
+            idx[b, a] = act[a] if status[b] == OPTIMAL else -1
 
 
 @_jit
@@ -446,15 +450,16 @@ def solve_active_set(H: torch.Tensor, F: torch.Tensor, G: torch.Tensor, h: torch
         tol: relative violation a row may keep at the solution.
         max_iter: cap on the solver's steps per problem (default ``10 (n + M) + 10``).
 
-    Returns ``x [B, n]``, ``lam [B, M]`` (float64; zero off the active set) and ``status [B]``
-    (int8 :class:`QPStatus`). Unsolved problems get ``x`` = the unconstrained minimiser
-    (``NUMERICAL``: zero) and no multipliers.
+    Returns ``x [B, n]``, ``lam [B, M]`` (float64; zero off the active set), ``status [B]``
+    (int8 :class:`QPStatus`) and ``idx [B, n]``: the optimal active set (linearly independent
+    rows, ``−1`` padded; the KKT backward differentiates it). Unsolved problems get ``x`` = the
+    unconstrained minimiser (``NUMERICAL``: zero), no multipliers and no rows.
     """
     if numba is None:
         raise RuntimeError("the compiled QP solver needs numba: pip install numba")
     as_np = lambda t: np.ascontiguousarray(t.detach().to(torch.float64).numpy())  # noqa: E731
     Hn, Fn, Gn, hn = as_np(H), as_np(F), as_np(G), as_np(h)
     B, M, n = Gn.shape
-    x, lam, status = np.empty((B, n)), np.empty((B, M)), np.empty(B, np.int8)
-    _solve_batch(Hn, Fn, Gn, hn, float(tol), int(max_iter or 10 * (n + M) + 10), x, lam, status)
-    return torch.from_numpy(x), torch.from_numpy(lam), torch.from_numpy(status)
+    x, lam, status, idx = np.empty((B, n)), np.empty((B, M)), np.empty(B, np.int8), np.empty((B, n), np.int64)
+    _solve_batch(Hn, Fn, Gn, hn, float(tol), int(max_iter or 10 * (n + M) + 10), x, lam, status, idx)
+    return torch.from_numpy(x), torch.from_numpy(lam), torch.from_numpy(status), torch.from_numpy(idx)

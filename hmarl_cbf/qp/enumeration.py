@@ -301,29 +301,34 @@ def _scaled_rows(G, h, a0, r, tol):
 
 def _solve_chunk(H, F, G, h, tol, supports=None):
     """Exhaustive primal + dual check of every candidate (exact fallback; detects infeasibility).
-    Candidates count as primal feasible within :func:`proof_tolerance`: the caller re-solves
-    the chosen set's KKT system, and infeasibility is only concluded when no point is close.
-    Dual feasibility keeps ``tol`` (relative to the largest multiplier, it is loose already)."""
+
+    The answer is the cheapest candidate that is primal and dual feasible, else the cheapest
+    primal feasible one (degenerate cases), else — points off by rounding only — the cheapest
+    within :func:`proof_tolerance` (the caller re-solves the chosen set's KKT system); the
+    problem is infeasible when not even that exists. The looser tolerance never competes with
+    the tight ones: a slightly infeasible point can be cheaper than the optimum."""
     b, M, n = G.shape
     a0, W, P, r, obj0 = _factor(H, F, G, h)
-    Gt_scaled, h_scaled, feasible0 = _scaled_rows(G, h, a0, r, proof_tolerance(tol))
+    Gt_scaled, h_scaled, feasible0 = _scaled_rows(G, h, a0, r, tol)
+    loose = proof_tolerance(tol)
     inf = torch.full_like(obj0, torch.inf)
 
-    best_obj = torch.where(feasible0, obj0, inf)  # primal + dual feasible candidates
-    best_primal = best_obj.clone()  # primal feasible only (fallback for degenerate cases)
-    best = torch.zeros(b, 2, dtype=torch.long, device=G.device)  # (k, candidate) of best_obj
-    best_p = best.clone()
+    tiers = [torch.where(feasible0, obj0, inf) for _ in range(3)]  # primal + dual, primal, loosely primal
+    tiers[2] = torch.where((r / row_scale(G, h, a0) <= loose).all(-1), obj0, inf)
+    picks = [torch.zeros(b, 2, dtype=torch.long, device=G.device) for _ in range(3)]  # (k, candidate)
     for k in range(1, min(n, M) + 1):
         lam, ok, a, r_S = _candidates(k, M, P, r, a0, W, G.device, supports=supports)
         viol = torch.baddbmm(-h_scaled, a, Gt_scaled).amax(-1)  # [b, C]
-        primal = ok & (viol <= proof_tolerance(tol))
-        dual = dual_feasible(lam, tol)
+        primal = ok & (viol <= tol)
         obj = obj0.unsqueeze(1) + 0.5 * (lam * r_S).sum(-1)
-        _select(best_obj, best, k, obj, primal & dual, False)
-        _select(best_primal, best_p, k, obj, primal, False)
-    use_primal = torch.isinf(best_obj) & torch.isfinite(best_primal)
-    choice = torch.where(use_primal.unsqueeze(-1), best_p, best)
-    feasible = torch.isfinite(best_obj) | torch.isfinite(best_primal)
+        for tier, pick, sel in zip(tiers, picks, (primal & dual_feasible(lam, tol), primal, ok & (viol <= loose)),
+                                   strict=True):
+            _select(tier, pick, k, obj, sel, False)
+    choice, feasible = picks[2], torch.isfinite(tiers[2])
+    for tier, pick in ((tiers[1], picks[1]), (tiers[0], picks[0])):  # the tighter tier wins where it exists
+        found = torch.isfinite(tier)
+        choice = torch.where(found.unsqueeze(-1), pick, choice)
+        feasible = feasible | found
 
     idx = _to_rows(choice, M, n, G.device, supports)
     status = torch.where(

@@ -103,16 +103,14 @@ def choose_method(n_rows: int, n: int, method: Method, G: torch.Tensor | None = 
 
 
 def uses_active_set(method: Method, *tensors) -> bool:
-    """Whether :func:`solve_qp` runs the compiled forward-only solver (:mod:`.active_set`):
-    asked for, or ``"auto"`` with every tensor on the CPU and no gradient to propagate."""
+    """Whether :func:`solve_qp` runs the compiled solver (:mod:`.active_set`): asked for, or
+    ``"auto"`` with every tensor on the CPU (its forward; with gradients the same implicit
+    backward as the other methods)."""
     if method == "active_set":
         return True
     if method != "auto" or not active_set.available():
         return False
-    ts = [t for t in tensors if isinstance(t, torch.Tensor)]
-    if any(t.device.type != "cpu" for t in ts):
-        return False
-    return not (torch.is_grad_enabled() and any(t.requires_grad for t in ts))
+    return all(t.device.type == "cpu" for t in tensors if isinstance(t, torch.Tensor))
 
 
 #: Problems the interior-point method leaves unsettled are enumerated when a problem has at
@@ -178,9 +176,14 @@ class _QPFunction(torch.autograd.Function):
         dtype = H.dtype
         H64, F64, G64, h64, broken = _sanitize(H, F, G, h, checked)
         B, M, n = G64.shape
-        planar = method == "enumerate" and n == 2  # returns the unconstrained point where unsolved
+        planar = method in ("enumerate", "active_set") and n == 2
         Hinv = inverse(H64) if planar else H64.new_zeros(0)  # kept for the closed-form backward
-        if method == "enumerate":
+        # these return the unconstrained minimiser where unsolved already
+        unconstrained_done = planar or method == "active_set"
+        if method == "active_set":  # compiled forward (CPU); the same implicit backward
+            x, lam, status, idx = active_set.solve_active_set(H64, F64, G64, h64, tol)
+            mask = idx >= 0
+        elif method == "enumerate":
             if planar and warm is None:
                 idx, status, x, lam, ok = solve_planar(H64, F64, G64, h64, tol, Hinv)
             else:
@@ -193,7 +196,7 @@ class _QPFunction(torch.autograd.Function):
         if not checked:
             status = torch.where(broken, QPStatus.NUMERICAL, status)
         optimal = status == QPStatus.OPTIMAL
-        if not planar and not optimal.all():  # the unsolved get the unconstrained minimiser, no multipliers
+        if not unconstrained_done and not optimal.all():  # the unsolved: the unconstrained minimiser
             rest = (~optimal).nonzero().squeeze(-1)
             L, _ = torch.linalg.cholesky_ex(H64[rest])
             x = x.index_put((rest,), torch.cholesky_solve(-F64[rest].unsqueeze(-1), L).squeeze(-1))
@@ -248,16 +251,16 @@ def solve_qp(
             entry disables its row.
         lb, ub: ``[..., n]`` (or scalar) bounds, ``None`` for unbounded.
         method: ``"auto"``, ``"enumerate"``, ``"interior_point"`` or ``"active_set"``, all exact
-            in float64 (see docs/architecture.md). ``"auto"``: without gradients on the CPU (env
-            rollouts) the compiled dual active-set method (:mod:`.active_set`, forward only);
-            otherwise enumeration for small problems and the interior point for large ones.
+            in float64 (see docs/architecture.md). ``"auto"``: on the CPU the compiled dual
+            active-set method (:mod:`.active_set`; gradients by the implicit KKT backward),
+            elsewhere enumeration for small problems and the interior point for large ones.
         tol: relative feasibility / optimality tolerance of the float64 computation.
         max_iter: interior-point iteration cap.
         validate: raise :class:`~hmarl_cbf.qp.problem.QPInputError` on bad data
             (NaN, ``-inf`` in ``h``, non-PD ``H``). With ``False`` (inside rollouts) such
             problems get status ``NUMERICAL`` and a finite ``x`` instead.
-        presolve: drop rows that cannot bind inside the bounds (``h = +inf``, or ``h`` above
-            the row's maximum over the box) before choosing the method; exact, it only
+        presolve: (torch methods) drop rows that cannot bind inside the bounds (``h = +inf``, or
+            ``h`` above the row's maximum over the box) before choosing the method; exact, it only
             makes the problems smaller (padding slots of CBF rows cost nothing). With two
             variables only the ``h = +inf`` rows are dropped: there a finite row that cannot
             bind costs less in the closed-form enumeration than the test for it.
@@ -272,7 +275,14 @@ def solve_qp(
     """
     Hb, Fb, Gbar, hbar, layout = prepare(H, F, G, h, lb, ub, validate)
     if uses_active_set(method, H, F, G, h, lb, ub):
-        return _unflatten(*_solve_active_set(Hb, Fb, Gbar, hbar, layout, tol, H.dtype), layout)
+        if not needs_grad(Hb, Fb, Gbar, hbar):
+            return _unflatten(*_solve_active_set(Hb, Fb, Gbar, hbar, layout, tol, H.dtype), layout)
+        if Hb.device.type != "cpu":
+            raise ValueError(f"method='active_set' runs on the CPU, got tensors on {Hb.device}; use 'auto'")
+        # compiled forward, implicit (KKT) backward
+        x, lam, status, active = _QPFunction.apply(Hb, Fb, Gbar, hbar, "active_set", tol, max_iter, validate, None,
+                                                   layout)
+        return _unflatten(x, lam, status, active, layout)
     args = (method, tol, max_iter, validate)
     live = None
     if presolve and layout.m and Gbar.shape[0]:
@@ -282,15 +292,18 @@ def solve_qp(
     return _unflatten(x, lam, status, active, layout)
 
 
+def needs_grad(*tensors) -> bool:
+    """Whether autograd records an operation on these tensors (grad mode on, one requires it)."""
+    return torch.is_grad_enabled() and any(isinstance(t, torch.Tensor) and t.requires_grad for t in tensors)
+
+
 def _solve_active_set(Hb, Fb, Gbar, hbar, layout: QPLayout, tol: float, dtype):
-    """:func:`.active_set.solve_active_set` on the stacked rows; unsolved problems clipped into
-    their bounds as in the torch path. Returns ``x, lam, status, active`` over the rows of ``Ḡ``."""
-    if any(t.requires_grad for t in (Hb, Fb, Gbar, hbar)) and torch.is_grad_enabled():
-        raise ValueError("method='active_set' is forward only (no gradient); use 'auto', 'enumerate' or "
-                         "'interior_point' where gradients are needed, or call it under torch.no_grad()")
+    """:func:`.active_set.solve_active_set` on the stacked rows without autograd; unsolved
+    problems clipped into their bounds as in the torch path. Returns ``x, lam, status, active``
+    over the rows of ``Ḡ``."""
     if Hb.device.type != "cpu":
         raise ValueError(f"method='active_set' runs on the CPU, got tensors on {Hb.device}; use 'auto'")
-    x, lam, status = active_set.solve_active_set(Hb, Fb, Gbar, hbar, tol)
+    x, lam, status, _ = active_set.solve_active_set(Hb, Fb, Gbar, hbar, tol)
     optimal = status == QPStatus.OPTIMAL
     if not bool(optimal.all()):
         lb, ub = bound_values(hbar.detach().double(), layout)

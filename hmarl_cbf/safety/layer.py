@@ -33,7 +33,7 @@ from dataclasses import dataclass, field, replace
 import torch
 
 from ..qp import QPStatus, active_set, solve_qp
-from ..qp.layer import uses_active_set
+from ..qp.layer import needs_grad, uses_active_set
 from .barriers import Barrier
 from .class_k import get_class_k
 from .clf import CLF
@@ -345,7 +345,8 @@ class SafetyLayer(torch.nn.Module):
             H, F = H_u, F_u
         lb, ub = self._bounds(inputs, x, nc)
         start = time.perf_counter()
-        if uses_active_set(self.method, H, F, Gc, hc, Gb, hb, clf_G, clf_h, lb, ub):
+        pieces = (H, F, Gc, hc, Gb, hb, clf_G, clf_h, lb, ub)
+        if uses_active_set(self.method, *pieces) and not needs_grad(*pieces):  # rollouts
             z, status, relaxed, fallback, relaxation = self._solve_compiled(x, H, F, clf_G, clf_h, Gc, hc, Gb, hb,
                                                                             lb, ub, pad)
         else:

@@ -105,9 +105,9 @@ def test_broken_data_and_unused_rows():
     G[3, 1] = torch.nan  # ... in a row that is switched off: ignored
     h[3, 1] = torch.inf
     Hb, Fb, Gb, hb, _ = prepare(H, F, G, h, -1.0, 1.0, validate=False)
-    x, lam, status = solve_active_set(Hb, Fb, Gb, hb)
+    x, lam, status, idx = solve_active_set(Hb, Fb, Gb, hb)
     assert status[:3].tolist() == [QPStatus.NUMERICAL] * 3
-    assert torch.isfinite(x).all() and torch.isfinite(lam).all() and (lam[:3] == 0).all()
+    assert torch.isfinite(x).all() and torch.isfinite(lam).all() and (lam[:3] == 0).all() and (idx[:3] == -1).all()
     G[3, 1], h[3, 1] = 0.0, torch.inf
     ref = solve_qp(H[3:], F[3:], G[3:], h[3:], -1.0, 1.0, method="enumerate")
     assert torch.equal(status[3:], ref.status)
@@ -124,23 +124,27 @@ def test_empty_batch_and_no_rows():
     assert torch.allclose(sol.x, -torch.ones(3, 2, dtype=torch.float64)) and (sol.status == 0).all()
 
 
-def test_auto_runs_it_only_without_gradients_on_the_cpu():
-    H, F, G, h = random_qps(64, 2, 6, seed=9)
-    assert uses_active_set("auto", H, F, G, h)
-    Fg = F.clone().requires_grad_(True)
-    assert not uses_active_set("auto", H, Fg, G, h)
-    with torch.no_grad():
-        assert uses_active_set("auto", H, Fg, G, h)
-    assert not uses_active_set("enumerate", H, F, G, h)
-    # with a gradient to propagate, "auto" is the differentiable path and gives the same solution
-    sol = solve_qp(H, Fg, G, h, -1.0, 1.0)
-    sol.x.sum().backward()
-    assert Fg.grad is not None and torch.isfinite(Fg.grad).all()
-    fast = solve_qp(H, F, G, h, -1.0, 1.0)
-    ok = sol.optimal
-    assert torch.equal(fast.status, sol.status) and (fast.x[ok] - sol.x.detach()[ok]).abs().max() < 1e-9
-    with pytest.raises(ValueError, match="forward only"):
-        solve_qp(H, Fg, G, h, -1.0, 1.0, method="active_set")
+def test_auto_runs_it_on_the_cpu_and_differentiates_its_active_set():
+    """On the CPU "auto" is the compiled solver, with gradients too: its active set goes to
+    the same implicit (KKT) backward, so solutions and gradients equal the torch methods'."""
+    H, F, G, h = _feasible_qps(300, 3, 8, seed=9)
+    assert uses_active_set("auto", H, F, G, h) and not uses_active_set("enumerate", H, F, G, h)
+    grads = []
+    for method in ("auto", "enumerate"):
+        Hg, Fg, Gg, hg = (t.clone().requires_grad_(True) for t in (H, F, G, h))
+        sol = solve_qp(Hg, Fg, Gg, hg, -1.0, 1.0, method=method)
+        w = torch.linspace(-1, 1, sol.x.numel(), dtype=sol.x.dtype).view_as(sol.x)
+        grads.append((sol, torch.autograd.grad((sol.x * w).sum(), (Hg, Fg, Gg, hg))))
+    (a, ga), (b, gb) = grads
+    ok = b.optimal
+    assert torch.equal(a.status, b.status) and ok.float().mean() > 0.5
+    assert (a.x - b.x).detach()[ok].abs().max() < 1e-9
+    for x, y in zip(ga, gb, strict=True):
+        assert (x - y)[ok].abs().max() < 1e-8 * (1 + y[ok].abs().max())
+        assert (x[~ok] == 0).all()  # unsolved problems: zero gradients
+    keep = ok.nonzero().squeeze(-1)[:6]  # finite differences where the problem is solved
+    torch.autograd.gradcheck(lambda F_: solve_qp(H[keep], F_, G[keep], h[keep], -1.0, 1.0, method="active_set").x,
+                             (F[keep].clone().requires_grad_(True),))
 
 
 def test_float32_in_float32_out():

@@ -263,7 +263,7 @@ def test_presolve_drops_rows_without_changing_anything(monkeypatch):
     outs = []
     for presolve in (True, False):
         hh = torch.where(fin, h_param, torch.full_like(h, torch.inf))
-        sol = solve_qp(H, F, G, hh, lb, ub, presolve=presolve)
+        sol = solve_qp(H, F, G, hh, lb, ub, presolve=presolve, method="enumerate")  # (the torch methods' presolve)
         grads = torch.autograd.grad((sol.x * torch.linspace(-1, 1, 3, dtype=torch.float64)).sum(), (F, G, h_param))
         outs.append((sol, grads))
     (a, ga), (b, gb) = outs
