@@ -114,10 +114,12 @@ class SafetyLayer(torch.nn.Module):
         relax_weight: weight ``ρ`` of the CBF relaxation used only for infeasible QPs.
         method: QP method passed to :func:`~hmarl_cbf.qp.solve_qp`.
         warm_start: try the previous call's active sets first (see the module docstring).
-        eliminate_slacks: two controls only; solve the CLF slacks in closed form (one
+        eliminate_slacks: two controls only; where the torch methods solve the QP (off the
+            CPU, or an explicit torch ``method``), solve the CLF slacks in closed form (one
             two-variable QP per CLF activity pattern, :meth:`_solve_slacks_eliminated`) instead
-            of one QP over ``[u, e]``. The same solution; faster with two CLFs (MetaDrive), slower
-            with one (LiDAR), see docs/benchmarks.md. Not warm-started.
+            of one QP over ``[u, e]``. The same solution; faster there with two CLFs
+            (MetaDrive), slower with one (LiDAR), see docs/benchmarks.md. On the CPU the
+            compiled solver's joint QP is faster, gradients included. Not warm-started.
     """
 
     def __init__(
@@ -411,7 +413,8 @@ class SafetyLayer(torch.nn.Module):
         ub_t = torch.where(crossed.unsqueeze(-1), ub[..., :nu], ub_t)
 
         flat = lambda t: t.reshape(B * N, *t.shape[2:])  # noqa: E731
-        if nc and self.eliminate_slacks:
+        # the compiled solver (CPU) is faster on the joint QP, gradients included
+        if nc and self.eliminate_slacks and not uses_active_set(self.method, H):
             u_r, e_r, status = self._solve_slacks_eliminated(
                 flat(H_u), flat(F_u), flat(clf_G[..., :nu]), flat(clf_h), flat(slack_w), flat(Gc), flat(hc),
                 flat(lb_t), flat(ub_t))

@@ -455,17 +455,26 @@ def _driving_layer_and_inputs(seed=0, B=3, N=6, **layer_kw):
     return layer, inputs, phi
 
 
-def test_eliminated_clf_slacks_give_the_same_controls_and_gradients():
+def test_eliminated_clf_slacks_give_the_same_controls_and_gradients(monkeypatch):
     """Four two-variable QPs per agent (one per CLF activity pattern) solve the QP over
-    [u, e] exactly: same controls, slacks, statuses and parameter gradients."""
+    [u, e] exactly: same controls, slacks, statuses and parameter gradients. (Elimination runs
+    where the torch methods solve; on the CPU "auto" keeps the compiled solver's joint QP.)"""
+    calls = []
+    real = SafetyLayer._solve_slacks_eliminated
+    monkeypatch.setattr(SafetyLayer, "_solve_slacks_eliminated", lambda self, *a: calls.append(1) or real(self, *a))
     outs = []
     for eliminate in (False, True):
-        layer, inputs, phi = _driving_layer_and_inputs(eliminate_slacks=eliminate, warm_start=False)
+        layer, inputs, phi = _driving_layer_and_inputs(eliminate_slacks=eliminate, warm_start=False,
+                                                       method="enumerate")
         phi = phi.detach().requires_grad_(True)
         u, info = layer(inputs, phi)
         (grad,) = torch.autograd.grad((u * torch.linspace(-1, 1, u.numel(), dtype=D64).view_as(u)).sum(), phi)
         outs.append((u, info, grad))
     (u0, i0, g0), (u1, i1, g1) = outs
+    assert len(calls) == 1  # the eliminated path ran for the second layer only
+    layer, inputs, phi = _driving_layer_and_inputs(eliminate_slacks=True, warm_start=False)
+    layer(inputs, phi.detach().requires_grad_(True))
+    assert len(calls) == 1  # "auto" on the CPU: the joint QP
     assert torch.equal(i0.status, i1.status) and (i0.status == QPStatus.OPTIMAL).float().mean() > 0.5
     assert (u0 - u1).abs().max() < 1e-9 and (i0.clf_slack - i1.clf_slack).abs().max() < 1e-8
     assert (i0.clf_slack > 1e-6).any()  # some CLF is active, so the patterns matter
