@@ -18,11 +18,17 @@ solved again with every CBF row relaxed by one shared slack ``σ ≥ 0`` costing
 (non-finite features), the dynamics model's emergency ``fallback_control`` is applied. Both
 are flagged per agent in :class:`SafetyInfo`.
 
-**Warm start**: consecutive env steps mostly keep each agent's active set, so the layer
-passes its previous solution to :func:`~hmarl_cbf.qp.solve_qp` (``warm_start``): agents whose
-last active set still satisfies the KKT conditions are solved by one linear solve, the rest
-are enumerated. Exact either way; :meth:`SafetyLayer.reset_warm_start` forgets it (rollouts
-call it at their start, so an episode does not depend on what the layer solved before).
+**Two paths, one answer.** Without gradients on the CPU (rollouts) the joint QP and the
+relaxed QP of the infeasible agents are solved in one compiled pass
+(:func:`~hmarl_cbf.qp.active_set.solve_relaxable`). Otherwise the differentiable path below
+runs :func:`~hmarl_cbf.qp.solve_qp` (on the CPU its compiled forward, with the implicit backward).
+
+**Warm start** (the torch methods' enumeration): consecutive env steps mostly keep each
+agent's active set, so the layer passes its previous solution to
+:func:`~hmarl_cbf.qp.solve_qp` (``warm_start``): agents whose last active set still satisfies
+the KKT conditions are solved by one linear solve, the rest are enumerated. Exact either way;
+:meth:`SafetyLayer.reset_warm_start` forgets it (rollouts call it at their start, so an
+episode does not depend on what the layer solved before). The compiled solver ignores it.
 """
 
 from __future__ import annotations
