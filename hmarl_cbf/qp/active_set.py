@@ -1,11 +1,11 @@
-"""Compiled dual active-set solver (Goldfarb–Idnani) for rollouts: forward only, CPU.
+"""Compiled dual active-set solver (Goldfarb–Idnani) on the CPU.
 
 The torch solvers (:mod:`.planar`, :mod:`.enumeration`, :mod:`.interior_point`) are
-vectorised over the batch and differentiable; at the batch sizes of an env step (tens of
-agents) their time is the per-operation overhead of eager torch, not arithmetic. Rollouts
-need no gradient, so :func:`~hmarl_cbf.qp.solve_qp` (``method="auto"``, no input requiring
-a gradient, CPU tensors) sends them here: one numba-compiled loop over the problems, each
-solved by the dual method of Goldfarb & Idnani (1983) on the stacked rows ``Ḡ a ≤ h̄``:
+vectorised over the batch; at the batch sizes of an env step (tens of agents) their time is
+the per-operation overhead of eager torch, not arithmetic. On the CPU,
+:func:`~hmarl_cbf.qp.solve_qp` (``method="auto"``) sends the problems here instead: one
+numba-compiled loop over the problems, each solved by the dual method of Goldfarb & Idnani
+(1983) on the stacked rows ``Ḡ a ≤ h̄``:
 
 1. start at the unconstrained minimiser ``a = −H⁻¹F`` with no active rows;
 2. pick the most violated row ``p`` (relative violation above ``tol``; none: optimal);
@@ -16,11 +16,12 @@ solved by the dual method of Goldfarb & Idnani (1983) on the stacked rows ``Ḡ 
    unbounded: the problem is infeasible.
 
 Every iterate is dual feasible (multipliers ≥ 0, stationarity exact), so the first
-primal-feasible one is optimal; the final active set is re-solved in one KKT solve. Active
-rows stay linearly independent, so at most ``n`` are active and the linear algebra is
-``n × n``. The solution is the same unique optimum the torch solvers find (strictly
-convex problems); tests compare them. Broken problems (non-finite data, ``H`` not positive
-definite) get status ``NUMERICAL``.
+primal-feasible one is optimal; the final active set's full KKT system is then solved (LU,
+one refinement step) and the point verified. Active rows stay linearly independent, so at
+most ``n`` are active. The solver itself has no gradient: :func:`~hmarl_cbf.qp.solve_qp`
+differentiates the active set it returns with the same implicit backward as the torch
+methods. Broken problems (non-finite data, ``H`` not positive definite) get status
+``NUMERICAL``.
 """
 
 from __future__ import annotations
@@ -52,6 +53,13 @@ def available() -> bool:
 
 def _jit(fn):
     return numba.njit(cache=True, nogil=True)(fn) if numba is not None else fn
+
+
+def _float64(*tensors) -> list[np.ndarray]:
+    """Contiguous float64 numpy copies (or views) of CPU tensors; a clear error without numba."""
+    if numba is None:
+        raise RuntimeError("the compiled QP solver needs numba: pip install numba")
+    return [np.ascontiguousarray(t.detach().to(torch.float64).numpy()) for t in tensors]
 
 
 @_jit
@@ -214,9 +222,20 @@ def _kkt_solve(H, F, G, h, act, q, n, K, Kc, piv, kb, ks, kr) -> bool:
 
 
 @_jit
-def _solve_one(H, F, G, h, tol, max_iter, x, lam, Hs, L, Hinv, S, Ls, rhs, r, d, z, act, u, e, flag,
-               K, Kc, piv, kb, ks, kr) -> int:
-    """One problem: fills ``x [n]``, ``lam [M]``; returns the status code."""
+def _workspace(n, M):
+    """Work arrays of :func:`_solve_one` for up to ``n`` variables and ``M`` rows (made once per batch)."""
+    m = 2 * n  # the KKT system: n variables and at most n active rows
+    return (np.empty((n, n)), np.empty((n, n)), np.empty((n, n)), np.empty((n + 1, n + 1)),
+            np.empty((n + 1, n + 1)), np.empty(n + 1), np.empty(n + 1), np.empty(n), np.empty(n),
+            np.empty(n + 1, np.int64), np.empty(n + 1), np.empty(n), np.empty(M, np.bool_),
+            np.empty((m, m)), np.empty((m, m)), np.empty(m, np.int64), np.empty(m), np.empty(m), np.empty(m))
+
+
+@_jit
+def _solve_one(H, F, G, h, tol, max_iter, x, lam, work) -> int:
+    """One problem: fills ``x [n]``, ``lam [M]`` and the active set ``act`` of ``work`` (−1
+    padded); returns the status code."""
+    Hs, L, Hinv, S, Ls, rhs, r, d, z, act, u, e, flag, K, Kc, piv, kb, ks, kr = work
     n, M = H.shape[0], G.shape[0]
     for i in range(M):
         lam[i] = 0.0
@@ -308,11 +327,9 @@ def _solve_one(H, F, G, h, tol, max_iter, x, lam, Hs, L, Hinv, S, Ls, rhs, r, d,
                 q -= 1
         if status != OPTIMAL:
             break
-    if status != OPTIMAL:
+    if status != OPTIMAL:  # (lam is still all zero: multipliers are written at the end)
         for i in range(n):
             x[i] = e[i]
-        for i in range(M):
-            lam[i] = 0.0
         return status
     # polish: the final active set's full KKT system, LU + one refinement step (not the
     # normal equations Ḡ_A H⁻¹ Ḡ_Aᵀ, which square the conditioning of near-parallel rows)
@@ -338,24 +355,12 @@ def _solve_one(H, F, G, h, tol, max_iter, x, lam, Hs, L, Hinv, S, Ls, rhs, r, d,
 @_jit
 def _solve_batch(H, F, G, h, tol, max_iter, x, lam, status, idx) -> None:
     B, n, M = H.shape[0], H.shape[1], G.shape[1]
-    Hs, L, Hinv = np.empty((n, n)), np.empty((n, n)), np.empty((n, n))
-    S, Ls = np.empty((n + 1, n + 1)), np.empty((n + 1, n + 1))
-    rhs, r, d, z, u, e = (np.empty(n + 1), np.empty(n + 1), np.empty(n), np.empty(n), np.empty(n + 1),
-                          np.empty(n))
-    act, flag = np.empty(n + 1, np.int64), np.empty(M, np.bool_)
-    K, Kc, piv, kb, ks, kr = _kkt_work(n)
+    work = _workspace(n, M)
+    act = work[9]  # the final active set _solve_one leaves (see _workspace: act is the 10th array)
     for b in range(B):
-        status[b] = _solve_one(H[b], F[b], G[b], h[b], tol, max_iter, x[b], lam[b], Hs, L, Hinv, S, Ls, rhs, r,
-                               d, z, act, u, e, flag, K, Kc, piv, kb, ks, kr)
+        status[b] = _solve_one(H[b], F[b], G[b], h[b], tol, max_iter, x[b], lam[b], work)
         for a in range(n):
             idx[b, a] = act[a] if status[b] == OPTIMAL else -1
-
-
-@_jit
-def _kkt_work(n):
-    """Work arrays of :func:`_kkt_solve` for up to ``n`` variables (and ``n`` active rows)."""
-    m = 2 * n
-    return np.empty((m, m)), np.empty((m, m)), np.empty(m, np.int64), np.empty(m), np.empty(m), np.empty(m)
 
 
 @_jit
@@ -381,16 +386,10 @@ def _solve_relaxable_batch(H, F, G, h, lb, ub, relax, rho, tol, x, status, relax
     Gs, hs, lam = np.empty((Mt, n)), np.empty(Mt), np.empty(Mt + 1)
     Hr, Fr = np.zeros((n + 1, n + 1)), np.zeros(n + 1)
     Gr, hr, xr = np.zeros((Mt + 1, n + 1)), np.empty(Mt + 1), np.empty(n + 1)
-    Hs, L, Hinv = np.empty((n + 1, n + 1)), np.empty((n + 1, n + 1)), np.empty((n + 1, n + 1))
-    S, Ls = np.empty((n + 2, n + 2)), np.empty((n + 2, n + 2))
-    rhs, r, u = np.empty(n + 2), np.empty(n + 2), np.empty(n + 2)
-    d, z, e = np.empty(n + 1), np.empty(n + 1), np.empty(n + 1)
-    act, flag = np.empty(n + 2, np.int64), np.empty(Mt + 1, np.bool_)
-    K, Kc, piv, kb, ks, kr = _kkt_work(n + 1)
+    work = _workspace(n + 1, Mt + 1)  # big enough for the relaxed problem too
     for b in range(B):
         _stack_bounds(G[b], h[b], lb[b], ub[b], Gs, hs)
-        st = _solve_one(H[b], F[b], Gs, hs, tol, 10 * (n + Mt) + 10, x[b], lam, Hs, L, Hinv, S, Ls, rhs, r, d, z,
-                        act, u, e, flag, K, Kc, piv, kb, ks, kr)
+        st = _solve_one(H[b], F[b], Gs, hs, tol, 10 * (n + Mt) + 10, x[b], lam, work)
         status[b], relaxed[b], sigma[b] = st, False, 0.0
         if st == OPTIMAL or rho <= 0.0:
             continue
@@ -406,8 +405,7 @@ def _solve_relaxable_batch(H, F, G, h, lb, ub, relax, rho, tol, x, status, relax
                 Gr[i, k] = Gs[i, k]
             Gr[i, n] = -1.0 if i < M and relax[i] else 0.0
         Gr[Mt, n], hr[Mt] = -1.0, 0.0
-        if _solve_one(Hr, Fr, Gr, hr, tol, 10 * (n + Mt) + 20, xr, lam, Hs, L, Hinv, S, Ls, rhs, r, d, z, act, u, e,
-                      flag, K, Kc, piv, kb, ks, kr) == OPTIMAL:
+        if _solve_one(Hr, Fr, Gr, hr, tol, 10 * (n + Mt) + 20, xr, lam, work) == OPTIMAL:
             for i in range(n):
                 x[b, i] = xr[i]
             relaxed[b], sigma[b] = True, xr[n]
@@ -415,7 +413,7 @@ def _solve_relaxable_batch(H, F, G, h, lb, ub, relax, rho, tol, x, status, relax
 
 def solve_relaxable(H: torch.Tensor, F: torch.Tensor, G: torch.Tensor, h: torch.Tensor, lb: torch.Tensor,
                     ub: torch.Tensor, relax: torch.Tensor, relax_weight: float, tol: float = 1e-9):
-    """The safety layer's QPs with its infeasibility policy, in one compiled pass (no gradient).
+    """The safety layer's QPs with its infeasibility policy, in one compiled pass (rollouts: no gradient).
 
     Solves ``min ½ aᵀHa + Fᵀa  s.t.  G a ≤ h,  lb ≤ a ≤ ub``; where that fails, the same with
     the rows flagged in ``relax`` softened by one shared slack ``σ ≥ 0`` costing
@@ -428,10 +426,7 @@ def solve_relaxable(H: torch.Tensor, F: torch.Tensor, G: torch.Tensor, h: torch.
     the hard QP (int8 :class:`QPStatus`), ``relaxed [B]`` bool and ``sigma [B]``. Where neither
     is solved ``x`` is the unconstrained minimiser (zero for broken data).
     """
-    if numba is None:
-        raise RuntimeError("the compiled QP solver needs numba: pip install numba")
-    as_np = lambda t: np.ascontiguousarray(t.detach().to(torch.float64).numpy())  # noqa: E731
-    Hn, Fn, Gn, hn, lbn, ubn = (as_np(t) for t in (H, F, G, h, lb, ub))
+    Hn, Fn, Gn, hn, lbn, ubn = _float64(H, F, G, h, lb, ub)
     B, M, n = Gn.shape
     x, status = np.empty((B, n)), np.empty(B, np.int8)
     relaxed, sigma = np.empty(B, np.bool_), np.empty(B)
@@ -442,7 +437,8 @@ def solve_relaxable(H: torch.Tensor, F: torch.Tensor, G: torch.Tensor, h: torch.
 
 def solve_active_set(H: torch.Tensor, F: torch.Tensor, G: torch.Tensor, h: torch.Tensor, tol: float = 1e-9,
                      max_iter: int | None = None):
-    """Solve ``min ½ aᵀHa + Fᵀa  s.t.  G a ≤ h`` for a flat batch (no gradient).
+    """Solve ``min ½ aᵀHa + Fᵀa  s.t.  G a ≤ h`` for a flat batch (no autograd; :func:`~hmarl_cbf.qp.solve_qp`
+    differentiates the returned active set).
 
     Args:
         H ``[B, n, n]``, F ``[B, n]``, G ``[B, M, n]``, h ``[B, M]`` (``+inf``: row unused),
@@ -455,10 +451,7 @@ def solve_active_set(H: torch.Tensor, F: torch.Tensor, G: torch.Tensor, h: torch
     rows, ``−1`` padded; the KKT backward differentiates it). Unsolved problems get ``x`` = the
     unconstrained minimiser (``NUMERICAL``: zero), no multipliers and no rows.
     """
-    if numba is None:
-        raise RuntimeError("the compiled QP solver needs numba: pip install numba")
-    as_np = lambda t: np.ascontiguousarray(t.detach().to(torch.float64).numpy())  # noqa: E731
-    Hn, Fn, Gn, hn = as_np(H), as_np(F), as_np(G), as_np(h)
+    Hn, Fn, Gn, hn = _float64(H, F, G, h)
     B, M, n = Gn.shape
     x, lam, status, idx = np.empty((B, n)), np.empty((B, M)), np.empty(B, np.int8), np.empty((B, n), np.int64)
     _solve_batch(Hn, Fn, Gn, hn, float(tol), int(max_iter or 10 * (n + M) + 10), x, lam, status, idx)

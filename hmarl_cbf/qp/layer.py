@@ -1,8 +1,9 @@
 """``solve_qp``: the public batched, differentiable QP solve.
 
-The forward pass finds each problem's optimal active set (exhaustive enumeration for
-small problems, interior point + exact polish otherwise) and solves its KKT system in
-float64; the backward pass differentiates the KKT conditions of that active set
+The forward pass finds each problem's optimal active set (on the CPU the compiled dual
+active-set method of :mod:`.active_set`; elsewhere exhaustive enumeration for small problems,
+interior point + exact polish otherwise) and solves its KKT system in float64; the
+backward pass differentiates the KKT conditions of that active set
 (OptNet; paper eqs. ``diff``, ``par_deriv``, ``par_deriv_2``). Problems never interact:
 each has its own active set, status and gradient.
 """
@@ -201,14 +202,9 @@ class _QPFunction(torch.autograd.Function):
             L, _ = torch.linalg.cholesky_ex(H64[rest])
             x = x.index_put((rest,), torch.cholesky_solve(-F64[rest].unsqueeze(-1), L).squeeze(-1))
             lam = lam.index_put((rest,), lam.new_zeros(rest.shape[0], lam.shape[1]))
-        if not optimal.all():  # ... clipped into the bounds (non-differentiable: zero gradient)
-            n_bounds = len(layout.ub_cols) + len(layout.lb_cols)
-            lb, ub = bound_values(h.to(x.dtype), replace(layout, m=M - n_bounds))  # raw h: ±inf kept
-            x = torch.where(optimal.unsqueeze(-1), x, torch.minimum(torch.maximum(x, lb), ub))
+        x = _clip_unsolved(x, optimal, h, layout)  # (raw h: ±inf kept)
         lam = lam.clamp(min=0.0)
-        # padded slots (-1) point at row 0 too: accumulate, so they cannot overwrite a real row 0
-        hits = torch.zeros(B, M, dtype=torch.int32, device=G.device)
-        active = hits.scatter_add_(1, idx.clamp(min=0), (mask & optimal.unsqueeze(-1)).to(torch.int32)) > 0
+        active = _active_flags(idx, mask, optimal, M)
         ctx.save_for_backward(H64, G64, x, lam, idx, mask, optimal, Hinv)
         ctx.dtype, ctx.planar = dtype, planar
         ctx.mark_non_differentiable(status, active)
@@ -274,11 +270,13 @@ def solve_qp(
     float64 on the inputs' device and results come back in the input dtype.
     """
     Hb, Fb, Gbar, hbar, layout = prepare(H, F, G, h, lb, ub, validate)
+    if Gbar.shape[1] == 0:  # no rows and no bounds: the unconstrained minimiser, by autograd
+        return _unflatten(*_solve_unconstrained(Hb, Fb), layout)
     if uses_active_set(method, H, F, G, h, lb, ub):
-        if not needs_grad(Hb, Fb, Gbar, hbar):
-            return _unflatten(*_solve_active_set(Hb, Fb, Gbar, hbar, layout, tol, H.dtype), layout)
         if Hb.device.type != "cpu":
             raise ValueError(f"method='active_set' runs on the CPU, got tensors on {Hb.device}; use 'auto'")
+        if not needs_grad(Hb, Fb, Gbar, hbar):  # rollouts: no autograd node at all
+            return _unflatten(*_solve_active_set(Hb, Fb, Gbar, hbar, layout, tol, H.dtype), layout)
         # compiled forward, implicit (KKT) backward
         x, lam, status, active = _QPFunction.apply(Hb, Fb, Gbar, hbar, "active_set", tol, max_iter, validate, None,
                                                    layout)
@@ -292,24 +290,55 @@ def solve_qp(
     return _unflatten(x, lam, status, active, layout)
 
 
+def _clip_unsolved(x, optimal, hbar, layout: QPLayout):
+    """Unsolved problems' points clipped into their bounds, read back from the last rows of
+    ``h̄`` (non-differentiable: they get zero gradients); NaN bounds (broken data) clip nothing."""
+    if bool(optimal.all()):
+        return x
+    n_bounds = len(layout.ub_cols) + len(layout.lb_cols)  # (``h̄`` may hold compacted rows)
+    lb, ub = bound_values(hbar.detach().to(x.dtype), replace(layout, m=hbar.shape[1] - n_bounds))
+    lb, ub = lb.nan_to_num(nan=-torch.inf), ub.nan_to_num(nan=torch.inf)
+    return torch.where(optimal.unsqueeze(-1), x, torch.minimum(torch.maximum(x, lb), ub))
+
+
+def _active_flags(idx, mask, optimal, M: int):
+    """``[B, M]`` bool rows in the optimal active set ``idx`` (``-1``-padded slots point at row 0
+    too: accumulated, so they cannot overwrite a real row 0)."""
+    hits = torch.zeros(idx.shape[0], M, dtype=torch.int32, device=idx.device)
+    if M == 0:  # no rows (an unconstrained problem)
+        return hits.bool()
+    return hits.scatter_add_(1, idx.clamp(min=0), (mask & optimal.unsqueeze(-1)).to(torch.int32)) > 0
+
+
 def needs_grad(*tensors) -> bool:
     """Whether autograd records an operation on these tensors (grad mode on, one requires it)."""
     return torch.is_grad_enabled() and any(isinstance(t, torch.Tensor) and t.requires_grad for t in tensors)
 
 
+def _solve_unconstrained(Hb, Fb):
+    """``x = −H⁻¹F`` of problems without any row (differentiable through torch's Cholesky
+    solve); a broken ``H`` (not PD, non-finite) gives status ``NUMERICAL`` and ``x = 0``.
+    Returns ``x, lam, status, active`` with no rows."""
+    Hs = 0.5 * (Hb + Hb.transpose(1, 2))
+    L, info = torch.linalg.cholesky_ex(Hs.double())
+    ok = (info == 0) & torch.isfinite(Fb).all(-1)
+    eye = torch.eye(Hb.shape[-1], dtype=L.dtype, device=L.device)
+    L = torch.where(ok[:, None, None], L, eye)
+    x = torch.cholesky_solve(-Fb.double().unsqueeze(-1), L).squeeze(-1)
+    x = torch.where(ok.unsqueeze(-1), x, torch.zeros_like(x)).to(Hb.dtype)
+    status = torch.where(ok, QPStatus.OPTIMAL, QPStatus.NUMERICAL).to(torch.int8)
+    B = Hb.shape[0]
+    return x, x.new_zeros(B, 0), status, torch.zeros(B, 0, dtype=torch.bool, device=x.device)
+
+
 def _solve_active_set(Hb, Fb, Gbar, hbar, layout: QPLayout, tol: float, dtype):
-    """:func:`.active_set.solve_active_set` on the stacked rows without autograd; unsolved
-    problems clipped into their bounds as in the torch path. Returns ``x, lam, status, active``
-    over the rows of ``Ḡ``."""
-    if Hb.device.type != "cpu":
-        raise ValueError(f"method='active_set' runs on the CPU, got tensors on {Hb.device}; use 'auto'")
-    x, lam, status, _ = active_set.solve_active_set(Hb, Fb, Gbar, hbar, tol)
+    """:func:`.active_set.solve_active_set` on the stacked rows without autograd, finished as
+    in :class:`_QPFunction` (unsolved points clipped, active flags from the active set).
+    Returns ``x, lam, status, active`` over the rows of ``Ḡ``."""
+    x, lam, status, idx = active_set.solve_active_set(Hb, Fb, Gbar, hbar, tol)
     optimal = status == QPStatus.OPTIMAL
-    if not bool(optimal.all()):
-        lb, ub = bound_values(hbar.detach().double(), layout)
-        lb, ub = lb.nan_to_num(nan=-torch.inf), ub.nan_to_num(nan=torch.inf)  # broken data: no clip
-        x = torch.where(optimal.unsqueeze(-1), x, torch.minimum(torch.maximum(x, lb), ub))
-    return x.to(dtype), lam.to(dtype), status, lam > 0
+    x = _clip_unsolved(x, optimal, hbar, layout)
+    return x.to(dtype), lam.to(dtype), status, _active_flags(idx, idx >= 0, optimal, Gbar.shape[1])
 
 
 def _warm_rows(sol: QPSolution | None, layout: QPLayout, B: int) -> torch.Tensor | None:

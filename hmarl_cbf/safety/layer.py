@@ -288,9 +288,11 @@ class SafetyLayer(torch.nn.Module):
         self._last = {}
 
     def _solve_warm(self, key: str, *args, **kwargs):
-        """:func:`solve_qp` warm-started from the last solution of the same kind (``key``)."""
-        sol = solve_qp(*args, warm_start=self._last.get(key) if self.warm_start else None, **kwargs)
-        if self.warm_start:  # keep only what the next guess needs (no autograd graph)
+        """:func:`solve_qp` warm-started from the last solution of the same kind (``key``; the
+        torch methods' enumeration only: the compiled solver has no use for a guess)."""
+        warm = self.warm_start and not uses_active_set(self.method, *args)
+        sol = solve_qp(*args, warm_start=self._last.get(key) if warm else None, **kwargs)
+        if warm:  # keep only what the next guess needs (no autograd graph)
             self._last[key] = replace(sol, x=sol.x.detach(), lam=sol.lam.detach(),
                                      lam_lb=sol.lam_lb.detach(), lam_ub=sol.lam_ub.detach())
         return sol

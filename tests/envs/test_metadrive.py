@@ -338,6 +338,8 @@ def test_shared_arrays_round_trip_between_processes():
     assert snap["x"][0, 1, 1] == 3.0  # the snapshot is a copy
     with pytest.raises(ValueError, match="shape"):
         block.write(0, {"x": np.zeros((4, 2)), "alive": np.zeros(3, bool)})
+    with pytest.raises(ValueError, match="'alive' is missing"):
+        block.write(0, {"x": np.zeros((3, 2))})
     block.close()
 
 

@@ -9,9 +9,8 @@ import torch
 from hmarl_cbf.qp import QPInputError, QPStatus, solve_qp
 from hmarl_cbf.qp.reference import solve_reference
 
-METHODS = ["enumerate", "interior_point", "auto"]
-#: ... and the compiled forward-only solver (what "auto" runs without gradients on the CPU)
-FORWARD_METHODS = [*METHODS, "active_set"]
+#: every method; "auto" is the compiled active set on the CPU, which is also asked for by name
+METHODS = ["enumerate", "interior_point", "auto", "active_set"]
 
 
 def random_qps(B, n, m, seed, dtype=torch.float64, degenerate=False):
@@ -48,7 +47,7 @@ def assert_matches_reference(H, F, G, h, lb, ub, sol, rtol=1e-6):
     return n_checked
 
 
-@pytest.mark.parametrize("method", FORWARD_METHODS)
+@pytest.mark.parametrize("method", METHODS)
 @pytest.mark.parametrize("n,m", [(2, 8), (3, 6), (4, 8)])
 def test_matches_reference_solver(method, n, m):
     H, F, G, h = random_qps(400, n, m, seed=n * 100 + m)
@@ -56,7 +55,7 @@ def test_matches_reference_solver(method, n, m):
     assert assert_matches_reference(H, F, G, h, -1.0, 1.0, sol) > 100
 
 
-@pytest.mark.parametrize("method", FORWARD_METHODS)
+@pytest.mark.parametrize("method", METHODS)
 def test_degenerate_instances(method):
     H, F, G, h = random_qps(600, 2, 8, seed=7, degenerate=True)
     sol = solve_qp(H, F, G, h, lb=-1.0, ub=1.0, method=method)
@@ -88,7 +87,8 @@ def test_kkt_conditions_hold():
     assert slack.min() > -1e-9 and (lam * slack).abs().max() < 1e-9 and lam.min() >= 0
 
 
-@pytest.mark.parametrize("method,n", [("enumerate", 2), ("enumerate", 3), ("interior_point", 3)])
+@pytest.mark.parametrize("method,n", [("enumerate", 2), ("enumerate", 3), ("interior_point", 3), ("active_set", 2),
+                                      ("active_set", 4)])
 def test_gradcheck_all_inputs(method, n):
     H, F, G, h = random_qps(4, n, 4, seed=5)
     lb = -torch.ones(4, n, dtype=torch.float64)
@@ -340,7 +340,7 @@ def test_warm_started_solutions_have_the_same_gradients():
     assert torch.allclose(grads[0][0], grads[1][0], atol=1e-9) and torch.allclose(grads[0][1], grads[1][1], atol=1e-9)
 
 
-@pytest.mark.parametrize("method", ["enumerate", "interior_point", "active_set"])
+@pytest.mark.parametrize("method", METHODS)
 def test_active_flags_include_row_zero(method):
     # row 0 binds (a₀ = 1); rows 1, 2 do not: the padded slots of the active set must not hide row 0
     H = torch.eye(2, dtype=torch.float64).expand(4, 2, 2)
@@ -394,3 +394,20 @@ def test_float_masks_match_bool_logic():
     assert masks.ge(a, b).tolist() == [0.0, 1.0, 0.0, 1.0]
     assert masks.gt(a, 0.5).tolist() == [0.0, 0.0, 1.0, 1.0]
     assert masks.ge(a.unsqueeze(0), b.unsqueeze(1)).shape == (4, 4)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_problems_without_rows_or_bounds_are_solved_and_differentiated(method):
+    """No G and no bounds: the unconstrained minimiser −H⁻¹F with its exact gradient (every
+    method once failed on the empty row set in the backward pass); broken data: NUMERICAL."""
+    H, F, _, _ = random_qps(5, 3, 1, seed=11)
+    Fg = F.clone().requires_grad_(True)
+    sol = solve_qp(H, Fg, method=method)
+    assert (sol.status == QPStatus.OPTIMAL).all() and sol.lam.shape == (5, 0)
+    assert torch.allclose(sol.x, -torch.linalg.solve(H, F), atol=1e-12)
+    sol.x.sum().backward()
+    assert torch.allclose(Fg.grad, -torch.linalg.inv(H).sum(1), atol=1e-12)
+    F[0, 0] = torch.nan
+    bad = solve_qp(H, F, method=method, validate=False)
+    assert bad.status[0] == QPStatus.NUMERICAL and (bad.status[1:] == QPStatus.OPTIMAL).all()
+    assert torch.isfinite(bad.x).all()

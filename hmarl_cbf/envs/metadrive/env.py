@@ -289,7 +289,8 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         clfs = [state_tracking("speed", (3,), rate_default=3.0, slack_weight_default=8.0),
                 lateral_heading_tracking("heading", HEADING_GAIN, HEADING_MAX, rate_default=2.0,
                                                                                            slack_weight_default=8.0)]
-        # 2 controls + 2 CLF slacks: four two-variable QPs per vehicle beat one four-variable QP
+        # 2 controls + 2 CLF slacks: where the torch methods solve (off the CPU), four two-variable
+        # QPs per vehicle beat one four-variable QP; the CPU's compiled solver ignores the flag
         kwargs.setdefault("eliminate_slacks", True)
         return SafetyLayer(self.model, barriers, clfs, **kwargs)
 

@@ -75,6 +75,9 @@ class SharedArrays:
         """Copy ``arrays[key]`` (cast to the layout's dtype) into row ``row``, and remove those
         keys from ``arrays``; a shape that does not match the layout is an error."""
         for key, view in self.views.items():
+            if key not in arrays:
+                raise ValueError(f"shared array {key!r} is missing from the result (keys: {sorted(arrays)}); "
+                                 "every call of a shared method must return the same arrays")
             value = arrays.pop(key)
             if np.shape(value) != view.shape[1:]:
                 raise ValueError(f"shared array {key!r} has shape {np.shape(value)}, the layout says "
