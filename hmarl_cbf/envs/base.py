@@ -14,6 +14,7 @@ from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
 import torch
 
 
@@ -159,10 +160,24 @@ class BatchedMultiAgentEnv(ABC):
         return None
 
     def check_action(self, action: torch.Tensor) -> torch.Tensor:
+        """``action [B, N, action_dim]`` in the env's dtype; a clear error for a wrong shape or NaN."""
+        self._check_action_shape(action)
+        if not torch.isfinite(action).all():
+            raise ValueError(self._not_finite_message())
+        return action.to(self.dtype)
+
+    def check_action_array(self, action: torch.Tensor) -> np.ndarray:
+        """:meth:`check_action` as a float64 numpy array (for simulators that take numpy)."""
+        self._check_action_shape(action)
+        u = action.detach().cpu().numpy().astype(np.float64)
+        if not np.isfinite(u).all():
+            raise ValueError(self._not_finite_message())
+        return u
+
+    def _check_action_shape(self, action: torch.Tensor) -> None:
         shape = (self.num_envs, self.n_agents, self.action_dim)
         if tuple(action.shape) != shape:
             raise ValueError(f"{self.name}: action must have shape {shape}, got {tuple(action.shape)}")
-        if not torch.isfinite(action).all():
-            raise ValueError(f"{self.name}: action contains NaN or inf; pass finite controls "
-                             "(the safety layer never returns NaN)")
-        return action.to(self.dtype)
+
+    def _not_finite_message(self) -> str:
+        return f"{self.name}: action contains NaN or inf; pass finite controls (the safety layer never returns NaN)"

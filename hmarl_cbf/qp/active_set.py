@@ -427,12 +427,20 @@ def solve_relaxable(H: torch.Tensor, F: torch.Tensor, G: torch.Tensor, h: torch.
     is solved ``x`` is the unconstrained minimiser (zero for broken data).
     """
     Hn, Fn, Gn, hn, lbn, ubn = _float64(H, F, G, h, lb, ub)
-    B, M, n = Gn.shape
+    out = solve_relaxable_arrays(Hn, Fn, Gn, hn, lbn, ubn, relax.numpy(), relax_weight, tol)
+    return tuple(torch.from_numpy(a) for a in out)
+
+
+def solve_relaxable_arrays(H: np.ndarray, F: np.ndarray, G: np.ndarray, h: np.ndarray, lb: np.ndarray,
+                           ub: np.ndarray, relax: np.ndarray, relax_weight: float, tol: float = 1e-9):
+    """:func:`solve_relaxable` on C-contiguous float64 numpy arrays (``relax`` bool); returns
+    numpy ``x, status, relaxed, sigma``."""
+    B, M, n = G.shape
     x, status = np.empty((B, n)), np.empty(B, np.int8)
     relaxed, sigma = np.empty(B, np.bool_), np.empty(B)
-    _solve_relaxable_batch(Hn, Fn, Gn, hn, lbn, ubn, np.ascontiguousarray(relax.numpy(), dtype=np.bool_),
-                           float(relax_weight), float(tol), x, status, relaxed, sigma)
-    return torch.from_numpy(x), torch.from_numpy(status), torch.from_numpy(relaxed), torch.from_numpy(sigma)
+    _solve_relaxable_batch(H, F, G, h, lb, ub, np.ascontiguousarray(relax, dtype=np.bool_), float(relax_weight),
+                           float(tol), x, status, relaxed, sigma)
+    return x, status, relaxed, sigma
 
 
 def solve_active_set(H: torch.Tensor, F: torch.Tensor, G: torch.Tensor, h: torch.Tensor, tol: float = 1e-9,

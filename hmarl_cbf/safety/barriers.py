@@ -14,9 +14,11 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 
 from .class_k import ClassKName, get_class_k
+from .compiled import frenet_corridor_rows, frenet_ellipse_rows
 from .lie import DriftFn
 
 #: ``fn(x [..., nx], y [..., ny] | None, shape [..., n_shape]) -> b [...]`` (or ``[..., K]``).
@@ -40,6 +42,9 @@ class Barrier:
         analytic: optional closed-form rows ``(x, y, shape, dyn, gains) -> (G, h, b)`` or
             ``None`` when it does not apply to ``dyn``; a speed-up only, tested against
             the autodiff rows, which are used whenever it returns ``None``.
+        compiled: optional ``dyn -> rows`` giving the same rows as ``analytic`` as a numpy
+            function for rollouts (contract in :mod:`.compiled`), or ``None`` when there is
+            none for ``dyn``; a speed-up only, tested against ``analytic``.
         share: this agent's share of a reciprocal constraint: the row ``G u ≤ h`` becomes
             ``G u ≤ share·h``. With ``0.5`` for agent–agent barriers that *both* agents
             enforce, the two rows add up to the full CBF condition of the pair (each agent
@@ -72,6 +77,7 @@ class Barrier:
     alpha_default: float = 1.0
     shape_default: list[float] = field(default_factory=list)
     analytic: Callable | None = None
+    compiled: Callable | None = None
     share: float = 1.0
     as_bounds: bool = False
     learned_orders: tuple[int, ...] | None = None
@@ -364,10 +370,18 @@ def frenet_ellipse_distance(name: str, longitudinal_margin: float = 1.0, lateral
         k1, k2 = gains[..., 0], gains[..., 1]
         return -lg, lf + k1 * bdot + k2 * (bdot + k1 * b), b
 
+    def compiled(dyn):
+        if not _is_frenet(dyn) or class_k != "linear":
+            return None
+        wheelbase = float(dyn.wheelbase)
+        return lambda x, y, shape, gains, mask: frenet_ellipse_rows(x, y, gains, mask, longitudinal_margin,
+                                                                    lateral_margin, q, wheelbase)
+
     kw.setdefault("learned_orders", (1,))
     key = ("frenet_ellipse", longitudinal_margin, lateral_margin, power, class_k, kw.get("share", 1.0),
            tuple(kw["learned_orders"]))
-    return Barrier(name, fn, 2, True, 1, _constant_velocity((0, 1), (2, 3)), analytic=analytic, fuse_key=key, **kw)
+    return Barrier(name, fn, 2, True, 1, _constant_velocity((0, 1), (2, 3)), analytic=analytic, compiled=compiled,
+                   fuse_key=key, **kw)
 
 
 def corridor(name: str, index: int = 1, lower: float | None = None, upper: float | None = None,
@@ -420,4 +434,17 @@ def corridor(name: str, index: int = 1, lower: float | None = None, upper: float
         G[..., 1, index] = -dyn.accel_gain
         return G, k1 * bdot + k2 * (bdot + k1 * b), b
 
-    return Barrier(name, fn, relative_degree, False, 2, None, analytic=analytic, **kw)
+    def compiled(dyn):
+        """The Frenet bicycle's rows on ``d`` (the road boundary)."""
+        if not (_is_frenet(dyn) and index == 1 and class_k == "linear" and relative_degree == 2):
+            return None
+        wheelbase = float(dyn.wheelbase)
+
+        def rows(x, y, shape, gains, mask):
+            bounds = np.empty((x.shape[0], 2))
+            bounds[:, 0] = y[:, 0] if lower is None else lower
+            bounds[:, 1] = y[:, 1] if upper is None else upper
+            return frenet_corridor_rows(x, bounds, gains, mask, wheelbase)
+        return rows
+
+    return Barrier(name, fn, relative_degree, False, 2, None, analytic=analytic, compiled=compiled, **kw)

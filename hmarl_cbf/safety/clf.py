@@ -10,7 +10,10 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import torch
+
+from .compiled import lateral_heading_grad, state_tracking_grad
 
 
 @dataclass
@@ -24,6 +27,8 @@ class CLF:
         rate_default, slack_weight_default: defaults of ``φ_v`` and ``φ_e`` in ``(0, φ_max]``.
         grad: optional closed form ``(x, target) -> (V [...], ∇_x V [..., nx])``; then the Lie
             derivatives are ``∇V·f`` and ``∇V·g`` without autodiff (tested against it).
+        compiled_grad: optional numpy form of ``grad`` for rollouts (contract in
+            :mod:`.compiled`), tested against it.
     """
 
     name: str
@@ -32,6 +37,7 @@ class CLF:
     rate_default: float = 1.0
     slack_weight_default: float = 1.0
     grad: Callable | None = None
+    compiled_grad: Callable | None = None
 
 
 def state_tracking(name: str, indices: Sequence[int], **kw) -> CLF:
@@ -50,7 +56,9 @@ def state_tracking(name: str, indices: Sequence[int], **kw) -> CLF:
         dv[..., idx] = e
         return 0.5 * (e * e).sum(-1), dv
 
-    return CLF(name, fn, len(idx), grad=grad, **kw)
+
+    idx_np = np.array(idx, dtype=np.int64)
+    return CLF(name, fn, len(idx), grad=grad, compiled_grad=lambda x, t: state_tracking_grad(x, t, idx_np), **kw)
 
 
 def velocity_vector_tracking_bicycle(name: str, **kw) -> CLF:
@@ -82,4 +90,5 @@ def lateral_heading_tracking(name: str, gain: float = 0.3, max_heading: float = 
         dv[..., 2] = e
         return 0.5 * e * e, dv
 
-    return CLF(name, fn, 1, grad=grad, **kw)
+
+    return CLF(name, fn, 1, grad=grad, compiled_grad=lambda x, t: lateral_heading_grad(x, t, gain, max_heading), **kw)

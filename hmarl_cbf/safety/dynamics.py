@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import torch
 
+from .compiled import frenet_f_g
+
 
 class ControlAffineDynamics:
     """Base class: subclasses define :meth:`f`, :meth:`g`, sizes and control bounds."""
@@ -34,6 +36,11 @@ class ControlAffineDynamics:
     def fallback_control(self, x: torch.Tensor) -> torch.Tensor:
         """Emergency control ``[..., control_dim]`` (braking), within the control bounds."""
         raise NotImplementedError
+
+    def compiled_f_g(self):
+        """Optional numpy ``x [A, nx] -> (f [A, nx], g [A, nx, nu])`` for rollouts (see
+        :mod:`.compiled`); ``None``: the model has none (its CLF rows stay in torch)."""
+        return None
 
     def xdot(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """``f(x) + g(x) u`` ``[..., state_dim]``."""
@@ -151,6 +158,11 @@ class FrenetBicycle(ControlAffineDynamics):
         g[..., 2, 0] = v / self.wheelbase
         g[..., 3, 1] = 1.0
         return g
+
+    def compiled_f_g(self):
+
+        wheelbase = float(self.wheelbase)
+        return lambda x: frenet_f_g(x, wheelbase)
 
     def control_bounds(self):
         w = torch.tan(torch.tensor(self.max_steer)).item()

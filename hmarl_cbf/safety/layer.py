@@ -36,16 +36,30 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field, replace
 
+import numpy as np
 import torch
 
 from ..qp import QPStatus, active_set, solve_qp
 from ..qp.layer import needs_grad, uses_active_set
+from . import compiled
 from .barriers import Barrier
 from .class_k import get_class_k
 from .clf import CLF
 from .dynamics import ControlAffineDynamics
 from .lie import cbf_rows, clf_rows
 from .params import QPParameterSpec
+
+#: The configuration error of an as-bounds family whose rows are not bounds.
+MULTI_CONTROL_BOUND_ROW = ("a barrier family with as_bounds=True produced a row that involves several controls; "
+                           "use as_bounds=False for it")
+
+_NP_FLOAT = {torch.float32: np.float32, torch.float64: np.float64}
+
+
+def _flat_np(t: torch.Tensor, A: int, kind=np.float64) -> np.ndarray:
+    """A ``[B, N, ...]`` CPU tensor as a C-contiguous ``[B·N, ...]`` numpy array of ``kind``."""
+    a = t.detach().numpy()
+    return np.ascontiguousarray(a.reshape(A, *a.shape[2:]), dtype=kind)
 
 
 @dataclass
@@ -141,7 +155,8 @@ class SafetyLayer(torch.nn.Module):
         eliminate_slacks: bool = False,
     ):
         super().__init__()
-        self.warm_start, self._last = warm_start, {}
+        self.warm_start, self._last, self._plans = warm_start, {}, {}
+        self._slices, self._default_bounds = None, None
         if eliminate_slacks and dynamics.control_dim != 2:
             raise ValueError(f"eliminate_slacks needs two controls (two-variable QPs), {type(dynamics).__name__} "
                              f"has {dynamics.control_dim}; use eliminate_slacks=False")
@@ -278,8 +293,7 @@ class SafetyLayer(torch.nn.Module):
         """``G != 0`` of the as-bounds rows, after checking each involves one control at most."""
         nonzero = G != 0
         if G.shape[2] and (nonzero.sum(-1) > 1).any():
-            raise ValueError("a barrier family with as_bounds=True produced a row that involves "
-                             "several controls; use as_bounds=False for it")
+            raise ValueError(MULTI_CONTROL_BOUND_ROW)
         return nonzero
 
     # --------------------------------------------------------------- forward
@@ -302,6 +316,10 @@ class SafetyLayer(torch.nn.Module):
 
         ``φ`` must already lie in ``(0, φ_max]`` (use ``self.spec.squash`` on network outputs).
         """
+        plan = self._rollout_plan(inputs, self.clfs, phi)
+        if plan is not None:
+            pn = self._split_np(phi, inputs.x)
+            return self._solve_compiled_rows(inputs, pn, pn["H"], pn["F"] - self.phi_max / 2, self.clfs, plan)
         p = self.spec.split(phi.to(inputs.x.dtype).expand(*inputs.x.shape[:2], -1))
         H_u = torch.diag_embed(p["H"])
         F_u = p["F"] - self.phi_max / 2
@@ -318,6 +336,11 @@ class SafetyLayer(torch.nn.Module):
         x = inputs.x
         if phi is None:
             phi = self.spec.default(x.dtype).to(x.device)
+        plan = self._rollout_plan(inputs, [], phi, u_nominal)
+        if plan is not None:
+            pn = self._split_np(phi, x)
+            A, nu = x.shape[0] * x.shape[1], self.dynamics.control_dim
+            return self._solve_compiled_rows(inputs, pn, np.ones((A, nu)), -_flat_np(u_nominal, A), [], plan)
         p = self.spec.split(phi.to(x.dtype).expand(*x.shape[:2], -1))
         eye = torch.eye(self.dynamics.control_dim, dtype=x.dtype, device=x.device)
         return self._solve(inputs, p, eye.expand(*x.shape[:2], -1, -1), -u_nominal, use_clfs=False)
@@ -326,10 +349,10 @@ class SafetyLayer(torch.nn.Module):
         x, dyn = inputs.x, self.dynamics
         B, N, _ = x.shape
         nu = dyn.control_dim
+        clfs = self.clfs if use_clfs else []
         Gc, hc, values = self.constraint_rows(inputs, p)
         Gb, hb, values_b = self.constraint_rows(inputs, p, as_bounds=True)
         values.update(values_b)
-        clfs = self.clfs if use_clfs else []
         nc = len(clfs)
         n = nu + nc
         pad = lambda t: torch.cat([t, x.new_zeros(*t.shape[:3], nc)], dim=-1)  # noqa: E731
@@ -380,6 +403,157 @@ class SafetyLayer(torch.nn.Module):
             solve_ms=solve_ms,
         )
         return u, info
+
+    def _rollout_plan(self, inputs: SafetyInputs, clfs: list[CLF], *tensors):
+        """The compiled rows of every part of the QP (``(f_g, rows per group, CLF gradients)``,
+        see :mod:`.compiled`) when the call is a rollout's (compiled solver, no gradient) and
+        every part has them for this dynamics model; else ``None`` (the torch rows)."""
+        key = len(clfs)
+        if key not in self._plans:
+            f_g = self.dynamics.compiled_f_g() if clfs else None
+            rows = [g[0].compiled(self.dynamics) if g[0].compiled is not None else None for g in self._groups]
+            grads = [c.compiled_grad for c in clfs]
+            whole = all(r is not None for r in rows) and all(g is not None for g in grads) and (f_g or not clfs)
+            self._plans[key] = (f_g, rows, grads) if whole else None
+        plan = self._plans[key]
+        if plan is None:
+            return None
+        every = [inputs.x, inputs.u_lb, inputs.u_ub, *tensors, *inputs.others.values(), *inputs.context.values(),
+                 *inputs.targets.values()]
+        return plan if uses_active_set(self.method, *every) and not needs_grad(*every) else None
+
+    def _split_np(self, phi: torch.Tensor, x: torch.Tensor) -> dict[str, np.ndarray]:
+        """``φ`` (``[dim]`` or ``[B, N, dim]``) as flat float64 numpy entries ``[B·N, size]``."""
+        A = x.shape[0] * x.shape[1]
+        flat = np.asarray(phi.detach().numpy(), np.float64)
+        flat = np.broadcast_to(flat, (A, flat.shape[-1])) if flat.ndim == 1 else flat.reshape(A, -1)
+        if flat.shape[-1] != self.spec.dim:
+            raise ValueError(f"QP parameters have size {flat.shape[-1]}, expected {self.spec.dim}")
+        if self._slices is None:
+            self._slices = self.spec.slices()
+        return {k: flat[:, s] for k, s in self._slices.items()}
+
+    def _solve_compiled_rows(self, inputs: SafetyInputs, pn, H_diag, F_u, clfs, plan):
+        """Rollouts (CPU, no gradient) with compiled rows: the whole QP is built in numpy by the
+        kernels of :mod:`.compiled` (the torch path's rows, in float64) and solved with its CBF
+        relaxation in one compiled pass. ``pn``: :meth:`_split_np`; ``H_diag, F_u [B·N, nu]``.
+        Returns ``u, SafetyInfo`` like :meth:`_solve`."""
+        x_t = inputs.x
+        B, N, _ = x_t.shape
+        A, nu, nc, dtype = B * N, self.dynamics.control_dim, len(clfs), x_t.dtype
+        n = nu + nc
+        f_g, row_fns, grads = plan
+        x = _flat_np(x_t, A)
+        blocks, values = [], {}
+        for group, rows_fn in zip(self._groups, row_fns, strict=True):
+            bar = group[0]
+            if bar.needs_other:
+                for b in group:
+                    if b.name not in inputs.others:
+                        raise KeyError(f"SafetyInputs.others lacks {b.name!r} (barrier family)")
+                ys = [_flat_np(inputs.others[b.name], A) for b in group]
+                masks = [_flat_np(inputs.masks[b.name], A, np.bool_) for b in group]
+                y, mask = (ys[0], masks[0]) if len(group) == 1 else (np.concatenate(ys, 1), np.concatenate(masks, 1))
+                Ks = [y_.shape[1] for y_ in ys]
+            else:
+                y = _flat_np(inputs.context[bar.name], A) if bar.name in inputs.context else None
+                m = inputs.masks.get(bar.name)
+                mask = _flat_np(m, A, np.bool_) if m is not None else np.ones((A, bar.n_values), np.bool_)
+                Ks = [bar.n_values]
+            gains, k0 = np.empty((A, mask.shape[1], bar.relative_degree)), 0
+            for b, k in zip(group, Ks, strict=True):  # each slot with its own family's gains
+                gains[:, k0:k0 + k] = self._gains_np(b, pn, A)[:, None]
+                k0 += k
+            G, h, b = rows_fn(x, y, self._shape_np(bar, pn, A), gains, mask)
+            if bar.share != 1.0:
+                h = bar.share * h
+            if bar.as_bounds and ((G != 0).sum(-1) > 1).any():
+                raise ValueError(MULTI_CONTROL_BOUND_ROW)
+            blocks.append((bar.as_bounds, G, h))
+            k0 = 0
+            for m, k in zip(group, Ks, strict=True):
+                values[m.name] = b[:, k0:k0 + k]
+                k0 += k
+        blocks = [blk for flag in (False, True) for blk in blocks if blk[0] == flag]  # the torch path's order
+        M = nc + sum(G.shape[1] for _, G, _ in blocks)
+        G_all, h_all = np.zeros((A, M, n)), np.empty((A, M))
+        H, F = np.zeros((A, n, n)), np.zeros((A, n))
+        for i in range(nu):
+            H[:, i, i] = H_diag[:, i]
+        F[:, :nu] = F_u
+        if nc:
+            f, g = f_g(x)
+            for j, (clf, grad) in enumerate(zip(clfs, grads, strict=True)):
+                if clf.name not in inputs.targets:
+                    raise KeyError(f"SafetyInputs.targets lacks {clf.name!r} (CLF target)")
+                V, dv = grad(x, _flat_np(inputs.targets[clf.name], A))
+                rate = np.ascontiguousarray(pn[f"clf/{clf.name}/rate"][:, 0])
+                G_all[:, j, :nu], h_all[:, j] = compiled.clf_rows(V, dv, f, g, rate)
+                G_all[:, j, nu + j] = -1.0
+                H[:, nu + j, nu + j] = pn[f"clf/{clf.name}/slack"][:, 0]
+        row = nc
+        for _, G, h in blocks:
+            G_all[:, row:row + G.shape[1], :nu], h_all[:, row:row + G.shape[1]] = G, h
+            row += G.shape[1]
+        lb, ub = np.full((A, n), -np.inf), np.full((A, n), np.inf)
+        lb[:, :nu], ub[:, :nu] = self._bounds_np(inputs, A)
+        relax = np.ones(M, np.bool_)
+        relax[:nc] = False  # CLF rows have slacks of their own
+        start = time.perf_counter()
+        z, status, relaxed, sigma = active_set.solve_relaxable_arrays(H, F, G_all, h_all, lb, ub, relax,
+                                                                      self.relax_weight)
+        solve_ms = (time.perf_counter() - start) * 1000.0
+        fallback = (status != QPStatus.OPTIMAL) & ~relaxed
+        if fallback.any():
+            idx = fallback.nonzero()[0]
+            u_fb = self.dynamics.fallback_control(torch.from_numpy(x[idx])).numpy()
+            z[idx, :nu] = np.clip(np.nan_to_num(u_fb, nan=0.0, posinf=0.0, neginf=0.0), lb[idx, :nu], ub[idx, :nu])
+            z[idx, nu:] = 0.0
+        b_all = [v for v in values.values() if v.shape[1]]
+        min_b = np.concatenate(b_all, 1).min(1) if b_all else np.full(A, np.inf)
+        as_t = lambda a, *shape: torch.from_numpy(np.ascontiguousarray(a)).reshape(B, N, *shape)  # noqa: E731
+        as_f = lambda a, *shape: as_t(a.astype(_NP_FLOAT[dtype]), *shape)  # noqa: E731
+        info = SafetyInfo(
+            barrier_values={k: as_f(v, -1) for k, v in values.items()},
+            min_barrier=as_f(min_b),
+            status=as_t(status),
+            infeasible=as_t(status == QPStatus.INFEASIBLE),
+            relaxed=as_t(relaxed),
+            relaxation=as_f(sigma),
+            fallback=as_t(fallback),
+            clf_slack=as_f(z[:, nu:], nc),
+            solve_ms=solve_ms,
+        )
+        return as_f(z[:, :nu], nu), info
+
+    def _bounds_np(self, inputs: SafetyInputs, A: int) -> tuple[np.ndarray, np.ndarray]:
+        """Control bounds ``[A, nu]`` (float64 numpy) of :meth:`_bounds`."""
+        if self._default_bounds is None:
+            self._default_bounds = tuple(t.double().numpy() for t in self.dynamics.control_bounds())
+        out = []
+        for given, default in zip((inputs.u_lb, inputs.u_ub), self._default_bounds, strict=True):
+            if given is None:
+                out.append(default)
+            elif given.dim() == 1:
+                out.append(np.asarray(given.detach().numpy(), np.float64))
+            else:
+                out.append(_flat_np(given, A))
+        return out[0], out[1]
+
+    @staticmethod
+    def _gains_np(bar: Barrier, pn: dict[str, np.ndarray], A: int) -> np.ndarray:
+        """:meth:`_gains` on the flat numpy parameters: ``[A, relative_degree]``."""
+        gains = np.full((A, bar.relative_degree), bar.alpha_default)
+        for j, k in enumerate(bar.learned_orders):
+            gains[:, k] = pn[f"cbf/{bar.name}/alpha"][:, j]
+        return gains
+
+    @staticmethod
+    def _shape_np(bar: Barrier, pn: dict[str, np.ndarray], A: int) -> np.ndarray:
+        """:meth:`_shape` on the flat numpy parameters: ``[A, n_shape]``."""
+        if bar.n_shape_params and not bar.learn_shape:
+            return np.tile(np.asarray(bar.shape_default, np.float64), (A, 1))
+        return np.ascontiguousarray(pn.get(f"cbf/{bar.name}/shape", np.zeros((A, 0))))
 
     def _fallback(self, x, lb, ub, idx):
         """``[len(idx), nu]`` the dynamics model's emergency control for agents ``idx`` of the flat

@@ -524,3 +524,106 @@ def test_rollout_path_gives_the_same_controls_as_the_differentiable_path():
     assert torch.equal(i0.fallback, i1.fallback)
     assert (u0 - u1).abs().max() < 1e-7 and (i0.clf_slack - i1.clf_slack).abs().max() < 1e-6
     assert (i0.relaxation - i1.relaxation).abs().max() < 1e-6
+    assert torch.equal(i0.min_barrier, i1.min_barrier) or (i0.min_barrier - i1.min_barrier).abs().max() < 1e-9
+    assert i0.barrier_values.keys() == i1.barrier_values.keys()
+    assert all((i0.barrier_values[k] - i1.barrier_values[k]).abs().nan_to_num().max() < 1e-9 for k in i0.barrier_values)
+
+
+def _frenet_pairs(seed, A=7, K=5, ny=6):
+    g = torch.Generator().manual_seed(seed)
+    u = lambda *s: torch.rand(*s, generator=g, dtype=D64)  # noqa: E731
+    x = torch.stack([20 * u(A), 2 * u(A) - 1, 0.6 * u(A) - 0.3, 12 * u(A), 0.04 * (u(A) - 0.5)], -1)
+    y = torch.stack([x[:, None, 0] + 16 * u(A, K) - 8, 6 * u(A, K) - 3, 12 * u(A, K), 0.4 * u(A, K) - 0.2,
+                     4 + u(A, K), 1.8 + 0.2 * u(A, K)], -1)[..., :ny]
+    gains = 0.5 + 3 * u(A, K, 2)
+    mask = u(A, K) < 0.7
+    return x, y, gains, mask
+
+
+@pytest.mark.parametrize("power", [2, 4])
+def test_compiled_ellipse_rows_match_the_torch_closed_form(power):
+    """The rollout kernels give the torch closed form's rows (masked slots: G = 0, h = b = +inf)."""
+    from hmarl_cbf.safety import frenet_ellipse_distance
+
+    dyn = FrenetBicycle(wheelbase=2.47)
+    bar = frenet_ellipse_distance("vehicles", 0.8, 0.3, power=power)
+    x, y, gains, mask = _frenet_pairs(power)
+    G0, h0, b0 = bar.analytic(x[:, None].expand(-1, y.shape[1], -1), y, x.new_zeros(*y.shape[:2], 0), dyn, gains)
+    G1, h1, b1 = bar.compiled(dyn)(x.numpy(), y.numpy(), None, gains.numpy(), mask.numpy())
+    m = mask.numpy()
+    assert abs(G1[m] - G0.numpy()[m]).max() < 1e-10 * (1 + abs(G0).max().item())
+    assert abs(h1[m] - h0.numpy()[m]).max() < 1e-10 * (1 + abs(h0).max().item())
+    assert abs(b1[m] - b0.numpy()[m]).max() < 1e-12 * (1 + abs(b0).max().item())
+    assert (G1[~m] == 0).all() and (h1[~m] == math.inf).all() and (b1[~m] == math.inf).all()
+    assert bar.compiled(DoubleIntegrator()) is None  # no kernel for other models: torch rows
+
+
+@pytest.mark.parametrize("fixed", [False, True])
+def test_compiled_road_rows_match_the_torch_closed_form(fixed):
+    dyn = FrenetBicycle(wheelbase=2.47)
+    bar = corridor("road", index=1, lower=-2.0 if fixed else None, upper=2.5 if fixed else None)
+    x, _, gains, _ = _frenet_pairs(5, K=2)
+    edges = torch.stack([-3 + x[:, 0] * 0.01, 3.5 - x[:, 0] * 0.02], -1)
+    mask = torch.tensor([[True, True], [False, True], [True, False]] * 3)[:x.shape[0]]
+    G0, h0, b0 = bar.analytic(x, edges, x.new_zeros(x.shape[0], 0), dyn, gains)
+    G1, h1, b1 = bar.compiled(dyn)(x.numpy(), edges.numpy(), None, gains.numpy(), mask.numpy())
+    m = mask.numpy()
+    assert abs(G1[m] - G0.numpy()[m]).max() < 1e-12 and abs(h1[m] - h0.numpy()[m]).max() < 1e-10
+    assert abs(b1[m] - b0.numpy()[m]).max() < 1e-12 and (h1[~m] == math.inf).all()
+    assert corridor("road", index=0).compiled(dyn) is None  # only the lateral coordinate has a kernel
+
+
+def test_compiled_clf_rows_and_dynamics_match_torch():
+    from hmarl_cbf.safety import compiled, lateral_heading_tracking
+    from hmarl_cbf.safety.lie import clf_rows
+
+    dyn = FrenetBicycle(wheelbase=2.47)
+    x, _, _, _ = _frenet_pairs(2)
+    f, g = dyn.compiled_f_g()(x.numpy())
+    assert abs(f - dyn.f(x).numpy()).max() < 1e-12 and abs(g - dyn.g(x).numpy()).max() < 1e-12
+    rate = torch.linspace(0.5, 3.0, x.shape[0], dtype=D64)
+    for clf, target in ((state_tracking("speed", (3,)), 10 + x[:, :1]),
+                        (lateral_heading_tracking("heading"), torch.linspace(-4, 4, x.shape[0], dtype=D64)[:, None])):
+        lg0, r0, V0 = clf_rows(clf.fn, x, target, dyn, lambda v: rate * v, clf.grad)
+        V, dv = clf.compiled_grad(x.numpy(), target.numpy())
+        lg1, r1 = compiled.clf_rows(V, dv, f, g, rate.numpy())
+        assert abs(V - V0.numpy()).max() < 1e-12
+        assert abs(lg1 - lg0.numpy()).max() < 1e-12 and abs(r1 - r0.numpy()).max() < 1e-10
+
+
+def test_rollout_path_uses_compiled_rows_only_where_every_part_has_them(monkeypatch):
+    """A driving layer's rollout builds its whole QP with the kernels; a family without one
+    (the paper's circle) keeps the torch rows: the same controls either way, and certify too."""
+    calls = []
+    real = SafetyLayer._solve_compiled_rows
+    monkeypatch.setattr(SafetyLayer, "_solve_compiled_rows", lambda self, *a: calls.append(1) or real(self, *a))
+    layer, inputs, phi = _driving_layer_and_inputs(seed=4, warm_start=False)
+    with torch.no_grad():
+        u1, _ = layer(inputs, phi)
+        assert len(calls) == 1
+        u_nom = torch.randn(*u1.shape, dtype=D64)
+        c1, ci1 = layer.certify(inputs, u_nom)
+        assert len(calls) == 2
+        torch_path = SafetyLayer(layer.dynamics, layer.barriers, layer.clfs, method="enumerate", warm_start=False)
+        u0, _ = torch_path(inputs, phi)
+        c0, ci0 = torch_path.certify(inputs, u_nom)
+        assert len(calls) == 2
+        assert (u0 - u1).abs().max() < 1e-7 and (c0 - c1).abs().max() < 1e-7 and torch.equal(ci0.status, ci1.status)
+        circle = SafetyLayer(layer.dynamics, layer.barriers + [frenet_agent_distance("circle", 2.0)], layer.clfs)
+        inputs.others["circle"], inputs.masks["circle"] = inputs.others["vehicles"][..., :4], inputs.masks["vehicles"]
+        circle(inputs, circle.spec.default(D64))
+        assert len(calls) == 2
+    phi = phi.clone().requires_grad_(True)
+    layer(inputs, phi)[0].sum().backward()  # with a gradient: the torch rows
+    assert len(calls) == 2 and phi.grad is not None
+
+
+def test_rollout_path_with_compiled_rows_handles_broken_states_and_bad_configuration():
+    layer, inputs, phi = _driving_layer_and_inputs(seed=6)
+    inputs.x[0, 1, :] = torch.nan
+    with torch.no_grad():
+        u, info = layer(inputs, phi)
+    assert torch.isfinite(u).all() and info.fallback[0, 1] and info.fallback.sum() == 1
+    bad = SafetyLayer(layer.dynamics, layer.barriers[:2] + [corridor("road", index=1, as_bounds=True)], layer.clfs)
+    with torch.no_grad(), pytest.raises(ValueError, match="as_bounds=True produced a row that involves several"):
+        bad(inputs, bad.spec.default(D64))

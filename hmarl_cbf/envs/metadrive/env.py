@@ -148,7 +148,7 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         return self.observation()
 
     def step(self, action: torch.Tensor) -> StepResult:
-        u = self.check_action(action).detach().cpu().numpy().astype(np.float64)
+        u = self.check_action_array(action)
         results = self.pool.call("step", [(u[k],) for k in range(self.num_envs)])
         self._data = results
         self._stack()
@@ -211,7 +211,8 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
 
     def _stack(self) -> None:
         """The workers' arrays (``[B, ...]``, floats already in ``self.dtype``) as tensors."""
-        self._t = {k: torch.from_numpy(v).to(self.device) for k, v in self.pool.arrays().items()}
+        self._np = self.pool.arrays()
+        self._t = _Tensors(self._np, self.device)
         self.states = self._t["x"]
 
     # ------------------------------------------------------------------ views
@@ -220,10 +221,9 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         return self._t["alive"]
 
     def observation(self) -> torch.Tensor:
-        obs = self._t["obs"]
-        if not torch.isfinite(obs).all():
+        if not np.isfinite(self._np["obs"]).all():
             raise ValueError(f"{self.name}: MetaDrive returned a non-finite observation")
-        return obs
+        return self._t["obs"]
 
     def global_state(self) -> torch.Tensor:
         """Per slot ``[x/100, y/100, cos θ, sin θ, v/20, alive]``."""
@@ -262,21 +262,29 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
 
     def clearances(self) -> dict[str, torch.Tensor]:
         """True clearances ``[B, N]`` [m] from the simulator's geometry (``+inf``: nothing near / empty slot)."""
-        return {k: torch.where(self.alive, self._t[f"clearance_{k}"], torch.inf) for k in CLEARANCES}
+        return {k: torch.from_numpy(v).to(self.device) for k, v in self._clearances_np().items()}
+
+    def _clearances_np(self) -> dict[str, np.ndarray]:
+        alive = self._np["alive"]
+        return {k: np.where(alive, self._np[f"clearance_{k}"], np.inf).astype(self._np["x"].dtype) for k in CLEARANCES}
 
     def cost(self) -> torch.Tensor:
         """``[B, N, 3]`` unsafe iff ``≥ 0``: minus the clearances."""
-        c = self.clearances()
-        return torch.stack([-c[k] for k in CLEARANCES], -1)
+        c = self._clearances_np()
+        return torch.from_numpy(-np.stack([c[k] for k in CLEARANCES], -1)).to(self.device)
 
     # ------------------------------------------------------------------ safety
     def control_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
         """``[B, N, 2]`` bounds of ``(tan δ, a)``: steering within the kinematic regime (see
         :meth:`~.action_map.ActionMap.steer_limit`), no throttle at the speed cap."""
-        am, v = self.action_map, self.speed()
-        w = am.steer_limit(v)
-        lb = torch.stack([-w, torch.full_like(v, -am.max_brake)], -1)
-        ub = torch.stack([w, am.accel_limit(v)], -1)
+        lb, ub = self._control_bounds_np()
+        return torch.from_numpy(lb).to(self.device), torch.from_numpy(ub).to(self.device)
+
+    def _control_bounds_np(self) -> tuple[np.ndarray, np.ndarray]:
+        am, speed = self.action_map, self._np["speed"]
+        w = am.steer_limit(speed)
+        lb = np.stack([-w, np.full_like(speed, -am.max_brake)], -1)
+        ub = np.stack([w, am.accel_limit(speed).astype(speed.dtype)], -1)
         return lb, ub
 
     def make_safety_layer(self, **kwargs) -> SafetyLayer:
@@ -302,37 +310,61 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
     def lateral_target(self, target_lane: torch.Tensor) -> torch.Tensor:
         """``[B, N]`` lateral offset [m] (left-positive, current lane frame) of the centre of lane
         ``target_lane`` of the current road (clipped to the road's lanes)."""
-        lanes = self.lane_count()
-        tgt = torch.minimum(target_lane.round().long().clamp(min=0), (lanes - 1).clamp(min=0))
-        return (self.lane_index() - tgt).to(self.dtype) * self.lane_width()
+        offset = self._lateral_offset(target_lane.detach().cpu().numpy())
+        return torch.from_numpy(offset).to(self.device)
+
+    def _lateral_offset(self, target_lane: np.ndarray) -> np.ndarray:
+        """:meth:`lateral_target` on the workers' arrays (numpy ``[B, N]``)."""
+        lane = self._np["lane"]
+        index, count = np.rint(lane[..., 0]), np.rint(lane[..., 1])
+        tgt = np.minimum(np.maximum(np.rint(target_lane), 0.0), np.maximum(count - 1.0, 0.0))
+        return ((index - tgt) * lane[..., 2]).astype(self._np["x"].dtype)
 
     def safety_inputs(self, targets: dict[str, torch.Tensor] | None = None) -> SafetyInputs:
         """Frenet states, neighbours / booths in each ego's frame, road edges, CLF targets.
 
         ``targets["drive"] [B, N, 3]`` (the driving skills' ``[v_des, lane, odometer_end]``)
-        becomes the ``speed`` and ``heading`` CLF targets."""
-        t, alive = self._t, self.alive
-        psi = self.states[..., 2]  # the body's extent across the lane at the current heading
-        body = 0.5 * (VEHICLE_WIDTH * psi.cos().abs() + VEHICLE_LENGTH * psi.sin().abs()) + self.cfg.road_margin
-        edges = torch.stack([t["edges"][..., 0] + body, t["edges"][..., 1] - body], -1)
-        bounded = torch.isfinite(edges) & alive.unsqueeze(-1)
-        edges = torch.where(bounded, edges, torch.zeros_like(edges))
-        headway = (self.cfg.headway * self.speed().clamp(min=0.0)).unsqueeze(-1)
+        becomes the ``speed`` and ``heading`` CLF targets. Built in numpy from the workers'
+        arrays (a few dozen tiny operations: numpy's per-call cost is a fraction of torch's)."""
+        a, c = self._np, self.cfg
+        alive, speed, float_type = a["alive"], a["speed"], a["x"].dtype
+        psi = a["x"][..., 2]  # the body's extent across the lane at the current heading
+        body = 0.5 * (VEHICLE_WIDTH * np.abs(np.cos(psi)) + VEHICLE_LENGTH * np.abs(np.sin(psi))) + c.road_margin
+        edges = np.stack([a["edges"][..., 0] + body, a["edges"][..., 1] - body], -1)
+        bounded = np.isfinite(edges) & alive[..., None]
+        edges = np.where(bounded, edges, 0.0).astype(float_type)
+        headway = (c.headway * np.maximum(speed, 0.0))[..., None]
 
         def with_radius(y):  # the speed-dependent radius r(v) = extents + τ·v along the lane (held over the step)
-            return torch.cat([y[..., :4], y[..., 4:5] + headway.unsqueeze(-1), y[..., 5:]], -1)
+            y = y.copy()
+            y[..., 4] += headway
+            return y
 
-        others = {"vehicles": with_radius(t["others"]), "obstacles": with_radius(t["obstacles"])}
-        masks = {"vehicles": t["others_mask"] & alive.unsqueeze(-1),
-                 "obstacles": t["obstacles_mask"] & alive.unsqueeze(-1),
-                 "road": bounded.flip(-1)}  # corridor rows are (upper, lower)
+        others = {"vehicles": with_radius(a["others"]), "obstacles": with_radius(a["obstacles"])}
+        masks = {"vehicles": a["others_mask"] & alive[..., None], "obstacles": a["obstacles_mask"] & alive[..., None],
+                 "road": np.ascontiguousarray(bounded[..., ::-1])}  # corridor rows are (upper, lower)
         if targets and "drive" in targets:
-            drive = targets["drive"]
-            clf_targets = {"speed": drive[..., :1], "heading": self.lateral_target(drive[..., 1]).unsqueeze(-1)}
+            drive = targets["drive"].detach().cpu().numpy()
+            clf_targets = {"speed": drive[..., :1], "heading": self._lateral_offset(drive[..., 1])[..., None]}
         else:
-            clf_targets = {"speed": self.speed().unsqueeze(-1), "heading": torch.zeros_like(self.speed()).unsqueeze(-1)}
-        lb, ub = self.control_bounds()
-        return SafetyInputs(self.states, others, masks, context={"road": edges}, targets=clf_targets, u_lb=lb, u_ub=ub)
+            clf_targets = {"speed": speed[..., None], "heading": np.zeros_like(speed)[..., None]}
+        lb, ub = self._control_bounds_np()
+        t = lambda v: torch.from_numpy(np.ascontiguousarray(v)).to(self.device)  # noqa: E731
+        return SafetyInputs(self.states, {k: t(v) for k, v in others.items()}, {k: t(v) for k, v in masks.items()},
+                            context={"road": t(edges)}, targets={k: t(v) for k, v in clf_targets.items()},
+                            u_lb=t(lb), u_ub=t(ub))
+
+
+class _Tensors(dict):
+    """The workers' numpy arrays as tensors on ``device``, each converted on first use."""
+
+    def __init__(self, arrays: dict[str, np.ndarray], device):
+        super().__init__()
+        self._arrays, self._device = arrays, device
+
+    def __missing__(self, key: str) -> torch.Tensor:
+        value = self[key] = torch.from_numpy(self._arrays[key]).to(self._device)
+        return value
 
 
 def _scenario_env(name: str) -> type:

@@ -48,6 +48,8 @@ class SharedArrays:
             self.offsets[key] = size
             size += -(-n_rows * int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize // 8) * 8
         self.size = max(size, 8)
+        # (key, [n_rows, *shape], dtype, offset): one array constructor per view
+        self._specs = [(k, (n_rows, *shape), np.dtype(dtype), self.offsets[k]) for k, (shape, dtype) in layout.items()]
         self.shm, self._owner = None, create
         if create:
             self.shm = shared_memory.SharedMemory(create=True, size=self.size)
@@ -65,11 +67,7 @@ class SharedArrays:
         return self.shm.name if self.shm is not None else None
 
     def _views(self, raw: np.ndarray) -> dict[str, np.ndarray]:
-        out = {}
-        for key, (shape, dtype) in self.layout.items():
-            count = self.n_rows * int(np.prod(shape, dtype=np.int64))
-            out[key] = raw[self.offsets[key]:].view(dtype)[:count].reshape(self.n_rows, *shape)
-        return out
+        return {k: np.ndarray(shape, dtype, buffer=raw, offset=off) for k, shape, dtype, off in self._specs}
 
     def write(self, row: int, arrays: dict[str, Any]) -> None:
         """Copy ``arrays[key]`` (cast to the layout's dtype) into row ``row``, and remove those
