@@ -349,3 +349,96 @@ def _write_row_one(name, layout):
     block = SharedArrays(layout, 2, name=name, create=False)
     block.write(1, {"x": -np.arange(6.0).reshape(3, 2), "alive": np.array([False, True, False])})
     block.close()
+
+
+def test_action_map_kernel_matches_its_formula():
+    """The compiled map: steering scaled by the speed's effective wheelbase, throttle by its
+    two gains (a tiny throttle for a = 0), NaN as zero, everything clipped to [-1, 1]."""
+    from hmarl_cbf.envs.metadrive.action_map import ActionMap
+
+    am = ActionMap()
+    g = np.random.default_rng(0)
+    u, v = g.normal(0, 3, (40, 2)), g.uniform(-2, 25, 40)
+    u[0, 0], u[1, 1], u[2, 1], u[3, 0], u[4, 1] = np.nan, np.inf, -np.inf, -np.inf, 0.0
+    out = am.to_metadrive(u, v)
+    w, a = np.nan_to_num(u[:, 0], posinf=1e300, neginf=-1e300), np.nan_to_num(u[:, 1], posinf=1e300, neginf=-1e300)
+    steer = w * (am.wheelbase + am.understeer * np.maximum(v, 0)) / (am.wheelbase * am.max_steer)
+    throttle = np.where(a >= 0, np.maximum(a / am.accel_gain, 1e-3), a / am.brake_gain)
+    assert np.allclose(out, np.clip(np.stack([steer, throttle], -1), -1, 1), rtol=1e-12, atol=1e-12)
+    assert out[0, 0] == 0.0 and out[1, 1] == 1.0 and out[2, 1] == -1.0 and out[3, 0] == -1.0 and out[4, 1] == 1e-3
+
+
+def _echo(name, conn):
+    from hmarl_cbf.envs.metadrive.pool import Mailbox
+
+    box = Mailbox(name)
+    while True:
+        message = box.receive(conn, lambda: None)
+        box.answer(conn, ("ok", message))
+        if message is None:
+            box.close()
+            return
+
+
+def test_mailbox_carries_small_and_big_messages_and_notices_a_dead_worker():
+    """Messages within the shared block and bigger ones (rung through the block, carried by
+    the pipe) arrive intact both ways, in order; a waiting pool notices its worker is gone."""
+    import multiprocessing as mp
+
+    from hmarl_cbf.envs.metadrive.pool import MAILBOX_BYTES, Mailbox, WorkerError
+
+    ctx = mp.get_context("spawn")
+    box = Mailbox()
+    parent, child = ctx.Pipe()
+    proc = ctx.Process(target=_echo, args=(box.name, child))
+    proc.start()
+    try:
+        for message in (("step", (np.arange(30.0).reshape(15, 2),)), ("big", np.ones(MAILBOX_BYTES // 4)), ("x", 1)):
+            box.post(parent, message)
+            status, echoed = box.receive_answer(parent, lambda: None)
+            assert status == "ok" and echoed[0] == message[0]
+            assert np.array_equal(np.asarray(echoed[1] if message[0] != "step" else echoed[1][0]),
+                                  np.asarray(message[1] if message[0] != "step" else message[1][0]))
+        box.post(parent, None)
+        assert box.receive_answer(parent, lambda: None) == ("ok", None)
+        proc.join(timeout=30)
+
+        def gone():
+            raise WorkerError("worker gone")
+        box.post(parent, ("step", ()))  # nobody answers now
+        with pytest.raises(WorkerError, match="gone"):
+            box.receive_answer(parent, gone)
+    finally:
+        if proc.is_alive():
+            proc.terminate()
+        box.close()
+
+
+def test_worker_pool_gives_the_same_steps_through_mailboxes_and_pipes():
+    """The same seed through both channels: identical features, rewards and flags; a worker
+    killed while the pool waits is reported, not waited for."""
+    import os
+    import signal
+
+    from hmarl_cbf.envs.metadrive.pool import WorkerError, WorkerPool
+
+    kw = dict(scenario="roundabout", n_slots=6, horizon=50, max_neighbors=3, max_obstacles=1)
+    runs = []
+    for mailboxes in (True, False):
+        pool = WorkerPool([kw], shared=("reset", "step"), mailboxes=mailboxes)
+        try:
+            assert (pool._mailboxes[0] is not None) == mailboxes
+            pool.call("reset", [(3,)])
+            steps = []
+            for k in range(15):
+                pool.call("step", [(np.tile([0.01 * k, 1.0], (6, 1)),)])
+                steps.append(pool.arrays())
+            runs.append(steps)
+            if mailboxes:
+                os.kill(pool._procs[0].pid, signal.SIGKILL)
+                with pytest.raises(WorkerError, match="died"):
+                    pool.call("step", [(np.zeros((6, 2)),)])
+        finally:
+            pool.close()
+    for a, b in zip(*runs, strict=True):
+        assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k], equal_nan=True) for k in a)

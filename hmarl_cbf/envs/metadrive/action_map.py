@@ -17,9 +17,11 @@ hmarl_cbf.envs.metadrive.identify`` re-measures it; ``tests/envs/test_metadrive.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 
 @dataclass
@@ -48,12 +50,9 @@ class ActionMap:
 
     def to_metadrive(self, controls: np.ndarray, speed: np.ndarray) -> np.ndarray:
         """``[N, 2]`` normalized actions of controls ``[N, 2]`` at forward speeds ``[N]`` [m/s]."""
-        u = np.nan_to_num(np.asarray(controls, dtype=float))
-        v = np.maximum(np.asarray(speed, dtype=float), 0.0)
-        steer = u[:, 0] * (self.wheelbase + self.understeer * v) / (self.wheelbase * self.max_steer)
-        a = u[:, 1]
-        throttle = np.where(a >= 0, np.maximum(a / self.accel_gain, 1e-3), a / self.brake_gain)
-        return np.clip(np.stack([steer, throttle], -1), -1.0, 1.0)
+        u = np.ascontiguousarray(controls, dtype=np.float64)
+        v = np.ascontiguousarray(speed, dtype=np.float64)
+        return _normalized(u, v, self.wheelbase, self.understeer, self.max_steer, self.accel_gain, self.brake_gain)
 
     def steer_limit(self, speed):
         """Largest ``|ω|`` at forward speed ``speed`` [m/s] (array or tensor): the steering range,
@@ -68,3 +67,18 @@ class ActionMap:
         if hasattr(speed, "lt"):
             return (speed < self.speed_cap - 0.3).to(speed.dtype) * self.accel_gain
         return np.where(np.asarray(speed) < self.speed_cap - 0.3, self.accel_gain, 0.0)
+
+
+@njit(cache=True, nogil=True)
+def _normalized(u, v, wheelbase, understeer, max_steer, accel_gain, brake_gain):
+    """:meth:`ActionMap.to_metadrive` in one compiled loop (it runs right after MetaDrive's
+    step, on cold caches, where a dozen numpy calls cost ~60 µs). Non-finite controls: NaN
+    counts as 0, ±inf saturates."""
+    out = np.empty((u.shape[0], 2))
+    for i in range(u.shape[0]):
+        w, a = u[i, 0], u[i, 1]
+        w, a = (0.0 if math.isnan(w) else w), (0.0 if math.isnan(a) else a)
+        steer = w * (wheelbase + understeer * max(v[i], 0.0)) / (wheelbase * max_steer)
+        throttle = max(a / accel_gain, 1e-3) if a >= 0 else a / brake_gain
+        out[i, 0], out[i, 1] = min(max(steer, -1.0), 1.0), min(max(throttle, -1.0), 1.0)
+    return out

@@ -44,52 +44,77 @@ def curvature(frames: np.ndarray) -> np.ndarray:
     return np.where(circ, frames[:, 7] / np.where(circ, frames[:, 5], 1.0), 0.0)
 
 
-def relative_frenet(frames: np.ndarray, ego_pos: np.ndarray, points: np.ndarray, velocities: np.ndarray):
-    """Positions and velocities of objects in each ego's lane frame (compiled loop).
-
-    Args:
-        frames: ``[N, 8]`` the egos' lanes.
-        ego_pos: ``[N, 2]`` ego positions (world, m).
-        points, velocities: ``[K, 2]`` the objects' world positions [m] and velocities [m/s]
-            (the same objects for every ego).
-
-    Returns:
-        ``(dp, d, p_dot, d_dot)`` each ``[N, K]``: arc length ahead of the ego (``p_j − p_ego``),
-        lateral offset ``d_j`` from the lane centre, and their rates (constant-velocity objects).
-        Straight lanes project on the direction and its left normal; circular lanes use polar
-        coordinates about the centre (arc length at the lane's radius).
-    """
-    N, K = len(frames), len(points)
-    out = np.empty((4, N, K))
-    _relative_frenet(np.ascontiguousarray(frames, dtype=float), np.ascontiguousarray(ego_pos, dtype=float),
-                     np.ascontiguousarray(points, dtype=float), np.ascontiguousarray(velocities, dtype=float), out)
-    return out[0], out[1], out[2], out[3]
+@njit(cache=True)
+def _frenet_point(frame, ex, ey, px, py, vx, vy):
+    """``(dp, d, p_dot, d_dot)`` of one object in one ego's lane frame: arc length ahead of the
+    ego (``p_j − p_ego``), lateral offset ``d_j`` from the lane centre, and their rates
+    (constant-velocity objects). Straight lanes project on the direction and its left normal;
+    circular lanes use polar coordinates about the centre (arc length at the lane's radius)."""
+    ax, ay, bx, by, radius, direction = frame[1], frame[2], frame[3], frame[4], frame[5], frame[7]
+    if frame[0] == CIRCULAR:
+        r = radius if radius > 0 else 1.0
+        phi_e = math.atan2(ey - ay, ex - ax)
+        qx, qy = px - ax, py - ay
+        phi = math.atan2(qy, qx)
+        rho = max(math.sqrt(qx * qx + qy * qy), 1e-6)
+        c, s = math.cos(phi), math.sin(phi)
+        return (direction * ((phi - phi_e + math.pi) % (2 * math.pi) - math.pi) * r, (r - rho) * direction,
+                direction * (-vx * s + vy * c) * r / rho, -direction * (vx * c + vy * s))
+    lx, ly = -by, bx  # left normal
+    return (px - ex) * bx + (py - ey) * by, (px - ax) * lx + (py - ay) * ly, vx * bx + vy * by, vx * lx + vy * ly
 
 
 @njit(cache=True)
-def _relative_frenet(frames, ego, pos, vel, out) -> None:
-    for i in range(frames.shape[0]):
-        ax, ay, bx, by = frames[i, 1], frames[i, 2], frames[i, 3], frames[i, 4]
-        radius, direction = frames[i, 5], frames[i, 7]
-        if frames[i, 0] == CIRCULAR:
-            r = radius if radius > 0 else 1.0
-            phi_e = math.atan2(ego[i, 1] - ay, ego[i, 0] - ax)
-            for j in range(pos.shape[0]):
-                qx, qy = pos[j, 0] - ax, pos[j, 1] - ay
-                phi = math.atan2(qy, qx)
-                rho = max(math.sqrt(qx * qx + qy * qy), 1e-6)
-                c, s = math.cos(phi), math.sin(phi)
-                out[0, i, j] = direction * ((phi - phi_e + math.pi) % (2 * math.pi) - math.pi) * r
-                out[1, i, j] = (r - rho) * direction
-                out[2, i, j] = direction * (-vel[j, 0] * s + vel[j, 1] * c) * r / rho
-                out[3, i, j] = -direction * (vel[j, 0] * c + vel[j, 1] * s)
-        else:
-            lx, ly = -by, bx  # left normal
-            for j in range(pos.shape[0]):
-                out[0, i, j] = (pos[j, 0] - ego[i, 0]) * bx + (pos[j, 1] - ego[i, 1]) * by
-                out[1, i, j] = (pos[j, 0] - ax) * lx + (pos[j, 1] - ay) * ly
-                out[2, i, j] = vel[j, 0] * bx + vel[j, 1] * by
-                out[3, i, j] = vel[j, 0] * lx + vel[j, 1] * ly
+def object_features(frames, ego, ego_head, x, pos, vel, head, length, width, self_index, radius, ego_length,
+                    ego_width, n_near, feats, mask, clearance) -> None:
+    """The objects each ego is responsible for, and its true clearance to the nearest ones
+    (one compiled pass; the worker's ``_fill_objects`` documents the rules).
+
+    Args:
+        frames ``[n, 8]``, ego ``[n, 2]``, ego_head ``[n]``, x ``[n, 5]`` the egos' lane
+        frames, positions, headings and Frenet states; pos, vel ``[M, 2]``, head, length, width
+        ``[M]`` the objects; self_index ``[n]`` each ego's own index among them (``−1``: none);
+        radius: sensing radius [m]; ego_length, ego_width: the ego body [m]; n_near: how many of
+        the nearest objects the clearance checks.
+    Writes ``feats [n, K, 6]`` (``(p_j, d_j, ṗ_j, ḋ_j, ℓ, w)``, zero where unmasked), ``mask
+    [n, K]`` (nearest eligible first) and ``clearance [n]``.
+    """
+    n, M, K = frames.shape[0], pos.shape[0], feats.shape[1]
+    dist, key = np.empty(M), np.empty(M)
+    rel = np.empty((M, 6))  # dp, d, pd, dd, ext_p, ext_d
+    for i in range(n):
+        c_e, s_e = abs(math.cos(x[i, 2])), abs(math.sin(x[i, 2]))
+        lane_heading = ego_head[i] - x[i, 2]
+        for j in range(M):
+            dx, dy = ego[i, 0] - pos[j, 0], ego[i, 1] - pos[j, 1]
+            dist[j] = math.inf if j == self_index[i] else math.sqrt(dx * dx + dy * dy)
+            rel[j, 0], rel[j, 1], rel[j, 2], rel[j, 3] = _frenet_point(frames[i], ego[i, 0], ego[i, 1], pos[j, 0],
+                                                                       pos[j, 1], vel[j, 0], vel[j, 1])
+            c_o, s_o = abs(math.cos(head[j] - lane_heading)), abs(math.sin(head[j] - lane_heading))
+            rel[j, 4] = 0.5 * (c_o * length[j] + s_o * width[j] + c_e * ego_length + s_e * ego_width)
+            rel[j, 5] = 0.5 * (s_o * length[j] + c_o * width[j] + s_e * ego_length + c_e * ego_width)
+            eligible = dist[j] <= radius and rel[j, 0] > -rel[j, 4]
+            key[j] = dist[j] if eligible else math.inf
+        order = np.argsort(key)
+        for k in range(K):
+            mask[i, k] = k < M and key[order[k]] < math.inf
+            for c in range(6):
+                feats[i, k, c] = 0.0
+            if mask[i, k]:
+                j = order[k]
+                feats[i, k, 0] = x[i, 0] + rel[j, 0]
+                for c in range(1, 6):
+                    feats[i, k, c] = rel[j, c]
+        near = np.argsort(dist)
+        best = math.inf
+        for k in range(min(n_near, M)):
+            j = near[k]
+            sep = dist[j]
+            if dist[j] < ego_length + length[j] + 1.0:  # far: the centre distance bounds it
+                sep = _separation_one(ego[i, 0], ego[i, 1], ego_head[i], ego_length, ego_width, pos[j, 0], pos[j, 1],
+                                      head[j], length[j], width[j])
+            best = min(best, sep)
+        clearance[i] = best
 
 
 def rect_corners(center: np.ndarray, heading: np.ndarray, length, width) -> np.ndarray:
@@ -145,12 +170,16 @@ def _penetration(dx, dy, h1, l1, w1, h2, l2, w2) -> float:
 
 
 @njit(cache=True)
+def _separation_one(x1, y1, h1, l1, w1, x2, y2, h2, l2, w2) -> float:
+    depth = _penetration(x2 - x1, y2 - y1, h1, l1, w1, h2, l2, w2)
+    if depth > 0.0:
+        return -depth
+    a = _corner_sdf(x1, y1, h1, l1, w1, x2, y2, h2, l2, w2)
+    b = _corner_sdf(x2, y2, h2, l2, w2, x1, y1, h1, l1, w1)
+    return max(min(a, b), 0.0)
+
+
+@njit(cache=True)
 def _rect_separation(c1, h1, l1, w1, c2, h2, l2, w2, out) -> None:
     for k in range(out.shape[0]):
-        depth = _penetration(c2[k, 0] - c1[k, 0], c2[k, 1] - c1[k, 1], h1[k], l1[k], w1[k], h2[k], l2[k], w2[k])
-        if depth > 0.0:
-            out[k] = -depth
-            continue
-        a = _corner_sdf(c1[k, 0], c1[k, 1], h1[k], l1[k], w1[k], c2[k, 0], c2[k, 1], h2[k], l2[k], w2[k])
-        b = _corner_sdf(c2[k, 0], c2[k, 1], h2[k], l2[k], w2[k], c1[k, 0], c1[k, 1], h1[k], l1[k], w1[k])
-        out[k] = max(min(a, b), 0.0)
+        out[k] = _separation_one(c1[k, 0], c1[k, 1], h1[k], l1[k], w1[k], c2[k, 0], c2[k, 1], h2[k], l2[k], w2[k])

@@ -13,16 +13,23 @@ learnt from the first such result): each worker writes its row, only the small r
 dict goes through the pipe, and :meth:`WorkerPool.arrays` returns every worker's arrays
 stacked, copied out of the block in one go.
 
-**Spin wait.** While the workers step, this process waits. A process asleep in ``recv``
-wakes up slowly on a virtual machine and then runs on cold caches (measured: 0.2 ms of
-latency and a 20 % slower safety layer per step); when a core is left over for this
-process (fewer workers than cores), it polls its pipes for up to :data:`SPIN_S` instead.
+**Mailboxes.** A message through a pipe takes 70–140 µs to arrive on a virtual machine
+(measured: the reader's wake-up), twice per step, and a process woken from ``recv`` then
+runs on cold caches. When every process has a core of its own (fewer workers than cores)
+and the CPU orders stores (x86-64), each worker instead gets a :class:`Mailbox`: a small
+shared-memory block with a sequence number and room for a pickled message each way. Both
+sides spin on the other's sequence number for up to :data:`SPIN_S`, then poll it with
+growing sleeps; a message too big for the block still goes through the pipe (the mailbox
+only rings). One step's round trip costs a few microseconds. Otherwise (more workers than
+cores, other CPUs) the pool uses the pipes, and spin-polls them while a core is free.
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import pickle
+import platform
 import select
 import time
 import traceback
@@ -118,11 +125,96 @@ def free_core(n_workers: int) -> bool:
     return n_workers < cores
 
 
+#: Bytes of pickled message a mailbox carries each way (bigger messages use the pipe).
+MAILBOX_BYTES = 1 << 16
+#: Longest sleep between two looks at a mailbox once the spin time is over [s].
+MAILBOX_MAX_SLEEP_S = 2e-3
+
+
+def mailboxes_work() -> bool:
+    """Whether this CPU makes a store visible to other cores only after the stores before it
+    (x86-64's total store order), which the mailbox protocol relies on."""
+    return platform.machine().lower() in ("x86_64", "amd64")
+
+
+class Mailbox:
+    """The pool's doorbell to one worker and back, in shared memory (see the module docstring).
+
+    Header ``int64 [sent, sent_len, answered, answered_len]`` and two payload areas. A side
+    writes its pickled message, then its length, then bumps its sequence number; the other
+    side waits for the number to change. Length ``−1``: the message is in the pipe."""
+
+    def __init__(self, name: str | None = None):
+        self._owner = name is None
+        self.shm = shared_memory.SharedMemory(name=name, create=name is None, size=32 + 2 * MAILBOX_BYTES)
+        self.header = np.ndarray((4,), np.int64, buffer=self.shm.buf)
+        if self._owner:
+            self.header[:] = 0
+        self.seen = 0  # the worker's last message number
+
+    @property
+    def name(self) -> str:
+        return self.shm.name
+
+    def _put(self, area: int, conn, message, ring: int, number: int) -> None:
+        """Write ``message`` to ``area``, then set ``header[ring] = number``; a message too big
+        for the area follows through the pipe after the ring (the reader is waiting for it)."""
+        data = pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL)
+        fits = len(data) <= MAILBOX_BYTES
+        if fits:
+            start = 32 + area * MAILBOX_BYTES
+            self.shm.buf[start:start + len(data)] = data
+        self.header[2 * area + 1] = len(data) if fits else -1
+        self.header[ring] = number
+        if not fits:
+            conn.send_bytes(data)
+
+    def _get(self, area: int, conn):
+        size = int(self.header[2 * area + 1])
+        if size < 0:
+            return pickle.loads(conn.recv_bytes())
+        start = 32 + area * MAILBOX_BYTES
+        return pickle.loads(self.shm.buf[start:start + size])
+
+    def _wait(self, index: int, value: int, still_there) -> None:
+        """Until ``header[index] == value``: spin for :data:`SPIN_S`, then sleep between looks
+        (``still_there()`` is asked then; it raises when the other side is gone)."""
+        header, deadline, nap = self.header, time.perf_counter() + SPIN_S, 5e-5
+        while header[index] != value:
+            if time.perf_counter() > deadline:
+                still_there()
+                time.sleep(nap)
+                nap = min(2 * nap, MAILBOX_MAX_SLEEP_S)
+
+    # the pool's side
+    def post(self, conn, message) -> None:
+        self._put(0, conn, message, 0, int(self.header[0]) + 1)
+
+    def receive_answer(self, conn, still_there):
+        self._wait(2, self.header[0], still_there)
+        return self._get(1, conn)
+
+    # the worker's side
+    def receive(self, conn, still_there):
+        self._wait(0, self.seen + 1, still_there)
+        self.seen += 1
+        return self._get(0, conn)
+
+    def answer(self, conn, message) -> None:
+        self._put(1, conn, message, 2, self.seen)
+
+    def close(self) -> None:
+        self.header = None  # no view of the mapping may outlive it
+        self.shm.close()
+        if self._owner:
+            self.shm.unlink()
+
+
 class WorkerError(RuntimeError):
     """A MetaDrive worker raised; the message holds its traceback."""
 
 
-def _serve(conn, kwargs: dict[str, Any]) -> None:
+def _serve(conn, kwargs: dict[str, Any], mailbox_name: str | None = None) -> None:
     from .worker import SlotWorker
 
     try:
@@ -131,31 +223,46 @@ def _serve(conn, kwargs: dict[str, Any]) -> None:
     except Exception:  # noqa: BLE001 - reported to the parent
         conn.send(("error", traceback.format_exc()))
         return
+    mailbox = Mailbox(mailbox_name) if mailbox_name else None
+    parent = os.getppid()
+
+    def parent_there():
+        if os.getppid() != parent:  # the parent went away without closing us
+            raise EOFError
+
+    def receive():
+        return mailbox.receive(conn, parent_there) if mailbox else conn.recv()
+
+    def answer(message):
+        mailbox.answer(conn, message) if mailbox else conn.send(message)
+
     shared, row, shared_methods = None, 0, ()
     while True:
         try:
-            method, args = conn.recv()
-        except (EOFError, OSError):  # the parent went away without closing us
+            method, args = receive()
+        except (EOFError, OSError):
             worker.close()
             return
         if method == "close":
             if shared is not None:
                 shared.close()
             worker.close()
-            conn.send(("ok", None))
+            answer(("ok", None))
+            if mailbox:
+                mailbox.close()
             return
         try:
             if method == "_attach":  # (block name, layout, rows, my row, methods)
                 name, layout, n_rows, row, shared_methods = args
                 shared = SharedArrays(layout, n_rows, name=name, create=False)
-                conn.send(("ok", None))
+                answer(("ok", None))
                 continue
             result = getattr(worker, method)(*args)
             if shared is not None and method in shared_methods:
                 shared.write(row, result)
-            conn.send(("ok", result))
+            answer(("ok", result))
         except Exception:  # noqa: BLE001
-            conn.send(("error", traceback.format_exc()))
+            answer(("error", traceback.format_exc()))
 
 
 class WorkerPool:
@@ -165,12 +272,15 @@ class WorkerPool:
         shared: methods whose dict results send their numpy arrays through shared memory
             (read them with :meth:`arrays`); ``shared_float_dtype``: how floats are stored.
         spin: busy-wait for answers (see the module docstring); ``None``: when a core is free.
+        mailboxes: talk through :class:`Mailbox` es (``None``: when spinning, on x86-64).
     """
 
     def __init__(self, worker_kwargs: list[dict[str, Any]], processes: bool = True,
-                 shared: tuple[str, ...] = (), shared_float_dtype: str = "<f4", spin: bool | None = None):
+                 shared: tuple[str, ...] = (), shared_float_dtype: str = "<f4", spin: bool | None = None,
+                 mailboxes: bool | None = None):
         self.processes = processes
         self.spin = free_core(len(worker_kwargs)) if spin is None else spin
+        use_mailboxes = self.spin and mailboxes_work() if mailboxes is None else mailboxes
         self.shared_methods, self.shared_float_dtype = tuple(shared), shared_float_dtype
         self._shared: SharedArrays | None = None
         if not processes:
@@ -181,20 +291,36 @@ class WorkerPool:
             self._local = [SlotWorker(**worker_kwargs[0])]
             return
         ctx = mp.get_context("spawn")
-        self._conns, self._procs = [], []
+        self._conns, self._procs, self._mailboxes = [], [], []
         for kw in worker_kwargs:
             parent, child = ctx.Pipe()
-            proc = ctx.Process(target=_serve, args=(child, kw), daemon=True)
+            box = Mailbox() if use_mailboxes else None
+            proc = ctx.Process(target=_serve, args=(child, kw, box.name if box else None), daemon=True)
             proc.start()
             self._conns.append(parent)
             self._procs.append(proc)
-        for conn in self._conns:
-            self._answer(conn)
+            self._mailboxes.append(box)
+        for conn in self._conns:  # the start-up answer comes through the pipe
+            self._checked(self._received(conn))
 
     def __len__(self) -> int:
         return len(self._local) if not self.processes else len(self._conns)
 
-    def _answer(self, conn):
+    def _send(self, i: int, message) -> None:
+        box = self._mailboxes[i]
+        box.post(self._conns[i], message) if box else self._conns[i].send(message)
+
+    def _answer(self, i: int):
+        box, conn = self._mailboxes[i], self._conns[i]
+        if box is None:
+            return self._checked(self._received(conn))
+
+        def still_there():
+            if not self._procs[i].is_alive():
+                raise WorkerError("a MetaDrive worker process died (see its output above)")
+        return self._checked(box.receive_answer(conn, still_there))
+
+    def _received(self, conn):
         if self.spin:  # a poll object made once (Connection.poll builds a selector per call)
             poller = select.poll()
             poller.register(conn.fileno(), select.POLLIN)
@@ -202,9 +328,13 @@ class WorkerPool:
             while not poller.poll(0) and time.perf_counter() < deadline:
                 pass
         try:
-            status, value = conn.recv()
+            return conn.recv()
         except EOFError as err:
             raise WorkerError("a MetaDrive worker process died (see its output above)") from err
+
+    @staticmethod
+    def _checked(answer):
+        status, value = answer
         if status == "error":
             raise WorkerError(f"a MetaDrive worker failed:\n{value}")
         return value
@@ -218,8 +348,8 @@ class WorkerPool:
             results = [getattr(self._local[i], method)(*a) for i, a in zip(which, args, strict=True)]
         else:
             for i, a in zip(which, args, strict=True):
-                self._conns[i].send((method, a))
-            results = [self._answer(self._conns[i]) for i in which]
+                self._send(i, (method, a))
+            results = [self._answer(i) for i in which]
         if method in self.shared_methods and (self._shared is None or not self.processes):
             self._write_shared(which, results)
         return results
@@ -231,10 +361,10 @@ class WorkerPool:
             layout = array_layout(results[0], self.shared_float_dtype)
             self._shared = SharedArrays(layout, len(self), create=self.processes)
             if self.processes:
-                for k, conn in enumerate(self._conns):
-                    conn.send(("_attach", (self._shared.name, layout, len(self), k, self.shared_methods)))
-                for conn in self._conns:
-                    self._answer(conn)
+                for k in range(len(self)):
+                    self._send(k, ("_attach", (self._shared.name, layout, len(self), k, self.shared_methods)))
+                for k in range(len(self)):
+                    self._answer(k)
         for k, result in zip(which, results, strict=True):
             self._shared.write(k, result)
 
@@ -253,13 +383,16 @@ class WorkerPool:
                 w.close()
             self._local = []
             return
-        for conn, proc in zip(self._conns, self._procs, strict=True):
+        for i, proc in enumerate(self._procs):
             try:
-                conn.send(("close", ()))
-                conn.recv()
-            except (BrokenPipeError, EOFError, OSError):
+                self._send(i, ("close", ()))
+                self._answer(i)
+            except (BrokenPipeError, EOFError, OSError, WorkerError):
                 pass
             proc.join(timeout=10)
             if proc.is_alive():
                 proc.terminate()
-        self._conns, self._procs = [], []
+        for box in self._mailboxes:
+            if box is not None:
+                box.close()
+        self._conns, self._procs, self._mailboxes = [], [], []

@@ -11,7 +11,8 @@ Per step it returns (``N`` slots, ``K`` neighbours, ``O`` obstacles):
 
 - ``obs [N, obs_dim]``: MetaDrive's ``LidarStateObservation`` (zeros for empty slots);
 - ``x [N, 5]``: Frenet state ``(p, d, ψ, v, κ)`` on the current lane (:mod:`.frenet`);
-- ``lane [N, 4]``: lane index (0 = leftmost), lanes of the road, lane width [m], road id;
+- ``lane [N, 4]``: lane index (0 = leftmost), lanes of the road, lane width [m], road id
+  (a checksum of the road's name: the same in every process, unlike ``hash``);
 - ``edges [N, 2]``: lateral offsets ``(d_lo, d_hi)`` of the drivable road's right and left edges,
   ``marked [N, 2]`` whether each side has a line of its own (not inside junctions);
 - ``others [N, K, 6]`` + ``others_mask``: vehicles within ``sensing_radius`` and not wholly
@@ -28,7 +29,9 @@ Per step it returns (``N`` slots, ``K`` neighbours, ``O`` obstacles):
 
 from __future__ import annotations
 
+import math
 import time
+import zlib
 from typing import Any
 
 import numpy as np
@@ -40,6 +43,8 @@ from .scenarios import SCENARIOS, scenario_class
 #: MetaDrive's per-vehicle termination flags, in the order of ``finished[...]["flags"]``.
 DONE_FLAGS = ("arrive_dest", "crash_vehicle", "crash_object", "crash_building", "out_of_road", "max_step")
 VEHICLE_LENGTH, VEHICLE_WIDTH = 4.515, 1.852  # MetaDrive's static_default vehicle [m]
+#: How many of the nearest objects the true clearance checks (rectangle distances).
+NEAREST_CHECKED = 4
 #: How far beyond its lane edge a vehicle may go on a side without a line of its own [m].
 OPEN_SIDE_ALLOWANCE = 1.0
 
@@ -255,11 +260,11 @@ class SlotWorker:
             lane = veh.lane
             where = ego[r]
             p, lat = lane.local_coordinates(where)
-            psi = frenet.wrap_angle(ego_head[r] - lane.heading_theta_at(p))
+            psi = (ego_head[r] - lane.heading_theta_at(p) + math.pi) % (2 * math.pi) - math.pi  # wrapped
             out["x"][s, :4] = (p, -lat, psi, ego_speed[r])
             start, end, lane_idx = veh.lane_index
             lanes = net.graph[start][end] if start in net.graph and end in net.graph[start] else [lane]
-            out["lane"][s] = (lane_idx, len(lanes), lane.width, hash((start, end)) % 1_000_003)
+            out["lane"][s] = (lane_idx, len(lanes), lane.width, zlib.crc32(f"{start}>{end}".encode()) % 1_000_003)
             frames[r], edges = self._lane_geometry(lane, lanes, where)
             out["edges"][s], out["marked"][s] = edges[:2], edges[2:]
             if aid in obs:
@@ -273,50 +278,33 @@ class SlotWorker:
         # road margin of the body: lateral half-extent of the rotated rectangle
         half = 0.5 * (VEHICLE_WIDTH * np.abs(np.cos(x[:, 2])) + VEHICLE_LENGTH * np.abs(np.sin(x[:, 2])))
         out["clearance_road"][idx] = np.minimum(out["edges"][idx, 1] - x[:, 1], x[:, 1] - out["edges"][idx, 0]) - half
-        # neighbouring vehicles
-        dist = np.linalg.norm(ego[:, None] - pos[None], axis=-1)  # [n, M]
-        dist[np.arange(len(slots)), self_index] = np.inf
-        self._fill_objects(out, "others", "clearance_vehicles", idx, frames, x, ego, out["heading"][idx], dist,
+        self._fill_objects(out, "others", "clearance_vehicles", idx, frames, x, ego, ego_head, self_index,
                            pos, vel, head, np.full(len(pos), VEHICLE_LENGTH), np.full(len(pos), VEHICLE_WIDTH))
         if len(self.booths):
             b = self.booths
-            bd = np.linalg.norm(ego[:, None] - b[None, :, :2], axis=-1)
-            self._fill_objects(out, "obstacles", "clearance_obstacles", idx, frames, x, ego, out["heading"][idx], bd,
-                               b[:, :2], np.zeros_like(b[:, :2]), b[:, 2], b[:, 3], b[:, 4])
+            self._fill_objects(out, "obstacles", "clearance_obstacles", idx, frames, x, ego, ego_head,
+                               np.full(len(idx), -1), b[:, :2], np.zeros_like(b[:, :2]), b[:, 2], b[:, 3], b[:, 4])
         return out
 
-    def _fill_objects(self, out, key, clear_key, idx, frames, x, ego, ego_head, dist, pos, vel, head, length, width):
+    def _fill_objects(self, out, key, clear_key, idx, frames, x, ego, ego_head, self_index, pos, vel, head, length,
+                      width):
         """Objects the ego is responsible for into ``out[key]`` (+ mask): within the sensing
         radius and not behind it (an object whose body is wholly behind the ego's, along the
         lane, is the follower's to keep clear of — the rule of the road, and without it a
-        queue's leader holds constraints it cannot act on), nearest first; and the true
-        rectangle clearance to the nearest object, whatever its place, into ``out[clear_key]``."""
-        cap = out[key].shape[1]
-        n, M = dist.shape
+        queue's leader holds constraints it cannot act on), nearest first, with both bodies'
+        half extents along / across the ego's lane (rotated rectangles); and the true
+        rectangle clearance to the nearest object, whatever its place, into ``out[clear_key]``
+        (:func:`~.frenet.object_features`)."""
+        cap, n, M = out[key].shape[1], len(idx), len(pos)
         if M == 0 or cap == 0:
             return
-        dp, d, pd, dd = frenet.relative_frenet(frames, ego, pos, vel)
-        # half extents of both bodies along / across the ego's lane (rotated rectangles)
-        lane_heading = ego_head - x[:, 2]
-        rel = head[None] - lane_heading[:, None]
-        c_o, s_o = np.abs(np.cos(rel)), np.abs(np.sin(rel))
-        c_e, s_e = np.abs(np.cos(x[:, 2]))[:, None], np.abs(np.sin(x[:, 2]))[:, None]
-        ext_p = 0.5 * (c_o * length[None] + s_o * width[None] + c_e * VEHICLE_LENGTH + s_e * VEHICLE_WIDTH)
-        ext_d = 0.5 * (s_o * length[None] + c_o * width[None] + s_e * VEHICLE_LENGTH + c_e * VEHICLE_WIDTH)
-        eligible = (dist <= self.sensing_radius) & (dp > -ext_p)
-        k = min(cap, M)
-        order = np.argsort(np.where(eligible, dist, np.inf), axis=1)[:, :k]  # [n, k]
-        pick = lambda a: np.take_along_axis(a, order, 1)  # noqa: E731
-        mask = pick(eligible)
-        feats = np.stack([x[:, :1] + pick(dp), pick(d), pick(pd), pick(dd), pick(ext_p), pick(ext_d)], -1)
-        out[key][idx, :k] = np.where(mask[..., None], feats, 0.0)
-        out[key + "_mask"][idx, :k] = mask
-        near_order = np.argsort(dist, axis=1)[:, :min(4, M)]
-        near = np.take_along_axis(dist, near_order, 1)
-        sep = frenet.rect_separation(ego[:, None], ego_head[:, None], VEHICLE_LENGTH, VEHICLE_WIDTH,
-                                     pos[near_order], head[near_order], length[near_order], width[near_order])
-        sep = np.where(near < VEHICLE_LENGTH + length[near_order] + 1.0, sep, near)  # far: centre distance bounds it
-        out[clear_key][idx] = sep.min(1)
+        feats, mask, clearance = np.empty((n, cap, 6)), np.empty((n, cap), np.bool_), np.empty(n)
+        f64 = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
+        frenet.object_features(f64(frames), f64(ego), f64(ego_head), f64(x), f64(pos), f64(vel), f64(head),
+                               f64(length), f64(width), np.ascontiguousarray(self_index, dtype=np.int64),
+                               float(self.sensing_radius), VEHICLE_LENGTH, VEHICLE_WIDTH, NEAREST_CHECKED, feats,
+                               mask, clearance)
+        out[key][idx], out[key + "_mask"][idx], out[clear_key][idx] = feats, mask, clearance
 
     def _lane_geometry(self, lane, lanes, position) -> tuple[np.ndarray, tuple]:
         """``(frame, (d_lo, d_hi, lo_marked, hi_marked))`` of ``lane`` at ``position``, cached per
