@@ -411,8 +411,8 @@ def _solve_relaxable_batch(H, F, G, h, lb, ub, relax, rho, tol, x, status, relax
             relaxed[b], sigma[b] = True, xr[n]
 
 
-def solve_relaxable(H: torch.Tensor, F: torch.Tensor, G: torch.Tensor, h: torch.Tensor, lb: torch.Tensor,
-                    ub: torch.Tensor, relax: torch.Tensor, relax_weight: float, tol: float = 1e-9):
+def solve_relaxable(H: np.ndarray, F: np.ndarray, G: np.ndarray, h: np.ndarray, lb: np.ndarray, ub: np.ndarray,
+                    relax: np.ndarray, relax_weight: float, tol: float = 1e-9):
     """The safety layer's QPs with its infeasibility policy, in one compiled pass (rollouts: no gradient).
 
     Solves ``min ½ aᵀHa + Fᵀa  s.t.  G a ≤ h,  lb ≤ a ≤ ub``; where that fails, the same with
@@ -421,20 +421,12 @@ def solve_relaxable(H: torch.Tensor, F: torch.Tensor, G: torch.Tensor, h: torch.
 
     Args:
         H ``[B, n, n]``, F ``[B, n]``, G ``[B, M, n]``, h ``[B, M]`` (``+inf``: row unused),
-        lb, ub ``[B, n]`` (``∓inf``: unbounded), relax ``[M]`` bool.
-    Returns ``x [B, n]`` (float64; the relaxed solution where ``relaxed``), ``status [B]`` of
+        lb, ub ``[B, n]`` (``∓inf``: unbounded), relax ``[M]`` bool; C-contiguous float64
+        numpy arrays (rollouts build them in numpy; see :mod:`hmarl_cbf.safety.compiled`).
+    Returns numpy ``x [B, n]`` (the relaxed solution where ``relaxed``), ``status [B]`` of
     the hard QP (int8 :class:`QPStatus`), ``relaxed [B]`` bool and ``sigma [B]``. Where neither
     is solved ``x`` is the unconstrained minimiser (zero for broken data).
     """
-    Hn, Fn, Gn, hn, lbn, ubn = _float64(H, F, G, h, lb, ub)
-    out = solve_relaxable_arrays(Hn, Fn, Gn, hn, lbn, ubn, relax.numpy(), relax_weight, tol)
-    return tuple(torch.from_numpy(a) for a in out)
-
-
-def solve_relaxable_arrays(H: np.ndarray, F: np.ndarray, G: np.ndarray, h: np.ndarray, lb: np.ndarray,
-                           ub: np.ndarray, relax: np.ndarray, relax_weight: float, tol: float = 1e-9):
-    """:func:`solve_relaxable` on C-contiguous float64 numpy arrays (``relax`` bool); returns
-    numpy ``x, status, relaxed, sigma``."""
     B, M, n = G.shape
     x, status = np.empty((B, n)), np.empty(B, np.int8)
     relaxed, sigma = np.empty(B, np.bool_), np.empty(B)

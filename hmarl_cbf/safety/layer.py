@@ -20,7 +20,8 @@ are flagged per agent in :class:`SafetyInfo`.
 
 **Two paths, one answer.** Without gradients on the CPU (rollouts) the joint QP and the
 relaxed QP of the infeasible agents are solved in one compiled pass
-(:func:`~hmarl_cbf.qp.active_set.solve_relaxable`). Otherwise the differentiable path below
+(:func:`~hmarl_cbf.qp.active_set.solve_relaxable`), its rows built by compiled kernels where every
+barrier family and CLF has one (:mod:`.compiled`). Otherwise the differentiable path below
 runs :func:`~hmarl_cbf.qp.solve_qp` (on the CPU its compiled forward, with the implicit backward).
 
 **Warm start** (the torch methods' enumeration): consecutive env steps mostly keep each
@@ -497,18 +498,9 @@ class SafetyLayer(torch.nn.Module):
             row += G.shape[1]
         lb, ub = np.full((A, n), -np.inf), np.full((A, n), np.inf)
         lb[:, :nu], ub[:, :nu] = self._bounds_np(inputs, A)
-        relax = np.ones(M, np.bool_)
-        relax[:nc] = False  # CLF rows have slacks of their own
         start = time.perf_counter()
-        z, status, relaxed, sigma = active_set.solve_relaxable_arrays(H, F, G_all, h_all, lb, ub, relax,
-                                                                      self.relax_weight)
+        z, status, relaxed, fallback, sigma = self._solve_relaxable(x, H, F, G_all, h_all, lb, ub, nc)
         solve_ms = (time.perf_counter() - start) * 1000.0
-        fallback = (status != QPStatus.OPTIMAL) & ~relaxed
-        if fallback.any():
-            idx = fallback.nonzero()[0]
-            u_fb = self.dynamics.fallback_control(torch.from_numpy(x[idx])).numpy()
-            z[idx, :nu] = np.clip(np.nan_to_num(u_fb, nan=0.0, posinf=0.0, neginf=0.0), lb[idx, :nu], ub[idx, :nu])
-            z[idx, nu:] = 0.0
         b_all = [v for v in values.values() if v.shape[1]]
         min_b = np.concatenate(b_all, 1).min(1) if b_all else np.full(A, np.inf)
         as_t = lambda a, *shape: torch.from_numpy(np.ascontiguousarray(a)).reshape(B, N, *shape)  # noqa: E731
@@ -563,24 +555,33 @@ class SafetyLayer(torch.nn.Module):
         return torch.maximum(torch.minimum(u_fb, ub[idx, :nu]), lb[idx, :nu])
 
     def _solve_compiled(self, x, H, F, clf_G, clf_h, Gc, hc, Gb, hb, lb, ub, pad):
-        """No gradient, CPU: the joint QP and its CBF relaxation in one compiled pass
-        (:func:`~hmarl_cbf.qp.active_set.solve_relaxable`); the as-bounds families are plain rows.
-        Returns flat ``z, status, relaxed, fallback, relaxation``."""
+        """No gradient, CPU, torch rows: the joint QP and its CBF relaxation in one compiled pass
+        (:meth:`_solve_relaxable`); the as-bounds families are plain rows. Returns flat
+        ``z, status, relaxed, fallback, relaxation`` tensors."""
         B, N, _ = x.shape
-        nc = clf_G.shape[2]
+        A = B * N
         self._check_bound_rows(Gb)  # the same configuration error as on the folding path
-        flat = lambda t: t.reshape(B * N, *t.shape[2:])  # noqa: E731
         G, h = torch.cat([clf_G, pad(Gc), pad(Gb)], 2), torch.cat([clf_h, hc, hb], 2)
-        relax = torch.ones(G.shape[2], dtype=torch.bool)
+        arrays = [_flat_np(t, A) for t in (x, H, F, G, h, lb, ub)]
+        z, status, relaxed, fallback, sigma = self._solve_relaxable(*arrays, clf_G.shape[2])
+        return (torch.from_numpy(z).to(x.dtype), torch.from_numpy(status), torch.from_numpy(relaxed),
+                torch.from_numpy(fallback), torch.from_numpy(sigma).to(x.dtype))
+
+    def _solve_relaxable(self, x, H, F, G, h, lb, ub, nc: int):
+        """The compiled solve of both rollout paths (flat float64 numpy; CLF rows first): the
+        joint QP, the CBF-relaxed QP where it fails (:func:`~hmarl_cbf.qp.active_set.solve_relaxable`),
+        the fallback control where neither solves. Returns numpy ``z, status, relaxed, fallback, σ``."""
+        nu = self.dynamics.control_dim
+        relax = np.ones(G.shape[1], np.bool_)
         relax[:nc] = False  # CLF rows have slacks of their own
-        z, status, relaxed, sigma = active_set.solve_relaxable(flat(H), flat(F), flat(G), flat(h), flat(lb), flat(ub),
-                                                               relax, self.relax_weight)
-        z = z.to(x.dtype)
+        z, status, relaxed, sigma = active_set.solve_relaxable(H, F, G, h, lb, ub, relax, self.relax_weight)
         fallback = (status != QPStatus.OPTIMAL) & ~relaxed
         if fallback.any():
-            idx = fallback.nonzero().squeeze(-1)
-            z[idx] = torch.cat([self._fallback(flat(x), flat(lb), flat(ub), idx), z.new_zeros(idx.numel(), nc)], -1)
-        return z, status, relaxed, fallback, sigma.to(x.dtype)
+            idx = fallback.nonzero()[0]
+            z[idx, :nu] = self._fallback(torch.from_numpy(x), torch.from_numpy(lb), torch.from_numpy(ub),
+                                         torch.from_numpy(idx)).numpy()
+            z[idx, nu:] = 0.0
+        return z, status, relaxed, fallback, sigma
 
     def _solve_torch(self, x, H, F, H_u, F_u, clf_G, clf_h, Gc, hc, Gb, hb, lb, ub, pad, use_clfs, slack_w):
         """The differentiable path: as-bounds families folded into the bounds, the hard QP by
