@@ -238,17 +238,17 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
 
     def lane_index(self) -> torch.Tensor:
         """``[B, N]`` long: the current lane's index on its road (0 = leftmost)."""
-        return self._t["lane"][..., 0].round().long()
+        return self._t["lane_index"]
 
     def lane_count(self) -> torch.Tensor:
-        return self._t["lane"][..., 1].round().long()
+        return self._t["lane_count"]
 
     def lane_width(self) -> torch.Tensor:
         return self._t["lane"][..., 2]
 
     def on_marked_road(self) -> torch.Tensor:
         """``[B, N]`` bool: both sides of the current road are marked (not inside a junction)."""
-        return self._t["marked"].all(-1) & self.alive
+        return self._t["on_marked_road"]
 
     def odometer(self) -> torch.Tensor:
         """``[B, N]`` distance driven by the slot's vehicle since it spawned [m]."""
@@ -356,15 +356,25 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
 
 
 class _Tensors(dict):
-    """The workers' numpy arrays as tensors on ``device``, each converted on first use."""
+    """The workers' numpy arrays as tensors on ``device``, each converted on first use; also
+    the per-step views in :data:`_DERIVED` (computed in numpy once a step, however often the
+    skills ask)."""
 
     def __init__(self, arrays: dict[str, np.ndarray], device):
         super().__init__()
         self._arrays, self._device = arrays, device
 
     def __missing__(self, key: str) -> torch.Tensor:
-        value = self[key] = torch.from_numpy(self._arrays[key]).to(self._device)
+        array = _DERIVED[key](self._arrays) if key in _DERIVED else self._arrays[key]
+        value = self[key] = torch.from_numpy(np.ascontiguousarray(array)).to(self._device)
         return value
+
+
+_DERIVED = {
+    "lane_index": lambda a: np.rint(a["lane"][..., 0]).astype(np.int64),
+    "lane_count": lambda a: np.rint(a["lane"][..., 1]).astype(np.int64),
+    "on_marked_road": lambda a: a["marked"].all(-1) & a["alive"],
+}
 
 
 def _scenario_env(name: str) -> type:
