@@ -17,8 +17,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from . import compiled as kernels
 from .class_k import ClassKName, get_class_k
-from .compiled import frenet_corridor_rows, frenet_ellipse_rows
 from .lie import DriftFn
 
 #: ``fn(x [..., nx], y [..., ny] | None, shape [..., n_shape]) -> b [...]`` (or ``[..., K]``).
@@ -164,6 +164,17 @@ def _is_bicycle(dyn) -> bool:
     return isinstance(dyn, UnicycleBicycle)
 
 
+def _is_double_integrator(dyn) -> bool:
+    from .dynamics import DoubleIntegrator
+
+    return isinstance(dyn, DoubleIntegrator)
+
+
+def _per_slot(values, mask):
+    """``[A]`` per-agent values as ``[A, K]`` (one per slot of ``mask``)."""
+    return np.ascontiguousarray(np.broadcast_to(values[:, None], mask.shape))
+
+
 def bicycle_agent_distance(name: str, min_distance: float, margin_scale: float = 0.1, **kw) -> Barrier:
     """:func:`agent_distance` between DGPPO bicycles ``[px, py, cosθ, sinθ, v]`` (neighbours coast
     along their heading), relative degree 2, with closed-form rows for
@@ -182,7 +193,17 @@ def bicycle_agent_distance(name: str, min_distance: float, margin_scale: float =
         bdot = 2.0 * (dp * dv).sum(-1)
         return _bicycle_rows(2.0 * dp, 2.0 * (dv * dv).sum(-1), bdot, b, x, dyn, gains)
 
-    base.analytic = analytic
+    def compiled(dyn):
+        if not _is_bicycle(dyn) or class_k != "linear":
+            return None
+        tg, ag = float(dyn.turn_gain), float(dyn.accel_gain)
+
+        def rows(x, y, shape, gains, mask):
+            radius = _per_slot(min_distance * (1.0 + margin_scale * shape[:, 0]), mask)
+            return kernels.bicycle_distance_rows(x, y, radius, gains, mask, tg, ag)
+        return rows
+
+    base.analytic, base.compiled = analytic, compiled
     return base
 
 
@@ -219,8 +240,19 @@ def agent_distance(
                 radius = min_distance * (1.0 + margin_scale * shape[..., 0])
                 return _double_integrator_distance_rows(x, y, radius, y[..., 2:4], dyn, gains, class_k,
                                                         relative_degree)
+
+            def compiled(dyn):
+                if not _is_double_integrator(dyn) or class_k != "linear" or relative_degree != 2:
+                    return None
+                gain, dt = float(dyn.accel_gain), float(dyn.dt)
+
+                def rows(x, y, shape, gains, mask):
+                    radius = _per_slot(min_distance * (1.0 + margin_scale * shape[:, 0]), mask)
+                    return kernels.double_integrator_distance_rows(x, y, radius, True, gains, mask, gain, dt)
+                return rows
     return Barrier(name, fn, relative_degree, True, 1, drift, n_shape_params=1,
-                   shape_default=[kw.pop("margin_default", 0.5)], analytic=analytic, **kw)
+                   shape_default=[kw.pop("margin_default", 0.5)], analytic=analytic,
+                   compiled=compiled if analytic is not None else None, **kw)
 
 
 def circle_obstacle(name: str, agent_radius: float, position=(0, 1), relative_degree=2,
@@ -241,8 +273,19 @@ def circle_obstacle(name: str, agent_radius: float, position=(0, 1), relative_de
             radius = y[..., 2] + agent_radius * (1.0 + margin_scale * shape[..., 0])
             return _double_integrator_distance_rows(x, y, radius, torch.zeros_like(x[..., 2:4]), dyn,
                                                     gains, class_k, relative_degree)
+
+        def compiled(dyn):
+            if not _is_double_integrator(dyn) or class_k != "linear" or relative_degree != 2:
+                return None
+            gain, dt = float(dyn.accel_gain), float(dyn.dt)
+
+            def rows(x, y, shape, gains, mask):
+                radius = np.ascontiguousarray(y[..., 2] + agent_radius * (1.0 + margin_scale * shape[:, :1]))
+                return kernels.double_integrator_distance_rows(x, y, radius, False, gains, mask, gain, dt)
+            return rows
     return Barrier(name, fn, relative_degree, True, 1, None, n_shape_params=1,
-                   shape_default=[kw.pop("margin_default", 0.5)], analytic=analytic, **kw)
+                   shape_default=[kw.pop("margin_default", 0.5)], analytic=analytic,
+                   compiled=compiled if analytic is not None else None, **kw)
 
 
 def halfspace(name: str, agent_radius: float, position=(0, 1), relative_degree=2,
@@ -277,8 +320,23 @@ def halfspace(name: str, agent_radius: float, position=(0, 1), relative_degree=2
             bdot = (n * x[..., 2:4]).sum(-1)
             k1, k2 = gains[..., 0], gains[..., 1]
             return -dyn.accel_gain * n, k1 * bdot + k2 * (bdot + k1 * b), b
+
+        def compiled(dyn):
+            if class_k != "linear" or relative_degree != 2:
+                return None
+            if _is_bicycle(dyn):
+                tg, ag = float(dyn.turn_gain), float(dyn.accel_gain)
+                kernel = lambda x, y, m, g, mask: kernels.bicycle_halfspace_rows(x, y, m, g, mask, tg, ag)  # noqa: E731
+            elif _is_double_integrator(dyn):
+                ag = float(dyn.accel_gain)
+                kernel = lambda x, y, m, g, mask: kernels.double_integrator_halfspace_rows(x, y, m, g, mask, ag)  # noqa: E731
+            else:
+                return None
+            return lambda x, y, shape, gains, mask: kernel(
+                x, y, np.ascontiguousarray(agent_radius * (1.0 + margin_scale * shape[:, 0])), gains, mask)
     return Barrier(name, fn, relative_degree, True, 1, None, n_shape_params=1,
-                   shape_default=[kw.pop("margin_default", 0.5)], analytic=analytic, **kw)
+                   shape_default=[kw.pop("margin_default", 0.5)], analytic=analytic,
+                   compiled=compiled if analytic is not None else None, **kw)
 
 
 def frenet_agent_distance(name: str, base_radius: float, **kw) -> Barrier:
@@ -374,7 +432,7 @@ def frenet_ellipse_distance(name: str, longitudinal_margin: float = 1.0, lateral
         if not _is_frenet(dyn) or class_k != "linear":
             return None
         wheelbase = float(dyn.wheelbase)
-        return lambda x, y, shape, gains, mask: frenet_ellipse_rows(x, y, gains, mask, longitudinal_margin,
+        return lambda x, y, shape, gains, mask: kernels.frenet_ellipse_rows(x, y, gains, mask, longitudinal_margin,
                                                                     lateral_margin, q, wheelbase)
 
     kw.setdefault("learned_orders", (1,))
@@ -435,16 +493,27 @@ def corridor(name: str, index: int = 1, lower: float | None = None, upper: float
         return G, k1 * bdot + k2 * (bdot + k1 * b), b
 
     def compiled(dyn):
-        """The Frenet bicycle's rows on ``d`` (the road boundary)."""
-        if not (_is_frenet(dyn) and index == 1 and class_k == "linear" and relative_degree == 2):
+        """The Frenet bicycle's rows on ``d`` (the road boundary); position coordinates under the
+        double integrator or DGPPO's bicycle."""
+        if class_k != "linear" or relative_degree != 2 or index not in (0, 1):
             return None
-        wheelbase = float(dyn.wheelbase)
+        if _is_frenet(dyn) and index == 1:
+            wheelbase = float(dyn.wheelbase)
+            kernel = lambda x, bounds, g, mask: kernels.frenet_corridor_rows(x, bounds, g, mask, wheelbase)  # noqa: E731
+        elif _is_bicycle(dyn):
+            tg, ag = float(dyn.turn_gain), float(dyn.accel_gain)
+            kernel = lambda x, bounds, g, mask: kernels.bicycle_corridor_rows(x, bounds, index, g, mask, tg, ag)  # noqa: E731
+        elif _is_double_integrator(dyn):
+            ag = float(dyn.accel_gain)
+            kernel = lambda x, bounds, g, mask: kernels.double_integrator_corridor_rows(x, bounds, index, g, mask, ag)  # noqa: E731
+        else:
+            return None
 
         def rows(x, y, shape, gains, mask):
             bounds = np.empty((x.shape[0], 2))
             bounds[:, 0] = y[:, 0] if lower is None else lower
             bounds[:, 1] = y[:, 1] if upper is None else upper
-            return frenet_corridor_rows(x, bounds, gains, mask, wheelbase)
+            return kernel(x, bounds, gains, mask)
         return rows
 
     return Barrier(name, fn, relative_degree, False, 2, None, analytic=analytic, compiled=compiled, **kw)

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .compiled import lateral_heading_grad, state_tracking_grad
+from . import compiled as kernels
 
 
 @dataclass
@@ -58,7 +58,8 @@ def state_tracking(name: str, indices: Sequence[int], **kw) -> CLF:
 
 
     idx_np = np.array(idx, dtype=np.int64)
-    return CLF(name, fn, len(idx), grad=grad, compiled_grad=lambda x, t: state_tracking_grad(x, t, idx_np), **kw)
+    compiled_grad = lambda x, t: kernels.state_tracking_grad(x, t, idx_np)  # noqa: E731
+    return CLF(name, fn, len(idx), grad=grad, compiled_grad=compiled_grad, **kw)
 
 
 def velocity_vector_tracking_bicycle(name: str, **kw) -> CLF:
@@ -69,7 +70,7 @@ def velocity_vector_tracking_bicycle(name: str, **kw) -> CLF:
         vx, vy = x[..., 4] * x[..., 2], x[..., 4] * x[..., 3]
         return 0.5 * ((vx - target[..., 0]) ** 2 + (vy - target[..., 1]) ** 2)
 
-    return CLF(name, fn, 2, **kw)
+    return CLF(name, fn, 2, compiled_grad=kernels.velocity_vector_bicycle_grad, **kw)
 
 
 def lateral_heading_tracking(name: str, gain: float = 0.3, max_heading: float = 0.35, **kw) -> CLF:
@@ -91,4 +92,5 @@ def lateral_heading_tracking(name: str, gain: float = 0.3, max_heading: float = 
         return 0.5 * e * e, dv
 
 
-    return CLF(name, fn, 1, grad=grad, compiled_grad=lambda x, t: lateral_heading_grad(x, t, gain, max_heading), **kw)
+    compiled_grad = lambda x, t: kernels.lateral_heading_grad(x, t, gain, max_heading)  # noqa: E731
+    return CLF(name, fn, 1, grad=grad, compiled_grad=compiled_grad, **kw)

@@ -138,3 +138,174 @@ def clf_rows(V, dv, f, g, rate):
                 lg[a, c] += dv[a, i] * g[a, i, c]
         rhs[a] = -(lf + rate[a] * V[a])
     return lg, rhs
+
+
+# ---------------------------------------------------------------- double integrator
+@_jit
+def double_integrator_f_g(x, accel_gain):
+    """:class:`~.dynamics.DoubleIntegrator` ``[px, py, vx, vy]``: ``f = [v, 0]``, ``g = [0; gain·I]``."""
+    A = x.shape[0]
+    f, g = np.zeros((A, 4)), np.zeros((A, 4, 2))
+    for a in range(A):
+        f[a, 0], f[a, 1] = x[a, 2], x[a, 3]
+        g[a, 2, 0], g[a, 3, 1] = accel_gain, accel_gain
+    return f, g
+
+
+@_jit
+def double_integrator_distance_rows(x, y, radius, moving, gains, mask, accel_gain, dt):
+    """HOCBF rows of ``b = ‖p − q‖² − R²`` (``radius [A, K]``) for the double integrator, exact
+    for the Euler-discretised system when ``dt > 0`` (``barriers._double_integrator_distance_rows``);
+    the other object moves at ``y[..., 2:4]`` when ``moving``, else it is static."""
+    A, K = mask.shape
+    G, h, b = np.zeros((A, K, 2)), np.full((A, K), np.inf), np.full((A, K), np.inf)
+    for a in range(A):
+        for k in range(K):
+            if not mask[a, k]:
+                continue
+            dpx, dpy = x[a, 0] - y[a, k, 0], x[a, 1] - y[a, k, 1]
+            dvx, dvy = x[a, 2], x[a, 3]
+            if moving:
+                dvx, dvy = dvx - y[a, k, 2], dvy - y[a, k, 3]
+            bk = dpx * dpx + dpy * dpy - radius[a, k] * radius[a, k]
+            bdot = 2.0 * (dpx * dvx + dpy * dvy)
+            dv2 = dvx * dvx + dvy * dvy
+            k1, k2 = gains[a, k, 0], gains[a, k, 1]
+            G[a, k, 0] = -2.0 * accel_gain * (dpx + dt * dvx)
+            G[a, k, 1] = -2.0 * accel_gain * (dpy + dt * dvy)
+            h[a, k] = 2.0 * dv2 + k1 * bdot + k2 * (bdot + k1 * bk) + k1 * dt * dv2
+            b[a, k] = bk
+    return G, h, b
+
+
+@_jit
+def double_integrator_halfspace_rows(x, y, margin, gains, mask, accel_gain):
+    """HOCBF rows of ``b = n·p − o − margin`` (``y = [nx, ny, o]``, ``margin [A]``)."""
+    A, K = mask.shape
+    G, h, b = np.zeros((A, K, 2)), np.full((A, K), np.inf), np.full((A, K), np.inf)
+    for a in range(A):
+        for k in range(K):
+            if not mask[a, k]:
+                continue
+            nx, ny = y[a, k, 0], y[a, k, 1]
+            bk = nx * x[a, 0] + ny * x[a, 1] - y[a, k, 2] - margin[a]
+            bdot = nx * x[a, 2] + ny * x[a, 3]
+            k1, k2 = gains[a, k, 0], gains[a, k, 1]
+            G[a, k, 0], G[a, k, 1] = -accel_gain * nx, -accel_gain * ny
+            h[a, k] = k1 * bdot + k2 * (bdot + k1 * bk)
+            b[a, k] = bk
+    return G, h, b
+
+
+@_jit
+def double_integrator_corridor_rows(x, bounds, index, gains, mask, accel_gain):
+    """HOCBF rows of :func:`~.barriers.corridor` on position ``index``: ``b = [hi − x_k, x_k − lo]``
+    (``bounds [A, 2] = (lo, hi)``), ``b̈ = ∓ gain·u_k``."""
+    A, K = mask.shape
+    G, h, b = np.zeros((A, K, 2)), np.full((A, K), np.inf), np.full((A, K), np.inf)
+    for a in range(A):
+        v = x[a, 2 + index]
+        for k in range(2):
+            if not mask[a, k]:
+                continue
+            sign = -1.0 if k == 0 else 1.0  # upper, lower
+            bk = bounds[a, 1] - x[a, index] if k == 0 else x[a, index] - bounds[a, 0]
+            k1, k2 = gains[a, k, 0], gains[a, k, 1]
+            G[a, k, index] = -sign * accel_gain
+            h[a, k] = k1 * sign * v + k2 * (sign * v + k1 * bk)
+            b[a, k] = bk
+    return G, h, b
+
+
+# ---------------------------------------------------------------- DGPPO's bicycle
+@_jit
+def bicycle_f_g(x, turn_gain, accel_gain):
+    """:class:`~.dynamics.UnicycleBicycle` ``[px, py, cosθ, sinθ, v]``."""
+    A = x.shape[0]
+    f, g = np.zeros((A, 5)), np.zeros((A, 5, 2))
+    for a in range(A):
+        c, s, v = x[a, 2], x[a, 3], x[a, 4]
+        f[a, 0], f[a, 1] = v * c, v * s
+        g[a, 2, 0], g[a, 3, 0], g[a, 4, 1] = -turn_gain * v * s, turn_gain * v * c, accel_gain
+    return f, g
+
+
+@_jit
+def _bicycle_row(wx, wy, curvature, bdot, bk, c, s, v, k1, k2, turn_gain, accel_gain):
+    """``(G₀, G₁, h)`` of a barrier of the bicycle's position with ``∇_p b = w`` (``barriers._bicycle_rows``)."""
+    lg0 = turn_gain * v * v * (-wx * s + wy * c)
+    lg1 = accel_gain * (wx * c + wy * s)
+    return -lg0, -lg1, curvature + k1 * bdot + k2 * (bdot + k1 * bk)
+
+
+@_jit
+def bicycle_distance_rows(x, y, radius, gains, mask, turn_gain, accel_gain):
+    """HOCBF rows of ``b = ‖p − q‖² − R²`` between bicycles (neighbours ``y = [px, py, cosθ,
+    sinθ, v]`` coast along their heading)."""
+    A, K = mask.shape
+    G, h, b = np.zeros((A, K, 2)), np.full((A, K), np.inf), np.full((A, K), np.inf)
+    for a in range(A):
+        c, s, v = x[a, 2], x[a, 3], x[a, 4]
+        for k in range(K):
+            if not mask[a, k]:
+                continue
+            dpx, dpy = x[a, 0] - y[a, k, 0], x[a, 1] - y[a, k, 1]
+            dvx, dvy = v * c - y[a, k, 4] * y[a, k, 2], v * s - y[a, k, 4] * y[a, k, 3]
+            bk = dpx * dpx + dpy * dpy - radius[a, k] * radius[a, k]
+            bdot = 2.0 * (dpx * dvx + dpy * dvy)
+            G[a, k, 0], G[a, k, 1], h[a, k] = _bicycle_row(2.0 * dpx, 2.0 * dpy, 2.0 * (dvx * dvx + dvy * dvy), bdot,
+                                                           bk, c, s, v, gains[a, k, 0], gains[a, k, 1], turn_gain,
+                                                           accel_gain)
+            b[a, k] = bk
+    return G, h, b
+
+
+@_jit
+def bicycle_halfspace_rows(x, y, margin, gains, mask, turn_gain, accel_gain):
+    """HOCBF rows of ``b = n·p − o − margin`` for the bicycle (``y = [nx, ny, o]``)."""
+    A, K = mask.shape
+    G, h, b = np.zeros((A, K, 2)), np.full((A, K), np.inf), np.full((A, K), np.inf)
+    for a in range(A):
+        c, s, v = x[a, 2], x[a, 3], x[a, 4]
+        for k in range(K):
+            if not mask[a, k]:
+                continue
+            nx, ny = y[a, k, 0], y[a, k, 1]
+            bk = nx * x[a, 0] + ny * x[a, 1] - y[a, k, 2] - margin[a]
+            G[a, k, 0], G[a, k, 1], h[a, k] = _bicycle_row(nx, ny, 0.0, v * (nx * c + ny * s), bk, c, s, v,
+                                                           gains[a, k, 0], gains[a, k, 1], turn_gain, accel_gain)
+            b[a, k] = bk
+    return G, h, b
+
+
+@_jit
+def bicycle_corridor_rows(x, bounds, index, gains, mask, turn_gain, accel_gain):
+    """HOCBF rows of :func:`~.barriers.corridor` on position ``index`` for the bicycle."""
+    A, K = mask.shape
+    G, h, b = np.zeros((A, K, 2)), np.full((A, K), np.inf), np.full((A, K), np.inf)
+    for a in range(A):
+        c, s, v = x[a, 2], x[a, 3], x[a, 4]
+        vk = v * x[a, 2 + index]
+        for k in range(2):
+            if not mask[a, k]:
+                continue
+            sign = -1.0 if k == 0 else 1.0  # upper, lower
+            bk = bounds[a, 1] - x[a, index] if k == 0 else x[a, index] - bounds[a, 0]
+            wx, wy = (sign, 0.0) if index == 0 else (0.0, sign)
+            G[a, k, 0], G[a, k, 1], h[a, k] = _bicycle_row(wx, wy, 0.0, sign * vk, bk, c, s, v, gains[a, k, 0],
+                                                           gains[a, k, 1], turn_gain, accel_gain)
+            b[a, k] = bk
+    return G, h, b
+
+
+@_jit
+def velocity_vector_bicycle_grad(x, target):
+    """``V = ½ ‖v [cosθ, sinθ] − v_des‖²`` and its gradient (:func:`~.clf.velocity_vector_tracking_bicycle`)."""
+    A, nx = x.shape
+    V, dv = np.zeros(A), np.zeros((A, nx))
+    for a in range(A):
+        c, s, v = x[a, 2], x[a, 3], x[a, 4]
+        ex, ey = v * c - target[a, 0], v * s - target[a, 1]
+        V[a] = 0.5 * (ex * ex + ey * ey)
+        dv[a, 2], dv[a, 3], dv[a, 4] = ex * v, ey * v, ex * c + ey * s
+    return V, dv

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .compiled import frenet_f_g
+from . import compiled as kernels
 
 
 class ControlAffineDynamics:
@@ -80,6 +80,10 @@ class DoubleIntegrator(ControlAffineDynamics):
         g[..., 3, 1] = self.accel_gain
         return g
 
+    def compiled_f_g(self):
+        gain = float(self.accel_gain)
+        return lambda x: kernels.double_integrator_f_g(x, gain)
+
     def control_bounds(self):
         return torch.full((2,), -self.u_max), torch.full((2,), self.u_max)
 
@@ -116,6 +120,10 @@ class UnicycleBicycle(ControlAffineDynamics):
         g[..., 3, 0] = self.turn_gain * v * c
         g[..., 4, 1] = self.accel_gain
         return g
+
+    def compiled_f_g(self):
+        tg, ag = float(self.turn_gain), float(self.accel_gain)
+        return lambda x: kernels.bicycle_f_g(x, tg, ag)
 
     def control_bounds(self):
         return torch.full((2,), -self.u_max), torch.full((2,), self.u_max)
@@ -162,7 +170,7 @@ class FrenetBicycle(ControlAffineDynamics):
     def compiled_f_g(self):
 
         wheelbase = float(self.wheelbase)
-        return lambda x: frenet_f_g(x, wheelbase)
+        return lambda x: kernels.frenet_f_g(x, wheelbase)
 
     def control_bounds(self):
         w = torch.tan(torch.tensor(self.max_steer)).item()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -627,3 +628,92 @@ def test_rollout_path_with_compiled_rows_handles_broken_states_and_bad_configura
     bad = SafetyLayer(layer.dynamics, layer.barriers[:2] + [corridor("road", index=1, as_bounds=True)], layer.clfs)
     with torch.no_grad(), pytest.raises(ValueError, match="as_bounds=True produced a row that involves several"):
         bad(inputs, bad.spec.default(D64))
+
+
+def _planar_states(dyn, A, g):
+    u = lambda *s: torch.rand(*s, generator=g, dtype=D64)  # noqa: E731
+    if isinstance(dyn, DoubleIntegrator):
+        return torch.stack([4 * u(A), 4 * u(A), 2 * u(A) - 1, 2 * u(A) - 1], -1)
+    th = 2 * math.pi * u(A)
+    return torch.stack([4 * u(A), 4 * u(A), th.cos(), th.sin(), 2 * u(A) - 0.5], -1)
+
+
+@pytest.mark.parametrize("model", ["double_integrator", "double_integrator_dt", "bicycle"])
+def test_compiled_lidar_rows_match_the_torch_closed_forms(model):
+    """Every LiDAR barrier family's kernel gives its torch closed form's rows, under both agent
+    models; the dynamics kernels give f and g; the bicycle's velocity CLF kernel gives the
+    autodiff CLF row."""
+    from hmarl_cbf.safety import bicycle_agent_distance, compiled, halfspace, velocity_vector_tracking_bicycle
+    from hmarl_cbf.safety.lie import clf_rows
+
+    dyn = {"double_integrator": DoubleIntegrator(), "double_integrator_dt": DoubleIntegrator(dt=0.03),
+           "bicycle": UnicycleBicycle()}[model]
+    g = torch.Generator().manual_seed(7)
+    A, K = 9, 4
+    x = _planar_states(dyn, A, g)
+    gains = 0.5 + 3 * torch.rand(A, K, 2, generator=g, dtype=D64)
+    mask = torch.rand(A, K, generator=g) < 0.7
+    normal = torch.nn.functional.normalize(torch.randn(A, K, 2, generator=g, dtype=D64), dim=-1)
+    families = [(halfspace("walls", 0.05), torch.cat([normal, torch.rand(A, K, 1, generator=g, dtype=D64)], -1)),
+                (corridor("x", 0, 0.0, 4.0), None), (corridor("y", 1, 0.0, 4.0), None)]
+    if model == "bicycle":
+        families.append((bicycle_agent_distance("agents", 0.1), _planar_states(dyn, A * K, g).reshape(A, K, 5)))
+    else:
+        families += [(agent_distance("agents", 0.1), _planar_states(dyn, A * K, g).reshape(A, K, 4)),
+                     (circle_obstacle("discs", 0.05), torch.cat([4 * torch.rand(A, K, 2, generator=g, dtype=D64),
+                                                                0.3 * torch.rand(A, K, 1, generator=g, dtype=D64)], -1))]
+    for bar, y in families:
+        shape = torch.full((A, bar.n_shape_params), 0.5, dtype=D64)
+        if bar.needs_other:
+            rows_t = bar.analytic(x[:, None].expand(-1, K, -1), y, shape[:, None].expand(-1, K, -1), dyn, gains)
+            m = mask
+        else:
+            rows_t = bar.analytic(x, None, shape, dyn, gains[:, :2])
+            m = mask[:, :2]
+        G1, h1, b1 = bar.compiled(dyn)(x.numpy(), None if y is None else y.numpy(), shape.numpy(),
+                                       np.ascontiguousarray(gains[:, :m.shape[1]].numpy()), m.numpy())
+        mk = m.numpy()
+        for got, want in zip((G1, h1, b1), rows_t, strict=True):
+            want = want.numpy()
+            assert abs(got[mk] - want[mk]).max() < 1e-10 * (1 + abs(want[mk]).max()), bar.name
+        assert (h1[~mk] == math.inf).all() and (G1[~mk] == 0).all()
+    f, gm = dyn.compiled_f_g()(x.numpy())
+    assert abs(f - dyn.f(x).numpy()).max() < 1e-12 and abs(gm - dyn.g(x).numpy()).max() < 1e-12
+    if model == "bicycle":
+        clf = velocity_vector_tracking_bicycle("velocity")
+        target = torch.randn(A, 2, generator=g, dtype=D64)
+        rate = torch.full((A,), 1.5, dtype=D64)
+        lg0, r0, _ = clf_rows(clf.fn, x, target, dyn, lambda v: rate * v)  # forward-mode autodiff
+        V, dv = clf.compiled_grad(x.numpy(), target.numpy())
+        lg1, r1 = compiled.clf_rows(V, dv, f, gm, rate.numpy())
+        assert abs(lg1 - lg0.numpy()).max() < 1e-10 and abs(r1 - r0.numpy()).max() < 1e-10
+
+
+@pytest.mark.parametrize("name", ["lidar-target", "lidar-spread", "lidar-bicycle-target"])
+def test_lidar_rollouts_use_compiled_rows_and_match_the_torch_path(name, monkeypatch):
+    """Every LiDAR env's layer has kernels for all its parts, so its rollouts build the QP
+    in numpy: the same controls, statuses and barrier values as the torch path."""
+    from hmarl_cbf.envs import make_env
+
+    calls = []
+    real = SafetyLayer._solve_compiled_rows
+    monkeypatch.setattr(SafetyLayer, "_solve_compiled_rows", lambda self, *a: calls.append(1) or real(self, *a))
+    env = make_env(name, num_envs=8, seed=1, dtype=D64)
+    layer = env.make_safety_layer(warm_start=False)
+    torch_path = env.make_safety_layer(method="enumerate", warm_start=False)
+    g = torch.Generator().manual_seed(0)
+    skills = env.make_skills()
+    with torch.no_grad():
+        for _ in range(5):
+            skill = torch.randint(0, len(skills), (env.num_envs, env.n_agents), generator=g)
+            skills.start(env, skill)
+            inputs = env.safety_inputs(skills.clf_targets())
+            phi = layer.spec.squash(torch.randn(env.num_envs, env.n_agents, layer.spec.dim, generator=g, dtype=D64))
+            u1, i1 = layer(inputs, phi)
+            u0, i0 = torch_path(inputs, phi)
+            assert torch.equal(i0.status, i1.status) and torch.equal(i0.relaxed, i1.relaxed)
+            assert (u0 - u1).abs().max() < 1e-7
+            assert all((i0.barrier_values[k] - i1.barrier_values[k]).abs().nan_to_num().max() < 1e-9
+                       for k in i0.barrier_values)
+            env.step(u1)
+    assert len(calls) == 5
