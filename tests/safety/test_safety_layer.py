@@ -659,9 +659,10 @@ def test_compiled_lidar_rows_match_the_torch_closed_forms(model):
     if model == "bicycle":
         families.append((bicycle_agent_distance("agents", 0.1), _planar_states(dyn, A * K, g).reshape(A, K, 5)))
     else:
+        discs = torch.cat([4 * torch.rand(A, K, 2, generator=g, dtype=D64),
+                           0.3 * torch.rand(A, K, 1, generator=g, dtype=D64)], -1)
         families += [(agent_distance("agents", 0.1), _planar_states(dyn, A * K, g).reshape(A, K, 4)),
-                     (circle_obstacle("discs", 0.05), torch.cat([4 * torch.rand(A, K, 2, generator=g, dtype=D64),
-                                                                0.3 * torch.rand(A, K, 1, generator=g, dtype=D64)], -1))]
+                     (circle_obstacle("discs", 0.05), discs)]
     for bar, y in families:
         shape = torch.full((A, bar.n_shape_params), 0.5, dtype=D64)
         if bar.needs_other:
