@@ -26,6 +26,12 @@ from numba import njit
 _jit = njit(cache=True, nogil=True)
 
 
+@_jit
+def _empty_rows(A, K):
+    """``G [A, K, 2] = 0``, ``h, b [A, K] = +inf``: every slot masked until a kernel fills it."""
+    return np.zeros((A, K, 2)), np.full((A, K), np.inf), np.full((A, K), np.inf)
+
+
 # ---------------------------------------------------------------- Frenet bicycle
 @_jit
 def frenet_f_g(x, wheelbase):
@@ -45,7 +51,7 @@ def frenet_ellipse_rows(x, y, gains, mask, long_margin, lat_margin, q, wheelbase
     """HOCBF rows of :func:`~.barriers.frenet_ellipse_distance` for the Frenet bicycle
     (linear class-K): ``b = (Δp/A)^q + (Δd/C)^q − 1``, see its docstring for the terms."""
     A, K = mask.shape
-    G, h, b = np.zeros((A, K, 2)), np.full((A, K), np.inf), np.full((A, K), np.inf)
+    G, h, b = _empty_rows(A, K)
     corner = 2.0 ** (1.0 / q)
     for a in range(A):
         p, d, psi, v, kappa = x[a, 0], x[a, 1], x[a, 2], x[a, 3], x[a, 4]
@@ -79,7 +85,7 @@ def frenet_corridor_rows(x, bounds, gains, mask, wheelbase):
     """HOCBF rows of :func:`~.barriers.corridor` on ``d`` (index 1) for the Frenet bicycle:
     ``b = [hi − d, d − lo]`` with ``bounds [A, 2] = (lo, hi)``, ``b̈ = ∓(a sinψ + v cosψ ψ̇)``."""
     A, K = mask.shape
-    G, h, b = np.zeros((A, K, 2)), np.full((A, K), np.inf), np.full((A, K), np.inf)
+    G, h, b = _empty_rows(A, K)
     for a in range(A):
         d, psi, v, kappa = x[a, 1], x[a, 2], x[a, 3], x[a, 4]
         cos, sin = math.cos(psi), math.sin(psi)
@@ -158,7 +164,7 @@ def double_integrator_distance_rows(x, y, radius, moving, gains, mask, accel_gai
     for the Euler-discretised system when ``dt > 0`` (``barriers._double_integrator_distance_rows``);
     the other object moves at ``y[..., 2:4]`` when ``moving``, else it is static."""
     A, K = mask.shape
-    G, h, b = np.zeros((A, K, 2)), np.full((A, K), np.inf), np.full((A, K), np.inf)
+    G, h, b = _empty_rows(A, K)
     for a in range(A):
         for k in range(K):
             if not mask[a, k]:
@@ -182,7 +188,7 @@ def double_integrator_distance_rows(x, y, radius, moving, gains, mask, accel_gai
 def double_integrator_halfspace_rows(x, y, margin, gains, mask, accel_gain):
     """HOCBF rows of ``b = n·p − o − margin`` (``y = [nx, ny, o]``, ``margin [A]``)."""
     A, K = mask.shape
-    G, h, b = np.zeros((A, K, 2)), np.full((A, K), np.inf), np.full((A, K), np.inf)
+    G, h, b = _empty_rows(A, K)
     for a in range(A):
         for k in range(K):
             if not mask[a, k]:
@@ -202,7 +208,7 @@ def double_integrator_corridor_rows(x, bounds, index, gains, mask, accel_gain):
     """HOCBF rows of :func:`~.barriers.corridor` on position ``index``: ``b = [hi − x_k, x_k − lo]``
     (``bounds [A, 2] = (lo, hi)``), ``b̈ = ∓ gain·u_k``."""
     A, K = mask.shape
-    G, h, b = np.zeros((A, K, 2)), np.full((A, K), np.inf), np.full((A, K), np.inf)
+    G, h, b = _empty_rows(A, K)
     for a in range(A):
         v = x[a, 2 + index]
         for k in range(2):
@@ -243,7 +249,7 @@ def bicycle_distance_rows(x, y, radius, gains, mask, turn_gain, accel_gain):
     """HOCBF rows of ``b = ‖p − q‖² − R²`` between bicycles (neighbours ``y = [px, py, cosθ,
     sinθ, v]`` coast along their heading)."""
     A, K = mask.shape
-    G, h, b = np.zeros((A, K, 2)), np.full((A, K), np.inf), np.full((A, K), np.inf)
+    G, h, b = _empty_rows(A, K)
     for a in range(A):
         c, s, v = x[a, 2], x[a, 3], x[a, 4]
         for k in range(K):
@@ -264,7 +270,7 @@ def bicycle_distance_rows(x, y, radius, gains, mask, turn_gain, accel_gain):
 def bicycle_halfspace_rows(x, y, margin, gains, mask, turn_gain, accel_gain):
     """HOCBF rows of ``b = n·p − o − margin`` for the bicycle (``y = [nx, ny, o]``)."""
     A, K = mask.shape
-    G, h, b = np.zeros((A, K, 2)), np.full((A, K), np.inf), np.full((A, K), np.inf)
+    G, h, b = _empty_rows(A, K)
     for a in range(A):
         c, s, v = x[a, 2], x[a, 3], x[a, 4]
         for k in range(K):
@@ -282,7 +288,7 @@ def bicycle_halfspace_rows(x, y, margin, gains, mask, turn_gain, accel_gain):
 def bicycle_corridor_rows(x, bounds, index, gains, mask, turn_gain, accel_gain):
     """HOCBF rows of :func:`~.barriers.corridor` on position ``index`` for the bicycle."""
     A, K = mask.shape
-    G, h, b = np.zeros((A, K, 2)), np.full((A, K), np.inf), np.full((A, K), np.inf)
+    G, h, b = _empty_rows(A, K)
     for a in range(A):
         c, s, v = x[a, 2], x[a, 3], x[a, 4]
         vk = v * x[a, 2 + index]
