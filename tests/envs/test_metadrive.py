@@ -442,3 +442,23 @@ def test_worker_pool_gives_the_same_steps_through_mailboxes_and_pipes():
             pool.close()
     for a, b in zip(*runs, strict=True):
         assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k], equal_nan=True) for k in a)
+
+
+@pytest.mark.parametrize("mailboxes", [False, True])
+def test_a_failing_worker_leaves_no_stale_answer_behind(mailboxes):
+    """One worker's error is raised after every worker's answer is read, so the next call gets
+    fresh answers from all of them (through pipes and through mailboxes)."""
+    from hmarl_cbf.envs.metadrive.pool import WorkerError, WorkerPool
+
+    kw = dict(scenario="roundabout", n_slots=6, horizon=50, max_neighbors=3, max_obstacles=1)
+    pool = WorkerPool([kw, kw], shared=("reset", "step"), spin=mailboxes, mailboxes=mailboxes)
+    try:
+        good = [(np.zeros((6, 2)),), (np.zeros((6, 2)),)]
+        pool.call("reset", [(1,), (2,)])
+        before = [r["episode_step"] for r in pool.call("step", good)]
+        with pytest.raises(WorkerError, match="IndexError"):
+            pool.call("step", [(np.zeros((2, 2)),), (np.zeros((6, 2)),)])  # too few controls for worker 0
+        after = [r["episode_step"] for r in pool.call("step", good)]
+        assert after == [before[0] + 1, before[1] + 2]  # worker 1 also stepped during the failed call
+    finally:
+        pool.close()

@@ -349,7 +349,14 @@ class WorkerPool:
         else:
             for i, a in zip(which, args, strict=True):
                 self._send(i, (method, a))
-            results = [self._answer(i) for i in which]
+            results, error = [], None
+            for i in which:  # every answer is read, so that none is left for the next call
+                try:
+                    results.append(self._answer(i))
+                except WorkerError as err:
+                    error = error or err
+            if error is not None:
+                raise error
         if method in self.shared_methods and (self._shared is None or not self.processes):
             self._write_shared(which, results)
         return results
