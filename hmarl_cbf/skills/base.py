@@ -73,8 +73,12 @@ class SkillSet:
         fresh = self.skill is None or self.skill.shape != (B, N)
         if not fresh and not bool(mask.any()):
             return
-        targets = torch.stack([s.target(env) for s in self.skills], 2)  # [B, N, S, dim]
-        new = targets.gather(2, skill[..., None, None].expand(B, N, 1, targets.shape[-1])).squeeze(2)
+        # only the targets of the skills that start (usually one or two of them)
+        chosen = range(len(self.skills)) if fresh else torch.unique(skill[mask]).tolist()
+        new = None
+        for k in chosen:
+            target = self.skills[k].target(env)
+            new = target if new is None else torch.where((skill == k).unsqueeze(-1), target, new)
         if fresh:
             self.skill = torch.zeros(B, N, dtype=torch.long, device=skill.device)
             self.elapsed = torch.zeros(B, N, dtype=torch.long, device=skill.device)

@@ -70,3 +70,30 @@ def test_availability_masks():
     assert avail.tolist() == [[True, True, True, True], [False, True, True, True], [True, True, True, True]]
     with pytest.raises(ValueError, match="skill indices"):
         lidar_skills().start(env, torch.tensor([[0, 4, 1]]))
+
+
+def test_restarting_some_agents_sets_exactly_their_skills_targets():
+    """A partial restart computes only the starting skills' targets: each restarted agent gets
+    its own skill's target, the others keep theirs, whatever mix of skills starts."""
+    from hmarl_cbf.skills.base import Skill, SkillSet
+
+    calls = []
+
+    def target_of(k):
+        def fn(env):
+            calls.append(k)
+            return (10.0 * k + torch.arange(6.0)).view(1, 6, 1).expand(1, 6, 2).clone()
+        return fn
+
+    never = lambda env, t: torch.zeros(1, 6, dtype=torch.bool)  # noqa: E731
+    skills = SkillSet([Skill(f"s{k}", lambda env: torch.ones(1, 6, dtype=torch.bool), target_of(k), never)
+                       for k in range(4)], "velocity", t_max=5)
+    skills.start(None, torch.tensor([[0, 1, 2, 3, 0, 1]]))  # fresh: every skill's target
+    assert sorted(calls) == [0, 1, 2, 3]
+    calls.clear()
+    mask = torch.tensor([[True, False, True, False, True, False]])
+    skills.start(None, torch.tensor([[3, 0, 1, 0, 3, 2]]), mask)
+    assert sorted(calls) == [1, 3]  # only the skills that start
+    expected = torch.tensor([30.0, 11.0, 12.0, 33.0, 34.0, 15.0])  # agents 1, 3, 5 kept their first targets
+    assert torch.equal(skills.target[0, :, 0], expected)
+    assert skills.skill.tolist() == [[3, 1, 1, 3, 3, 1]] and skills.elapsed.tolist() == [[0] * 6]
