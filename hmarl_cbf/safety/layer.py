@@ -424,12 +424,13 @@ class SafetyLayer(torch.nn.Module):
         return plan if uses_active_set(self.method, *every) and not needs_grad(*every) else None
 
     def _split_np(self, phi: torch.Tensor, x: torch.Tensor) -> dict[str, np.ndarray]:
-        """``φ`` (``[dim]`` or ``[B, N, dim]``) as flat float64 numpy entries ``[B·N, size]``."""
-        A = x.shape[0] * x.shape[1]
+        """``φ`` (anything that broadcasts to ``[B, N, dim]``, as in :meth:`forward`) as flat
+        float64 numpy entries ``[B·N, size]``."""
+        B, N = x.shape[:2]
         flat = np.asarray(phi.detach().numpy(), np.float64)
-        flat = np.broadcast_to(flat, (A, flat.shape[-1])) if flat.ndim == 1 else flat.reshape(A, -1)
         if flat.shape[-1] != self.spec.dim:
             raise ValueError(f"QP parameters have size {flat.shape[-1]}, expected {self.spec.dim}")
+        flat = np.broadcast_to(flat, (B, N, self.spec.dim)).reshape(B * N, self.spec.dim)
         if self._slices is None:
             self._slices = self.spec.slices()
         return {k: flat[:, s] for k, s in self._slices.items()}

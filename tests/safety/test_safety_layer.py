@@ -718,3 +718,17 @@ def test_lidar_rollouts_use_compiled_rows_and_match_the_torch_path(name, monkeyp
                        for k in i0.barrier_values)
             env.step(u1)
     assert len(calls) == 5
+
+
+def test_rollout_path_broadcasts_parameters_like_the_torch_path():
+    """φ given per env ([B, 1, dim]), per agent slot ([1, N, dim]) or once ([dim]) gives the same
+    controls on the compiled rows as the torch path; a wrong size is a clear error."""
+    layer, inputs, phi = _driving_layer_and_inputs(seed=8, B=2, N=3, warm_start=False)
+    torch_path = SafetyLayer(layer.dynamics, layer.barriers, layer.clfs, method="enumerate", warm_start=False)
+    with torch.no_grad():
+        for p in (phi[:, :1], phi[:1], phi[0, 0]):
+            u1, _ = layer(inputs, p)
+            u0, _ = torch_path(inputs, p)
+            assert (u0 - u1).abs().max() < 1e-7
+        with pytest.raises(ValueError, match=f"size {layer.spec.dim - 1}, expected {layer.spec.dim}"):
+            layer(inputs, phi[..., 1:])
