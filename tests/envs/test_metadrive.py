@@ -412,6 +412,14 @@ def test_mailbox_carries_small_and_big_messages_and_notices_a_dead_worker():
         if proc.is_alive():
             proc.terminate()
         box.close()
+        box.close()  # twice is fine
+    from multiprocessing import shared_memory
+
+    dropped = Mailbox()
+    name = dropped.name
+    del dropped  # garbage-collected without close(): released and unlinked, no BufferError
+    with pytest.raises(FileNotFoundError):
+        shared_memory.SharedMemory(name=name)
 
 
 def test_worker_pool_gives_the_same_steps_through_mailboxes_and_pipes():

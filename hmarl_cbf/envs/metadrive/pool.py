@@ -204,10 +204,15 @@ class Mailbox:
         self._put(1, conn, message, 2, self.seen)
 
     def close(self) -> None:
+        if self.header is None:  # closed already
+            return
         self.header = None  # no view of the mapping may outlive it
         self.shm.close()
         if self._owner:
             self.shm.unlink()
+
+    def __del__(self):  # a pool garbage-collected without close()
+        self.close()
 
 
 class WorkerError(RuntimeError):
