@@ -230,7 +230,7 @@ def agent_distance(
         dx, dy = x[..., i] - y[..., i], x[..., j] - y[..., j]
         return dx * dx + dy * dy - radius * radius
 
-    analytic = None
+    analytic = compiled = None
     if drift is None and velocity is not None:
         drift = _constant_velocity(position, velocity)
         if tuple(position) == (0, 1) and tuple(velocity) == (2, 3):
@@ -252,7 +252,7 @@ def agent_distance(
                 return rows
     return Barrier(name, fn, relative_degree, True, 1, drift, n_shape_params=1,
                    shape_default=[kw.pop("margin_default", 0.5)], analytic=analytic,
-                   compiled=compiled if analytic is not None else None, **kw)
+                   compiled=compiled, **kw)
 
 
 def circle_obstacle(name: str, agent_radius: float, position=(0, 1), relative_degree=2,
@@ -265,7 +265,7 @@ def circle_obstacle(name: str, agent_radius: float, position=(0, 1), relative_de
         dx, dy = x[..., i] - y[..., 0], x[..., j] - y[..., 1]
         return dx * dx + dy * dy - radius * radius
 
-    analytic = None
+    analytic = compiled = None
     if tuple(position) == (0, 1):
         class_k = kw.get("class_k", "linear")
 
@@ -285,7 +285,7 @@ def circle_obstacle(name: str, agent_radius: float, position=(0, 1), relative_de
             return rows
     return Barrier(name, fn, relative_degree, True, 1, None, n_shape_params=1,
                    shape_default=[kw.pop("margin_default", 0.5)], analytic=analytic,
-                   compiled=compiled if analytic is not None else None, **kw)
+                   compiled=compiled, **kw)
 
 
 def halfspace(name: str, agent_radius: float, position=(0, 1), relative_degree=2,
@@ -301,7 +301,7 @@ def halfspace(name: str, agent_radius: float, position=(0, 1), relative_degree=2
         margin = agent_radius * (1.0 + margin_scale * shape[..., 0])
         return y[..., 0] * x[..., i] + y[..., 1] * x[..., j] - y[..., 2] - margin
 
-    analytic = None
+    analytic = compiled = None
     if tuple(position) == (0, 1):
         class_k = kw.get("class_k", "linear")
 
@@ -336,7 +336,7 @@ def halfspace(name: str, agent_radius: float, position=(0, 1), relative_degree=2
                 x, y, np.ascontiguousarray(agent_radius * (1.0 + margin_scale * shape[:, 0])), gains, mask)
     return Barrier(name, fn, relative_degree, True, 1, None, n_shape_params=1,
                    shape_default=[kw.pop("margin_default", 0.5)], analytic=analytic,
-                   compiled=compiled if analytic is not None else None, **kw)
+                   compiled=compiled, **kw)
 
 
 def frenet_agent_distance(name: str, base_radius: float, **kw) -> Barrier:

@@ -56,7 +56,6 @@ def state_tracking(name: str, indices: Sequence[int], **kw) -> CLF:
         dv[..., idx] = e
         return 0.5 * (e * e).sum(-1), dv
 
-
     idx_np = np.array(idx, dtype=np.int64)
     compiled_grad = lambda x, t: kernels.state_tracking_grad(x, t, idx_np)  # noqa: E731
     return CLF(name, fn, len(idx), grad=grad, compiled_grad=compiled_grad, **kw)
@@ -90,7 +89,6 @@ def lateral_heading_tracking(name: str, gain: float = 0.3, max_heading: float = 
         dv[..., 1] = e * gain * (1.0 - t * t)  # ∂ψ_des/∂d = −k (1 − tanh²)
         dv[..., 2] = e
         return 0.5 * e * e, dv
-
 
     compiled_grad = lambda x, t: kernels.lateral_heading_grad(x, t, gain, max_heading)  # noqa: E731
     return CLF(name, fn, 1, grad=grad, compiled_grad=compiled_grad, **kw)

@@ -168,7 +168,6 @@ class FrenetBicycle(ControlAffineDynamics):
         return g
 
     def compiled_f_g(self):
-
         wheelbase = float(self.wheelbase)
         return lambda x: kernels.frenet_f_g(x, wheelbase)
 

@@ -290,10 +290,11 @@ class SafetyLayer(torch.nn.Module):
         return lb, ub, (lb > ub).any(-1) | stuck
 
     @staticmethod
-    def _check_bound_rows(G: torch.Tensor) -> torch.Tensor:
-        """``G != 0`` of the as-bounds rows, after checking each involves one control at most."""
+    def _check_bound_rows(G):
+        """``G != 0`` of as-bounds rows ``[..., nu]`` (torch or numpy), after checking each
+        involves one control at most."""
         nonzero = G != 0
-        if G.shape[2] and (nonzero.sum(-1) > 1).any():
+        if (nonzero.sum(-1) > 1).any():
             raise ValueError(MULTI_CONTROL_BOUND_ROW)
         return nonzero
 
@@ -388,10 +389,14 @@ class SafetyLayer(torch.nn.Module):
                                                                          hb, lb, ub, pad, use_clfs,
                                                                          slack_w if nc else None)
         solve_ms = (time.perf_counter() - start) * 1000.0
-
-        u = z[:, :nu].reshape(B, N, nu)
         mins = [v.amin(-1) for v in values.values() if v.shape[-1]]
         min_b = torch.stack(mins, -1).amin(-1) if mins else x.new_full((B, N), torch.inf)
+        return self._result(B, N, z, status, relaxed, fallback, relaxation, values, min_b, solve_ms)
+
+    def _result(self, B, N, z, status, relaxed, fallback, relaxation, values, min_b, solve_ms):
+        """``u [B, N, nu]`` and :class:`SafetyInfo` from either path's flat ``[B·N, ...]`` solve
+        results, barrier values ``{family: [B, N, K]}`` and their minimum ``[B, N]``."""
+        nu = self.dynamics.control_dim
         info = SafetyInfo(
             barrier_values=values,
             min_barrier=min_b,
@@ -400,10 +405,10 @@ class SafetyLayer(torch.nn.Module):
             relaxed=relaxed.reshape(B, N),
             relaxation=relaxation.reshape(B, N),
             fallback=fallback.reshape(B, N),
-            clf_slack=z[:, nu:n].detach().reshape(B, N, nc),
+            clf_slack=z[:, nu:].detach().reshape(B, N, -1),
             solve_ms=solve_ms,
         )
-        return u, info
+        return z[:, :nu].reshape(B, N, nu), info
 
     def _rollout_plan(self, inputs: SafetyInputs, clfs: list[CLF], *tensors):
         """The compiled rows of every part of the QP (``(f_g, rows per group, CLF gradients)``,
@@ -469,8 +474,8 @@ class SafetyLayer(torch.nn.Module):
             G, h, b = rows_fn(x, y, self._shape_np(bar, pn, A), gains, mask)
             if bar.share != 1.0:
                 h = bar.share * h
-            if bar.as_bounds and ((G != 0).sum(-1) > 1).any():
-                raise ValueError(MULTI_CONTROL_BOUND_ROW)
+            if bar.as_bounds:
+                self._check_bound_rows(G)
             blocks.append((bar.as_bounds, G, h))
             k0 = 0
             for m, k in zip(group, Ks, strict=True):
@@ -504,20 +509,10 @@ class SafetyLayer(torch.nn.Module):
         solve_ms = (time.perf_counter() - start) * 1000.0
         b_all = [v for v in values.values() if v.shape[1]]
         min_b = np.concatenate(b_all, 1).min(1) if b_all else np.full(A, np.inf)
-        as_t = lambda a, *shape: torch.from_numpy(np.ascontiguousarray(a)).reshape(B, N, *shape)  # noqa: E731
-        as_f = lambda a, *shape: as_t(a.astype(_NP_FLOAT[dtype]), *shape)  # noqa: E731
-        info = SafetyInfo(
-            barrier_values={k: as_f(v, -1) for k, v in values.items()},
-            min_barrier=as_f(min_b),
-            status=as_t(status),
-            infeasible=as_t(status == QPStatus.INFEASIBLE),
-            relaxed=as_t(relaxed),
-            relaxation=as_f(sigma),
-            fallback=as_t(fallback),
-            clf_slack=as_f(z[:, nu:], nc),
-            solve_ms=solve_ms,
-        )
-        return as_f(z[:, :nu], nu), info
+        as_t = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=_NP_FLOAT[dtype]))  # noqa: E731
+        values = {k: as_t(v).reshape(B, N, -1) for k, v in values.items()}
+        return self._result(B, N, as_t(z), torch.from_numpy(status), torch.from_numpy(relaxed),
+                            torch.from_numpy(fallback), as_t(sigma), values, as_t(min_b).reshape(B, N), solve_ms)
 
     def _bounds_np(self, inputs: SafetyInputs, A: int) -> tuple[np.ndarray, np.ndarray]:
         """Control bounds ``[A, nu]`` (float64 numpy) of :meth:`_bounds`."""

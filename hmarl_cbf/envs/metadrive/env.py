@@ -315,10 +315,10 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
 
     def _lateral_offset(self, target_lane: np.ndarray) -> np.ndarray:
         """:meth:`lateral_target` on the workers' arrays (numpy ``[B, N]``)."""
-        lane = self._np["lane"]
-        index, count = np.rint(lane[..., 0]), np.rint(lane[..., 1])
-        tgt = np.minimum(np.maximum(np.rint(target_lane), 0.0), np.maximum(count - 1.0, 0.0))
-        return ((index - tgt) * lane[..., 2]).astype(self._np["x"].dtype)
+        a = self._np
+        index, count = _DERIVED["lane_index"](a), _DERIVED["lane_count"](a)
+        tgt = np.minimum(np.maximum(np.rint(target_lane), 0), np.maximum(count - 1, 0))
+        return ((index - tgt) * a["lane"][..., 2]).astype(a["x"].dtype)
 
     def safety_inputs(self, targets: dict[str, torch.Tensor] | None = None) -> SafetyInputs:
         """Frenet states, neighbours / booths in each ego's frame, road edges, CLF targets.

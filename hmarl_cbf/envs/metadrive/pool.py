@@ -219,6 +219,9 @@ class WorkerError(RuntimeError):
     """A MetaDrive worker raised; the message holds its traceback."""
 
 
+WORKER_DIED = "a MetaDrive worker process died (see its output above)"
+
+
 def _serve(conn, kwargs: dict[str, Any], mailbox_name: str | None = None) -> None:
     from .worker import SlotWorker
 
@@ -239,7 +242,10 @@ def _serve(conn, kwargs: dict[str, Any], mailbox_name: str | None = None) -> Non
         return mailbox.receive(conn, parent_there) if mailbox else conn.recv()
 
     def answer(message):
-        mailbox.answer(conn, message) if mailbox else conn.send(message)
+        if mailbox:
+            mailbox.answer(conn, message)
+        else:
+            conn.send(message)
 
     shared, row, shared_methods = None, 0, ()
     while True:
@@ -312,8 +318,10 @@ class WorkerPool:
         return len(self._local) if not self.processes else len(self._conns)
 
     def _send(self, i: int, message) -> None:
-        box = self._mailboxes[i]
-        box.post(self._conns[i], message) if box else self._conns[i].send(message)
+        if self._mailboxes[i] is not None:
+            self._mailboxes[i].post(self._conns[i], message)
+        else:
+            self._conns[i].send(message)
 
     def _answer(self, i: int):
         box, conn = self._mailboxes[i], self._conns[i]
@@ -322,7 +330,7 @@ class WorkerPool:
 
         def still_there():
             if not self._procs[i].is_alive():
-                raise WorkerError("a MetaDrive worker process died (see its output above)")
+                raise WorkerError(WORKER_DIED)
         return self._checked(box.receive_answer(conn, still_there))
 
     def _received(self, conn):
@@ -335,7 +343,7 @@ class WorkerPool:
         try:
             return conn.recv()
         except EOFError as err:
-            raise WorkerError("a MetaDrive worker process died (see its output above)") from err
+            raise WorkerError(WORKER_DIED) from err
 
     @staticmethod
     def _checked(answer):

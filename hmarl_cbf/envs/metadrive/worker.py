@@ -29,7 +29,6 @@ Per step it returns (``N`` slots, ``K`` neighbours, ``O`` obstacles):
 
 from __future__ import annotations
 
-import math
 import time
 import zlib
 from typing import Any
@@ -260,8 +259,7 @@ class SlotWorker:
             lane = veh.lane
             where = ego[r]
             p, lat = lane.local_coordinates(where)
-            psi = (ego_head[r] - lane.heading_theta_at(p) + math.pi) % (2 * math.pi) - math.pi  # wrapped
-            out["x"][s, :4] = (p, -lat, psi, ego_speed[r])
+            out["x"][s, :4] = (p, -lat, ego_head[r] - lane.heading_theta_at(p), ego_speed[r])  # ψ wrapped below
             start, end, lane_idx = veh.lane_index
             lanes = net.graph[start][end] if start in net.graph and end in net.graph[start] else [lane]
             out["lane"][s] = (lane_idx, len(lanes), lane.width, zlib.crc32(f"{start}>{end}".encode()) % 1_000_003)
@@ -270,6 +268,7 @@ class SlotWorker:
             if aid in obs:
                 out["obs"][s] = obs[aid]
             out["alive"][s] = True
+        out["x"][idx, 2] = frenet.wrap_angle(out["x"][idx, 2])
         out["x"][idx, 4] = frenet.curvature(frames)
         out["position"][idx], out["heading"][idx] = ego, ego_head
         out["speed"][idx] = ego_speed
