@@ -127,7 +127,7 @@ def _cmd_rollout(args) -> int:
 
     from .rollout import run_episodes
 
-    keep = bool(args.trajectories or args.gif or args.picture)
+    keep = bool(args.trajectories or args.gif or args.picture or args.failures)
     result = run_episodes(args.env, policy=args.policy, episodes=args.episodes, seed=args.seed,
                           env_args=_parse_env_args(args.env_arg), batch=args.batch, keep_trajectories=keep,
                           video=bool(args.gif))
@@ -187,9 +187,9 @@ EVAL_SUMMARY_KEYS = ("success_rate", "crash_rate", "out_of_road_rate", "safety_r
 def _cmd_eval(args) -> int:
     from .evaluate import evaluate_run, write_json
 
-    keep = bool(args.trajectories or args.gif or args.picture)
+    keep = bool(args.trajectories or args.gif or args.picture or args.failures)
     result = evaluate_run(args.run_dir, episodes=args.episodes, env_overrides=_parse_env_args(args.env_arg),
-                          checkpoint=args.checkpoint, keep_trajectories=keep)
+                          checkpoint=args.checkpoint, keep_trajectories=keep, seed=args.seed)
     for k in EVAL_SUMMARY_KEYS:  # each suite has its own metrics (METRICS.md)
         if k in result.metrics:
             print(f"  {k:<22} {result.metrics[k]:>10.4f}")
@@ -221,6 +221,14 @@ def _write_media(result, args) -> None:
         if args.picture:
             trajectory_picture(result.trajectories, args.picture, episode=0)
             print(f"wrote {args.picture}")
+    if getattr(args, "failures", None):
+        from .report.render import failure_map
+
+        outcomes = result.info.get("outcomes")
+        if not outcomes:
+            raise SystemExit(f"--failures maps the driving suite's vehicle outcomes; {result.config['env']} has none")
+        failure_map(result.trajectories, outcomes, args.failures)
+        print(f"wrote {args.failures}")
 
 
 def _cmd_report(args) -> int:
@@ -288,6 +296,7 @@ def _add_output_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--trajectories", help="write the trajectories to this .npz file")
     p.add_argument("--gif", help="write episode 0 as an animated GIF")
     p.add_argument("--picture", help="write the trajectory picture of episode 0 (PNG)")
+    p.add_argument("--failures", help="driving suite: write a map of where each vehicle failed, all episodes (PNG)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -339,7 +348,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("rollout", help="episodes without learning: metrics, trajectories, pictures")
     p.add_argument("--env", required=True, help="registered env name")
-    p.add_argument("--policy", default="uniform", help="skill policy (uniform: random skills, default QP)")
+    p.add_argument("--policy", default="uniform",
+                   help="uniform (random skills, default QP parameters), rules (rule-based skills, MetaDrive), "
+                        "metadrive-idm (MetaDrive's IDM drives, no skills or CBF)")
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--batch", type=int, default=256, help="episodes run in parallel")
@@ -358,9 +369,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="config overrides, e.g. ppo.lr_high=1e-3")
     p.set_defaults(fn=_cmd_train)
 
-    p = sub.add_parser("eval", help="evaluate a run directory's checkpoint on the fixed evaluation seeds")
+    p = sub.add_parser("eval", help="evaluate a run directory's checkpoint (its evaluation seeds, or --seed)")
     p.add_argument("run_dir")
     p.add_argument("--episodes", type=int, help="episodes (default: the run's eval_episodes)")
+    p.add_argument("--seed", type=int, help="evaluate on the episodes of this seed (default: the run's eval_seed)")
     p.add_argument("--checkpoint", choices=["best", "last"], default="best")
     p.add_argument("--env-arg", action="append", metavar="KEY=VALUE", help="env override (generalisation tests)")
     _add_output_args(p)

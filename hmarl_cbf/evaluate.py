@@ -1,4 +1,5 @@
-"""``hmarl eval``: evaluate a run directory's checkpoint on fixed evaluation seeds.
+"""``hmarl eval``: evaluate a run directory's checkpoint on its fixed evaluation seeds, or on
+any other seed (``--seed``: held-out episodes).
 
 Everything comes from the run directory (``config.yaml`` + ``checkpoints/``); env
 arguments may be overridden for generalisation tests (the paper's: another ``n_agents``, or
@@ -17,8 +18,9 @@ from .train import build, evaluate_agent, latest_checkpoint, load_checkpoint
 
 
 def evaluate_run(run_dir: str | Path, episodes: int | None = None, env_overrides: dict | None = None,
-                 checkpoint: str = "best", keep_trajectories: bool = False):
-    """``RolloutResult`` of the run's ``best`` (or ``last``) checkpoint, greedy policy."""
+                 checkpoint: str = "best", keep_trajectories: bool = False, seed: int | None = None):
+    """``RolloutResult`` of the run's ``best`` (or ``last``) checkpoint, greedy policy, on the
+    episodes of ``seed`` (default: the run's ``eval_seed``; the JSON's ``config.seed`` says which)."""
     run_dir = Path(run_dir)
     if not (run_dir / "config.yaml").exists():
         raise FileNotFoundError(f"{run_dir} is not a run directory (no config.yaml); train one with `hmarl train`")
@@ -32,6 +34,8 @@ def evaluate_run(run_dir: str | Path, episodes: int | None = None, env_overrides
         raise FileNotFoundError(f"{run_dir} has no checkpoint yet")
     train_cfg = load_config(run_dir / "config.yaml")
     cfg.num_envs = 1
+    if seed is not None:
+        cfg.eval_seed = int(seed)
     _, _, _, agent = build(cfg)
     payload = load_checkpoint(path, agent, cfg, actors_only=True)
     result = evaluate_agent(agent, cfg, episodes or cfg.eval_episodes, keep_trajectories=keep_trajectories)

@@ -181,15 +181,14 @@ def train(cfg: TrainConfig | None = None, run_dir: str | Path = "runs/run", resu
         gen.set_state(payload["generator"])
         torch.set_rng_state(payload["torch_rng"])
     logger = RunLogger(run_dir)
-    per_iter = cfg.num_envs * env.max_steps
-    n_iter = max(1, -(-cfg.total_env_steps // per_iter))
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=n_iter, initial=state["iteration"], desc=f"{cfg.env} {cfg.algo}", unit="it")
+        bar = tqdm(total=cfg.total_env_steps, initial=min(state["env_steps"], cfg.total_env_steps),
+                   desc=f"{cfg.env} {cfg.algo}", unit="step")
     try:
-        while state["iteration"] < n_iter:
+        while state["env_steps"] < cfg.total_env_steps:
             it = state["iteration"]
             start = time.perf_counter()
             env.reset(seed=cfg.seed * 1_000_003 + it)  # every iteration's episodes are reproducible
@@ -197,13 +196,14 @@ def train(cfg: TrainConfig | None = None, run_dir: str | Path = "runs/run", resu
             batch, stats = collect(env, skills, layer, agent, cfg, gen)
             collect_s = time.perf_counter() - start
             stats.update(agent.update(batch, gen))
+            steps = int(stats["train/env_steps"])  # episodes may end at different steps (MetaDrive)
             state["iteration"] = it + 1
-            state["env_steps"] += per_iter
+            state["env_steps"] += steps
             elapsed = time.perf_counter() - start
-            stats["charts/sps"] = per_iter / elapsed
-            stats["charts/collect_sps"] = per_iter / collect_s
+            stats["charts/sps"] = steps / elapsed
+            stats["charts/collect_sps"] = steps / collect_s
             stats["charts/iteration"] = state["iteration"]
-            last = state["iteration"] == n_iter
+            last = state["env_steps"] >= cfg.total_env_steps
             is_best = False
             if (cfg.eval_every and state["iteration"] % cfg.eval_every == 0) or last:
                 ev = evaluate_agent(agent, cfg, cfg.eval_episodes).metrics
@@ -215,7 +215,7 @@ def train(cfg: TrainConfig | None = None, run_dir: str | Path = "runs/run", resu
                 save_checkpoint(run_dir, agent, {**state, "generator": gen.get_state(),
                                                  "torch_rng": torch.get_rng_state()}, cfg.keep_checkpoints, is_best)
             if bar is not None:
-                bar.update(1)
+                bar.update(min(steps, max(cfg.total_env_steps - bar.n, 0)))
                 bar.set_postfix(sps=f"{stats['charts/sps']:.0f}", reward=f"{stats['train/reward']:.3f}",
                                 safety=f"{stats['train/safety_rate_exact']:.3f}")
     finally:

@@ -89,6 +89,8 @@ class BatchedMultiAgentEnv(ABC):
 
     Subclasses set ``name``, ``n_agents``, ``obs_dim``, ``state_dim`` (global state for
     centralised critics), ``action_dim``, ``n_cost`` / ``cost_names`` and ``max_steps``.
+    An episode ends when ``StepResult.done`` says so; ``episode_limit`` is the most steps it can
+    take (``max_steps`` unless the env's episodes run on past it, as MetaDrive's do).
     """
 
     name: str
@@ -104,6 +106,10 @@ class BatchedMultiAgentEnv(ABC):
             raise EnvArgumentError(f"num_envs must be >= 1, got {num_envs}")
         self.num_envs, self.device, self.dtype = num_envs, torch.device(device), dtype
         self.generator = torch.Generator(device=self.device)
+
+    @property
+    def episode_limit(self) -> int:
+        return self.max_steps
 
     @property
     def n_cost(self) -> int:

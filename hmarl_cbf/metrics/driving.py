@@ -1,8 +1,9 @@
 """Driving-suite metrics (METRICS.md "Driving suite"), from MetaDrive's own per-vehicle flags.
 
-An episode spawns many more vehicles than there are slots (respawn). Every vehicle counts
-once, when it finishes (its termination flags, ``episode_length``, ``episode_energy``) or when
-the episode ends while it is still driving (then it is not successful):
+An episode spawns many more vehicles than there are slots (respawn) and runs until every
+vehicle has finished (MetaDrive's episodes: no respawn after the horizon, each vehicle with
+its own step limit). Every vehicle counts once, when it finishes (its termination flags,
+``episode_length``, ``episode_energy``):
 
 - ``success_rate`` = vehicles with ``arrive_dest`` / vehicles spawned; ``crash_rate`` (any of
   ``crash_vehicle``, ``crash_object``, ``crash_building``), ``out_of_road_rate``,
@@ -21,6 +22,12 @@ the certificate held for the planning model (kinematic bicycle, constant-velocit
 but not for the Bullet vehicle and the other vehicles' actual motion. Every crash also counts
 as a safety violation (``violations``; ``violations_when_feasible`` when its cause is
 ``model_mismatch``), next to the agent-steps whose true clearances are negative.
+
+**Why each vehicle fails.** :meth:`DrivingRecorder.outcomes` lists every vehicle as
+``{episode, slot, spawned_at, ended_at, result, cause, place, x, y}`` (``result`` ``arrived |
+crash | out_of_road | timeout``; causes and places in :func:`~hmarl_cbf.envs.metadrive.worker.outcome`,
+crashes with the causes above), and :func:`cause_rates` turns such a list into rates over
+the vehicles spawned (``out_of_road/junction_turn``, ``timeout/standing_still``, ...).
 """
 
 from __future__ import annotations
@@ -34,6 +41,22 @@ from .safety import SafetyDiagnostics, all_safe
 FLAG_INDEX = {"arrive_dest": 0, "crash_vehicle": 1, "crash_object": 2, "crash_building": 3, "out_of_road": 4,
               "max_step": 5}
 CRASH_CAUSES = ("infeasible_qp", "spawn", "model_mismatch")
+OUTCOME_KEYS = ("episode", "slot", "spawned_at", "ended_at", "result", "cause", "place", "x", "y")
+
+
+def cause_rates(outcomes: list[dict]) -> dict[str, float]:
+    """Fraction of the vehicles in ``outcomes`` per ``result/cause`` and ``result/place``
+    (failures only; keys sorted)."""
+    n = len(outcomes)
+    counts: dict[str, int] = {}
+    for o in outcomes:
+        if o["result"] == "arrived":
+            continue
+        for part in ("cause", "place"):
+            if o.get(part) is not None:
+                key = f"{o['result']}/{o[part]}"
+                counts[key] = counts.get(key, 0) + 1
+    return {k: counts[k] / n for k in sorted(counts)} if n else {}
 
 
 def driving_rates(records: list[dict]) -> dict[str, float]:
@@ -103,6 +126,7 @@ class DrivingRecorder:
                     else:
                         cause = 2
                     self.causes[k, cause] += 1
+                    self.records[k][-1]["cause"] = CRASH_CAUSES[cause]
                     # MetaDrive's contact test is the ground truth of a collision: an unsafe state
                     # (the crashed vehicle leaves its slot before its state is measured)
                     self.diag.violations[k] += 1
@@ -116,6 +140,12 @@ class DrivingRecorder:
         self.since_infeasible = torch.where(new, 10**6, self.since_infeasible)
         self.unsafe = self.unsafe & ~new
         self._alive = env.alive.clone()
+
+    def outcomes(self, first_episode: int = 0) -> list[dict]:
+        """Every finished vehicle of every env, env ``k`` as episode ``first_episode + k``
+        (keys :data:`OUTCOME_KEYS`)."""
+        return [{"episode": first_episode + k, **{key: rec.get(key) for key in OUTCOME_KEYS[1:]}}
+                for k, records in enumerate(self.records) for rec in records]
 
     def per_env(self) -> dict[str, torch.Tensor]:
         """``[B]`` metrics of the episode at its end (METRICS.md names, plus crash causes)."""

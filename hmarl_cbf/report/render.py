@@ -197,3 +197,39 @@ def save_frames(frames: np.ndarray, path: str | Path, fps: int = 10) -> None:
     anim = FuncAnimation(fig, lambda k: [im.set_data(frames[k])], frames=len(frames), interval=1000 / fps)
     anim.save(str(path), writer="ffmpeg")
     plt.close(fig)
+
+
+#: Marker and colour of each vehicle result on the failure map.
+RESULT_STYLE = {"crash": ("X", "tab:red"), "out_of_road": ("v", "tab:orange"), "timeout": ("s", "tab:purple"),
+                "arrived": ("o", "tab:green")}
+
+
+def failure_map(trajectories: dict[str, np.ndarray], outcomes: list[dict], path: str | Path,
+                show_arrived: bool = False) -> None:
+    """Where the vehicles of every episode failed, over the map's lane edges (PNG): one marker
+    per failed vehicle at its final position, by result (crash, out of road, timeout; arrivals
+    too with ``show_arrived``), with the counts per ``result/cause`` in the legend."""
+    fig, ax = plt.subplots(figsize=(7, 7))
+    lanes = trajectories.get("lane_polylines") if trajectories else None
+    if lanes is not None and len(lanes):
+        ax.plot(lanes[:, 0], lanes[:, 1], color="0.6", lw=0.6)
+    for result, (marker, color) in RESULT_STYLE.items():
+        if result == "arrived" and not show_arrived:
+            continue
+        rows = [o for o in outcomes if o["result"] == result and o.get("x") is not None and np.isfinite(o["x"])]
+        if not rows:
+            continue
+        causes: dict[str, int] = {}
+        for o in rows:
+            key = o.get("place") if result == "out_of_road" else o.get("cause")
+            causes[str(key)] = causes.get(str(key), 0) + 1
+        label = f"{result} ({len(rows)}: " + ", ".join(f"{k} {v}" for k, v in sorted(causes.items())) + ")"
+        ax.scatter([o["x"] for o in rows], [o["y"] for o in rows], marker=marker, color=color, s=36,
+                   label=label, edgecolors="k", linewidths=0.4, zorder=3)
+    ax.set_aspect("equal")
+    ax.set_title(f"where vehicles failed ({len(outcomes)} vehicles, "
+                 f"{len({o['episode'] for o in outcomes})} episodes)")
+    ax.legend(loc="upper left", fontsize=7, framealpha=0.8)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+    plt.close(fig)

@@ -28,7 +28,10 @@ def spatial_groups(positions: torch.Tensor, area_size: float, group_size: int) -
 def rollout_steps(env, skills, layer, agent, cfg, generator: torch.Generator):
     """Run one episode of every env with the agent's (exploring) policy.
 
-    Returns ``(steps, stats)``. ``steps`` holds ``[T, B, N, ...]`` tensors: ``obs, state``
+    Episodes run until every env's has ended (at most ``env.episode_limit`` steps; an env whose
+    episode ended first has no live agents in the remaining steps). Returns ``(steps, stats)``;
+    ``stats["train/env_steps"]`` counts the steps of the envs still running. ``steps`` holds
+    ``[T, B, N, ...]`` tensors: ``obs, state``
     (``[T, B, Ds]``), ``avail, z`` (the skill each agent runs at ``t``), ``elapsed`` (its steps
     so far, 0 when it starts at ``t``), ``logp_z, decide,
     low_obs, raw, logp_phi, alive, r_h`` (extrinsic reward: the env's plus the CBF penalty minus
@@ -39,7 +42,7 @@ def rollout_steps(env, skills, layer, agent, cfg, generator: torch.Generator):
     final_low_obs, final_z, final_elapsed, final_decide, final_alive, final_avail``.
     """
     rc = cfg.reward
-    B, N, T = env.num_envs, env.n_agents, env.max_steps
+    B, N, T = env.num_envs, env.n_agents, env.episode_limit
     keys = ("obs", "state", "avail", "z", "elapsed", "logp_z", "decide", "low_obs", "raw", "logp_phi", "alive", "r_h",
             "r_l", "terminal")
     buf: dict[str, list[torch.Tensor]] = {k: [] for k in keys}
@@ -51,6 +54,8 @@ def rollout_steps(env, skills, layer, agent, cfg, generator: torch.Generator):
     grouping = cfg.grouping.enabled
     members = (env.group_members(cfg.grouping.group_size) if grouping
                else torch.ones(B, N, N, dtype=torch.bool, device=env.device))
+    over = torch.zeros(B, dtype=torch.bool, device=env.device)
+    env_steps = 0  # steps of the envs whose episode was still running
     with torch.no_grad():
         for _ in range(T):
             avail = skills.availability(env)
@@ -89,6 +94,10 @@ def rollout_steps(env, skills, layer, agent, cfg, generator: torch.Generator):
             buf["terminal"].append(terminal)
             prev_skill = skills.skill.clone()
             decide = skills.advance(env) | env.respawned
+            env_steps += int((~over).sum())
+            over |= res.done
+            if bool(over.all()):  # episodes of different lengths (MetaDrive's): until the last ends
+                break
         steps = {k: torch.stack(v) for k, v in buf.items()}  # [T, B, N, ...]
         steps.update(members=members, final_obs=obs, final_state=env.global_state(),
                      final_low_obs=agent.low_obs(obs, skills), final_z=skills.skill.clone(),
@@ -102,6 +111,8 @@ def rollout_steps(env, skills, layer, agent, cfg, generator: torch.Generator):
     stats["train/extrinsic_return"] = float(steps["r_h"].sum(0).mean())
     stats["train/intrinsic_reward"] = float(steps["r_l"].mean())
     stats["train/qp_solve_ms"] = recorder.diag.mean_solve_ms()
+    stats["train/env_steps"] = float(env_steps)
+    stats["train/episode_steps"] = float(len(buf["r_h"]))
     return steps, stats
 
 

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from ..envs import get_env_entry, make_env
-from ..metrics import CRASH_CAUSES
+from ..metrics import CRASH_CAUSES, cause_rates
 from .policies import POLICIES
 
 #: trajectory entries that are the same for every episode (kept once)
@@ -66,7 +66,9 @@ def run_episodes(
 
     Args:
         env_name: a registered LiDAR env.
-        policy: ``"uniform"`` (random skills, default QP parameters), ignored when
+        policy: a key of :data:`~.policies.POLICIES`: ``"uniform"`` (random skills, default QP
+            parameters), ``"rules"`` (rule-based skills, driving suite), ``"metadrive-idm"``
+            (MetaDrive's IDM drives, driving suite); ignored when
             ``policy_obj`` (an object with ``select_skills`` / ``qp_parameters``) is given.
         seed: seeds the env (batch ``k`` is reset with ``seed + k``) and the policy.
         env_args: env arguments (validated by the env).
@@ -84,10 +86,17 @@ def run_episodes(
     if policy_obj is None and policy not in POLICIES:
         raise ValueError(f"unknown policy {policy!r}; available: {', '.join(POLICIES)}")
     env_args = dict(env_args or {})
+    if policy_obj is None:
+        suites = getattr(POLICIES[policy], "suites", None)
+        if suites is not None and get_env_entry(env_name).suite not in suites:
+            raise ValueError(f"policy {policy!r} drives the {'/'.join(suites)} suite, not {env_name}; "
+                             f"use --policy uniform there")
+        env_args.update(getattr(POLICIES[policy], "env_args", {}))
     if get_env_entry(env_name).suite == "metadrive":  # one MetaDrive process per parallel episode
         in_process = str(env_args.get("processes", True)).lower() in ("false", "0")
         batch = 1 if in_process else min(batch, max(1, os.cpu_count() or 1))
     per_episode: dict[str, list[float]] = {}
+    outcomes: list[dict] = []
     traj: dict[str, list[np.ndarray]] = {}
     solve_ms, wall, env_steps = [], 0.0, 0
     n_batches = math.ceil(episodes / batch)
@@ -99,7 +108,9 @@ def run_episodes(
             skills, layer = env.make_skills(), env.make_safety_layer()
             gen = torch.Generator(device=env.device).manual_seed(seed * 1_000_003 + k)
             pol = policy_obj or POLICIES[policy](layer.spec.default(env.dtype).to(env.device), gen)
-            N, T = env.n_agents, env.max_steps
+            if hasattr(pol, "bind"):
+                pol.bind(env)
+            N, T = env.n_agents, env.episode_limit
             recorder = env.make_recorder()
             if video and k == 0 and hasattr(env, "start_recording"):
                 env.start_recording()
@@ -128,6 +139,8 @@ def run_episodes(
             solve_ms.append(recorder.diag.mean_solve_ms())
             for name, v in recorder.per_env().items():
                 per_episode.setdefault(name, []).extend(v.double().cpu().tolist())
+            if hasattr(recorder, "outcomes"):
+                outcomes.extend(recorder.outcomes(first_episode=k * batch))
             if keep_trajectories:
                 for name, seq in steps.items():
                     traj.setdefault(name, []).append(torch.stack(seq, 1).cpu().numpy())
@@ -151,9 +164,11 @@ def run_episodes(
     metrics["agent_sps"] = env_steps * env.n_agents / wall
     config = {"env": env_name, "env_args": env_args, "policy": policy if policy_obj is None else
               getattr(policy_obj, "name", type(policy_obj).__name__), "episodes": episodes, "seed": seed,
+              "batch_seeds": [seed + k for k in range(n_batches)],
               "n_agents": env.n_agents, "max_steps": env.max_steps}
-    info = {"machine": {"platform": platform.platform(), "processor": platform.processor(),
-                        "torch": torch.__version__, "threads": torch.get_num_threads(), "device": str(device)}}
+    info = {} if not outcomes else {"outcomes": outcomes, "causes": cause_rates(outcomes)}
+    info["machine"] = {"platform": platform.platform(), "processor": platform.processor(),
+                        "torch": torch.__version__, "threads": torch.get_num_threads(), "device": str(device)}
     trajectories = None
     if keep_trajectories:
         trajectories = {name: np.concatenate(parts) if parts[0].ndim >= 1 and name not in _PER_ENV_STATIC

@@ -5,10 +5,15 @@ A policy has two methods, batched over ``[B, N]`` agents:
 ``qp_parameters(obs, skills) -> φ [B, N, dim]`` (every step; ``skills`` is the env's
 :class:`~hmarl_cbf.skills.SkillSet` with every agent's running skill, target and elapsed
 steps). The learned HMARL-CBF policy implements the same two methods.
+
+A policy that reads what each vehicle observes beyond ``obs`` (its features and navigation
+state) also has ``bind(env)``, called once the env exists; a policy with ``env_args`` asks
+the env for those arguments (``metadrive-idm``: MetaDrive's IDM drives).
 """
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 
@@ -51,4 +56,82 @@ class LearnedSkillPolicy:
         return self.agent.sample_qp_parameters(low, self.deterministic, self.generator)[0]
 
 
-POLICIES = {"uniform": UniformSkillPolicy}
+class RuleBasedDrivingPolicy(UniformSkillPolicy):
+    """A rule-based high level over the five driving skills (default QP parameters):
+
+    - **yield** when the vehicle ahead in the ego's lane is within ``gap_time · v + gap_min``
+      (bumper to bumper) or would be reached within ``ttc`` seconds, or when a vehicle that
+      crosses the ego's path inside a junction is closer than ``conflict_gap``;
+    - **left / right lane change** out of a lane whose path ends within ``lane_end_distance``
+      m (towards the lane beside it that goes on: out of the merging scenario's acceleration
+      lane, out of the intersection's inner lane before a U-turn), when that lane is free next
+      to the ego;
+    - **accelerate** below the cruise speed ``min(v_cruise, route speed limit)``;
+    - **cruise** otherwise.
+
+    It reads each vehicle's own features (the env's ``others``, lanes, route speed limit and
+    lane end: :meth:`bind`), the same a ``features`` observation holds. A diagnostic of what
+    the low level can do, and a baseline the learned high level must beat.
+    """
+
+    name = "rules"
+    suites = ("metadrive",)
+    CRUISE, ACCELERATE, YIELD, LEFT, RIGHT = range(5)
+
+    def __init__(self, phi_default, generator, v_cruise: float = 10.0, gap_time: float = 1.0,
+                 gap_min: float = 4.0, ttc: float = 3.0, conflict_gap: float = 12.0,
+                 lane_end_distance: float = 60.0):
+        super().__init__(phi_default, generator)
+        self.v_cruise, self.gap_time, self.gap_min, self.ttc = v_cruise, gap_time, gap_min, ttc
+        self.conflict_gap, self.lane_end_distance = conflict_gap, lane_end_distance
+        self.env = None
+
+    def bind(self, env) -> None:
+        if getattr(env, "dynamics_name", "") != "frenet_bicycle":
+            raise ValueError(f"policy 'rules' drives the MetaDrive suite, not {env.name}")
+        self.env = env
+
+    def select_skills(self, obs, available):
+        a = self.env._np
+        x, y, mask = a["x"], a["others"], a["others_mask"]
+        p, d, psi, v = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
+        width = np.maximum(a["lane"][..., 2], 1.0)
+        dp, dd = y[..., 0] - p[..., None], y[..., 1] - d[..., None]
+        gap = dp - y[..., 4]
+        p_dot = (v * np.cos(psi))[..., None]
+        same_lane = mask & (dp > 0) & (np.abs(dd) < y[..., 5] + 0.3)
+        closing = np.maximum(p_dot - y[..., 2], 1e-3)
+        near = same_lane & ((gap < self.gap_time * v[..., None] + self.gap_min) | (gap / closing < self.ttc))
+        junction = ~a["marked"].any(-1)
+        crossing = mask & (dp > 0) & (gap < self.conflict_gap) & (np.abs(y[..., 3]) > 1.0) & junction[..., None]
+        must_yield = (near | crossing).any(-1)
+        limit = np.minimum(a["speed_limit"], self.v_cruise)
+        skill = np.where(v < limit - 1.0, self.ACCELERATE, self.CRUISE)
+        # out of a lane whose path ends, towards the side that goes on (index 0 is the leftmost lane)
+        side = a["lane_escape"]
+        ending = (a["lane_end"] < self.lane_end_distance) & (side != 0)
+        toward = -side[..., None] * dd  # lateral offset towards the escape side (d is left-positive)
+        beside = (mask & (np.abs(dp) < y[..., 4] + 3.0) & (toward > 0.5 * width[..., None])
+                  & (toward < 1.5 * width[..., None])).any(-1)
+        skill = np.where(ending & ~beside, np.where(side < 0, self.LEFT, self.RIGHT), skill)
+        skill = np.where(must_yield, self.YIELD, skill)
+        skill = torch.from_numpy(skill).to(available.device)
+        ok = available.gather(-1, skill.unsqueeze(-1)).squeeze(-1)
+        fallback = torch.where(available[..., self.ACCELERATE], self.ACCELERATE, self.CRUISE)
+        return torch.where(ok, skill, fallback)
+
+
+class MetaDriveIDMPolicy(UniformSkillPolicy):
+    """MetaDrive's own ``IDMPolicy`` drives every vehicle (``agent_policy=IDMPolicy``): no
+    skills and no CBF act (the layer's controls are computed, so its diagnostics are
+    measured, and ignored). The rule-based reference of MetaDrive, reported with our metrics."""
+
+    name = "metadrive-idm"
+    suites = ("metadrive",)
+    env_args = {"driver": "idm"}
+
+    def bind(self, env) -> None:
+        """Nothing to read: MetaDrive's IDM sees the simulator itself."""
+
+
+POLICIES = {"uniform": UniformSkillPolicy, "rules": RuleBasedDrivingPolicy, "metadrive-idm": MetaDriveIDMPolicy}

@@ -8,7 +8,9 @@ from .barriers import (
     corridor,
     frenet_agent_distance,
     frenet_ellipse_distance,
+    frenet_heading_limit,
     halfspace,
+    speed_limit,
 )
 from .class_k import CLASS_K, get_class_k
 from .clf import CLF, lateral_heading_tracking, state_tracking, velocity_vector_tracking_bicycle
@@ -21,6 +23,6 @@ __all__ = [
     "CLASS_K", "CLF", "Barrier", "ControlAffineDynamics", "DoubleIntegrator", "FrenetBicycle",
     "QPParameterSpec", "SafetyInfo", "SafetyInputs", "SafetyLayer", "UnicycleBicycle",
     "agent_distance", "bicycle_agent_distance", "circle_obstacle", "corridor", "frenet_agent_distance",
-    "frenet_ellipse_distance", "get_class_k", "halfspace", "lateral_heading_tracking", "nearest_neighbors",
-    "state_tracking", "velocity_vector_tracking_bicycle",
+    "frenet_ellipse_distance", "frenet_heading_limit", "get_class_k", "halfspace", "lateral_heading_tracking",
+    "nearest_neighbors", "speed_limit", "state_tracking", "velocity_vector_tracking_bicycle",
 ]

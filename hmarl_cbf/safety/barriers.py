@@ -60,6 +60,9 @@ class Barrier:
         as_bounds: every row of the family involves a single control (e.g. a wall under the
             double integrator), so it is folded into that control's bounds instead of adding
             QP rows; the CBF relaxation of infeasible QPs still relaxes it.
+        relaxable: whether the CBF relaxation of an infeasible QP may soften this family's
+            rows (``False``: they stay hard there too — a road edge that must not be traded for
+            a neighbour's clearance; if the hard rows alone admit no control, the fallback acts).
         fuse_key: families with the same key (and adjacent in the layer's list) compute the
             same rows from the same kind of objects, so the layer evaluates them in one call
             on their concatenated objects, each slot with its own family's gains (fewer tensor
@@ -82,6 +85,7 @@ class Barrier:
     as_bounds: bool = False
     learned_orders: tuple[int, ...] | None = None
     learn_shape: bool = True
+    relaxable: bool = True
     fuse_key: tuple | None = None
 
     def __post_init__(self):
@@ -517,3 +521,87 @@ def corridor(name: str, index: int = 1, lower: float | None = None, upper: float
         return rows
 
     return Barrier(name, fn, relative_degree, False, 2, None, analytic=analytic, compiled=compiled, **kw)
+
+
+def speed_limit(name: str, index: int = 3, **kw) -> Barrier:
+    """Keep a speed coordinate under a per-agent limit: ``b = v_lim − x_k`` with ``v_lim`` read
+    from the family's context ``y = [v_lim]`` (held constant over the step; ``+inf``: no limit).
+
+    Relative degree 1 wherever ``ẋ_k`` is one control times a constant (the Frenet bicycle's
+    ``v̇ = a``): the row is ``g_k u ≤ f_k-term + α b``, one control only, so it is folded into
+    that control's bounds (``as_bounds``). The driving suite uses it for the speed that the
+    route's curves and an ending lane allow within braking distance (:mod:`hmarl_cbf.envs.metadrive.route`).
+    """
+
+    def fn(x, y, shape):
+        return (y[..., 0] - x[..., index]).unsqueeze(-1)
+
+    class_k = kw.get("class_k", "linear")
+
+    def analytic(x, y, shape, dyn, gains):
+        if not _is_frenet(dyn) or index != 3 or class_k != "linear":
+            return None
+        b = fn(x, y, shape)  # ḃ = −a: the row −ḃ ≤ α b reads a ≤ α b
+        G = torch.zeros(*b.shape, 2, dtype=x.dtype, device=x.device)
+        G[..., 1] = 1.0
+        return G, gains[..., 0] * b, b
+
+    def compiled(dyn):
+        if not _is_frenet(dyn) or index != 3 or class_k != "linear":
+            return None
+
+        def rows(x, y, shape, gains, mask):
+            A = x.shape[0]
+            b = (y[:, 0] - x[:, index])[:, None]
+            G = np.zeros((A, 1, 2))
+            G[:, 0, 1] = 1.0
+            h = gains[:, :, 0] * b
+            G[~mask] = 0.0
+            h, b = np.where(mask, h, np.inf), np.where(mask, b, np.inf)
+            return G, h, b
+        return rows
+
+    kw.setdefault("learned_orders", ())
+    kw.setdefault("as_bounds", True)
+    return Barrier(name, fn, 1, False, 1, None, analytic=analytic, compiled=compiled, **kw)
+
+
+def frenet_heading_limit(name: str, limit: float, **kw) -> Barrier:
+    """Keep the Frenet bicycle's heading relative to its lane within ``±limit`` [rad]:
+    ``b = [limit − ψ, ψ + limit]``, relative degree 1 through the steering
+    (``ψ̇ = v ω / L − κ ṗ``), so each row involves ``ω`` only and is folded into its bounds.
+
+    With it, the body's extent across the lane, ``½ (W cos ψ + L |sin ψ|)``, never exceeds its
+    value at ``limit`` (it grows with ``|ψ|`` while ``tan |ψ| < L / W``), so a road corridor on
+    ``d`` that keeps that much room to each edge keeps the whole body on the road — without a
+    bound that moves with the state (see :meth:`MetaDriveEnv.make_safety_layer
+    <hmarl_cbf.envs.metadrive.env.MetaDriveEnv.make_safety_layer>`).
+    """
+    if limit <= 0:
+        raise ValueError(f"barrier {name!r}: limit must be > 0, got {limit}")
+
+    def fn(x, y, shape):
+        return torch.stack([limit - x[..., 2], x[..., 2] + limit], -1)
+
+    class_k = kw.get("class_k", "linear")
+
+    def analytic(x, y, shape, dyn, gains):
+        if not _is_frenet(dyn) or class_k != "linear":
+            return None
+        b = fn(x, y, shape)
+        v, kappa = x[..., 3], x[..., 4]
+        p_dot, _ = _frenet_rates(x, dyn)
+        sign = x.new_tensor([1.0, -1.0])  # upper: ψ̇ ≤ α b; lower: −ψ̇ ≤ α b
+        G = torch.zeros(*b.shape, 2, dtype=x.dtype, device=x.device)
+        G[..., 0] = sign * (v / dyn.wheelbase).unsqueeze(-1)
+        return G, gains[..., 0] * b + sign * (kappa * p_dot).unsqueeze(-1), b
+
+    def compiled(dyn):
+        if not _is_frenet(dyn) or class_k != "linear":
+            return None
+        wheelbase = float(dyn.wheelbase)
+        return lambda x, y, shape, gains, mask: kernels.frenet_heading_rows(x, gains, mask, limit, wheelbase)
+
+    kw.setdefault("learned_orders", ())
+    kw.setdefault("as_bounds", True)
+    return Barrier(name, fn, 1, False, 2, None, analytic=analytic, compiled=compiled, **kw)

@@ -103,6 +103,26 @@ def frenet_corridor_rows(x, bounds, gains, mask, wheelbase):
     return G, h, b
 
 
+@_jit
+def frenet_heading_rows(x, gains, mask, limit, wheelbase):
+    """Rows of :func:`~.barriers.frenet_heading_limit` (relative degree 1, linear class-K):
+    ``b = [limit − ψ, ψ + limit]``, ``±(v/L) ω ≤ α b ± κ ṗ``."""
+    A, K = mask.shape
+    G, h, b = _empty_rows(A, K)
+    for a in range(A):
+        d, psi, v, kappa = x[a, 1], x[a, 2], x[a, 3], x[a, 4]
+        p_dot = v * math.cos(psi) / (1.0 - d * kappa)
+        for k in range(2):
+            if not mask[a, k]:
+                continue
+            sign = 1.0 if k == 0 else -1.0
+            bk = limit - psi if k == 0 else psi + limit
+            G[a, k, 0] = sign * v / wheelbase
+            h[a, k] = gains[a, k, 0] * bk + sign * kappa * p_dot
+            b[a, k] = bk
+    return G, h, b
+
+
 # ---------------------------------------------------------------- CLFs
 @_jit
 def state_tracking_grad(x, target, idx):

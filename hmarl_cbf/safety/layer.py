@@ -158,6 +158,7 @@ class SafetyLayer(torch.nn.Module):
         super().__init__()
         self.warm_start, self._last, self._plans = warm_start, {}, {}
         self._slices, self._default_bounds = None, None
+        self._row_relax = {False: np.zeros(0, np.bool_), True: np.zeros(0, np.bool_)}
         if eliminate_slacks and dynamics.control_dim != 2:
             raise ValueError(f"eliminate_slacks needs two controls (two-variable QPs), {type(dynamics).__name__} "
                              f"has {dynamics.control_dim}; use eliminate_slacks=False")
@@ -189,7 +190,7 @@ class SafetyLayer(torch.nn.Module):
         ``as_bounds`` flag equals ``as_bounds``. Masked slots get ``G = 0, h = +inf``."""
         x, dyn = inputs.x, self.dynamics
         B, N, nx = x.shape
-        Gs, hs, values = [], [], {}
+        Gs, hs, values, relax = [], [], {}, []
         for group in self._groups:
             bar = group[0]
             if bar.as_bounds != as_bounds:
@@ -229,8 +230,10 @@ class SafetyLayer(torch.nn.Module):
                 h = bar.share * h
             Gs.append(torch.where(mask.unsqueeze(-1), G, torch.zeros_like(G)))
             hs.append(torch.where(mask, h, torch.full_like(h, torch.inf)))
+            relax.extend([bar.relaxable] * G.shape[2])
             b = torch.where(mask, b.detach(), torch.full_like(b, torch.inf))
             values.update(zip((m.name for m in group), b.split(Ks, 2) if len(group) > 1 else [b], strict=True))
+        self._row_relax[as_bounds] = np.array(relax, np.bool_)  # the relaxation's rows, in this order
         if not Gs:
             return x.new_zeros(B, N, 0, dyn.control_dim), x.new_zeros(B, N, 0), values
         return torch.cat(Gs, dim=2), torch.cat(hs, dim=2), values
@@ -476,13 +479,14 @@ class SafetyLayer(torch.nn.Module):
                 h = bar.share * h
             if bar.as_bounds:
                 self._check_bound_rows(G)
-            blocks.append((bar.as_bounds, G, h))
+            blocks.append((bar.as_bounds, G, h, bar.relaxable))
             k0 = 0
             for m, k in zip(group, Ks, strict=True):
                 values[m.name] = b[:, k0:k0 + k]
                 k0 += k
         blocks = [blk for flag in (False, True) for blk in blocks if blk[0] == flag]  # the torch path's order
-        M = nc + sum(G.shape[1] for _, G, _ in blocks)
+        M = nc + sum(G.shape[1] for _, G, _, _ in blocks)
+        relax = np.concatenate([np.zeros(nc, np.bool_)] + [np.full(G.shape[1], soft) for _, G, _, soft in blocks])
         G_all, h_all = np.zeros((A, M, n)), np.empty((A, M))
         H, F = np.zeros((A, n, n)), np.zeros((A, n))
         for i in range(nu):
@@ -499,13 +503,13 @@ class SafetyLayer(torch.nn.Module):
                 G_all[:, j, nu + j] = -1.0
                 H[:, nu + j, nu + j] = pn[f"clf/{clf.name}/slack"][:, 0]
         row = nc
-        for _, G, h in blocks:
+        for _, G, h, _ in blocks:
             G_all[:, row:row + G.shape[1], :nu], h_all[:, row:row + G.shape[1]] = G, h
             row += G.shape[1]
         lb, ub = np.full((A, n), -np.inf), np.full((A, n), np.inf)
         lb[:, :nu], ub[:, :nu] = self._bounds_np(inputs, A)
         start = time.perf_counter()
-        z, status, relaxed, fallback, sigma = self._solve_relaxable(x, H, F, G_all, h_all, lb, ub, nc)
+        z, status, relaxed, fallback, sigma = self._solve_relaxable(x, H, F, G_all, h_all, lb, ub, relax)
         solve_ms = (time.perf_counter() - start) * 1000.0
         b_all = [v for v in values.values() if v.shape[1]]
         min_b = np.concatenate(b_all, 1).min(1) if b_all else np.full(A, np.inf)
@@ -559,17 +563,18 @@ class SafetyLayer(torch.nn.Module):
         self._check_bound_rows(Gb)  # the same configuration error as on the folding path
         G, h = torch.cat([clf_G, pad(Gc), pad(Gb)], 2), torch.cat([clf_h, hc, hb], 2)
         arrays = [_flat_np(t, A) for t in (x, H, F, G, h, lb, ub)]
-        z, status, relaxed, fallback, sigma = self._solve_relaxable(*arrays, clf_G.shape[2])
+        relax = np.concatenate([np.zeros(clf_G.shape[2], np.bool_), self._row_relax[False], self._row_relax[True]])
+        z, status, relaxed, fallback, sigma = self._solve_relaxable(*arrays, relax)
         return (torch.from_numpy(z).to(x.dtype), torch.from_numpy(status), torch.from_numpy(relaxed),
                 torch.from_numpy(fallback), torch.from_numpy(sigma).to(x.dtype))
 
-    def _solve_relaxable(self, x, H, F, G, h, lb, ub, nc: int):
-        """The compiled solve of both rollout paths (flat float64 numpy; CLF rows first): the
-        joint QP, the CBF-relaxed QP where it fails (:func:`~hmarl_cbf.qp.active_set.solve_relaxable`),
-        the fallback control where neither solves. Returns numpy ``z, status, relaxed, fallback, σ``."""
+    def _solve_relaxable(self, x, H, F, G, h, lb, ub, relax: np.ndarray):
+        """The compiled solve of both rollout paths (flat float64 numpy): the joint QP, the
+        CBF-relaxed QP where it fails (:func:`~hmarl_cbf.qp.active_set.solve_relaxable`; ``relax
+        [M]`` flags the rows it softens: the relaxable families', never the CLF rows, which have
+        slacks of their own), the fallback control where neither solves. Returns numpy ``z,
+        status, relaxed, fallback, σ``."""
         nu = self.dynamics.control_dim
-        relax = np.ones(G.shape[1], np.bool_)
-        relax[:nc] = False  # CLF rows have slacks of their own
         z, status, relaxed, sigma = active_set.solve_relaxable(H, F, G, h, lb, ub, relax, self.relax_weight)
         fallback = (status != QPStatus.OPTIMAL) & ~relaxed
         if fallback.any():
@@ -584,7 +589,7 @@ class SafetyLayer(torch.nn.Module):
         :func:`~hmarl_cbf.qp.solve_qp` (or with eliminated slacks), then the CBF-relaxed QP for the
         agents it leaves unsolved. Returns flat ``z, status, relaxed, fallback, relaxation``."""
         B, N, _ = x.shape
-        nc, nu, Mc, Mb = clf_G.shape[2], self.dynamics.control_dim, Gc.shape[2], Gb.shape[2]
+        nc, nu = clf_G.shape[2], self.dynamics.control_dim
         n = nu + nc
         lb_t, ub_t, crossed = self.fold_into_bounds(lb[..., :nu], ub[..., :nu], Gb, hb)
         # agents with empty folded bounds are solved with the plain bounds, then relaxed below
@@ -613,10 +618,11 @@ class SafetyLayer(torch.nn.Module):
         relaxation = x.new_zeros(B * N)
         if unsolved.any():
             idx = unsolved.nonzero().squeeze(-1)
-            # every CBF row (folded ones included) relaxed by one shared slack σ ≥ 0
+            # every relaxable CBF row (folded ones included) relaxed by one shared slack σ ≥ 0
             G_all = torch.cat([clf_G, pad(Gc), pad(Gb)], dim=2)
             h_all = torch.cat([clf_h, hc, hb], dim=2)
-            col = torch.cat([x.new_zeros(nc), x.new_full((Mc + Mb,), -1.0)]).expand(idx.numel(), -1)
+            soft = torch.from_numpy(np.concatenate([self._row_relax[False], self._row_relax[True]])).to(x.device)
+            col = torch.cat([x.new_zeros(nc), -soft.to(x.dtype)]).expand(idx.numel(), -1)
             Gr = torch.cat([flat(G_all)[idx], col.unsqueeze(-1)], -1)
             Hr = torch.nn.functional.pad(flat(H)[idx], (0, 1, 0, 1))
             Hr[:, -1, -1] = self.relax_weight

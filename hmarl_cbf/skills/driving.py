@@ -5,15 +5,19 @@ speed [m/s] (velocity CLF, eq. ``vclf``), the index of the lane to drive in (its
 heading CLF's lateral target, eq. ``vpsi``) and, for cruising, the odometer reading [m] at
 which it ends. With ``v₀`` the speed and ``ℓ₀`` the lane at initiation:
 
-- cruise:      ``v_des = v₀`` (keep the speed), lane ``ℓ₀``, ends after ``cruise_distance`` m
-  (the paper writes ``v_des = 0`` for a *change* of zero: it keeps the speed);
-- accelerate:  ``v_des = min(v₀ + Δv, v_max)``, ends when ``v ≥ v_des − tol``;
-- yield:       ``v_des = max(v₀ − Δv, 0)``, ends when ``v ≤ v_des + tol``;
-- left / right lane change: lane ``ℓ₀ ∓ 1`` (lane 0 is the leftmost), ``v_des = v₀``; ends
-  when the vehicle is in the target lane within ``lane_tolerance`` of its centre; only
+- cruise:      ``v_des = max(v₀, v_min)`` (keep the speed, or drive off at ``v_min`` from
+  rest), lane ``ℓ₀``, ends after ``cruise_distance`` m (the paper writes ``v_des = 0`` for a
+  *change* of zero: it keeps the speed);
+- accelerate:  ``v_des = min(max(v₀, v_min) + Δv, v_max)``, ends when ``v ≥ v_des − tol``;
+- yield:       ``v_des = max(v₀ − Δv, 0)``, ends when ``v ≤ v_des + tol`` (only available
+  above ``tol``: it slows down, it never holds a vehicle at rest);
+- left / right lane change: lane ``ℓ₀ ∓ 1`` (lane 0 is the leftmost), ``v_des = max(v₀, v_min)``;
+  ends when the vehicle is in the target lane within ``lane_tolerance`` of its centre; only
   available when that lane exists, and not inside junctions (the mask).
 
-Every skill also ends after ``t_max`` steps, and when the slot's vehicle changes (respawn).
+No skill keeps a vehicle at rest: whether it waits (behind a vehicle, before a curve or the
+end of its lane) is the barriers' decision, which the QP takes every step. Every skill also
+ends after ``t_max`` steps, and when the slot's vehicle changes (respawn).
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ class DrivingSkillConfig:
     Attributes:
         delta_v: speed change ``dv`` of accelerate / yield.
         v_max: speed cap of accelerate (MetaDrive's vehicles top out at 80 km/h ≈ 22 m/s).
+        v_min: the least speed of cruise and the lane changes (drive off from rest).
         cruise_distance: distance a cruise lasts.
         tolerance: speed tolerance of the termination sets.
         lane_tolerance: lateral tolerance of a finished lane change.
@@ -40,6 +45,7 @@ class DrivingSkillConfig:
 
     delta_v: float = 3.0
     v_max: float = 16.0
+    v_min: float = 5.0
     cruise_distance: float = 15.0
     tolerance: float = 0.5
     lane_tolerance: float = 0.5
@@ -56,10 +62,13 @@ def driving_skills(config: DrivingSkillConfig | None = None) -> SkillSet:
             return torch.stack([v_des(v).clamp(0.0, c.v_max), lane + lane_shift, odo + distance], -1)
         return fn
 
-    keep = target(lambda v: v.clamp(min=0.0), 0.0, c.cruise_distance)
-    faster = target(lambda v: v.clamp(min=0.0) + c.delta_v, 0.0, 0.0)
+    def moving(v):
+        return v.clamp(min=c.v_min)
+
+    keep = target(moving, 0.0, c.cruise_distance)
+    faster = target(lambda v: moving(v) + c.delta_v, 0.0, 0.0)
     slower = target(lambda v: v - c.delta_v, 0.0, 0.0)
-    left, right = target(lambda v: v.clamp(min=0.0), -1.0, 0.0), target(lambda v: v.clamp(min=0.0), 1.0, 0.0)
+    left, right = target(moving, -1.0, 0.0), target(moving, 1.0, 0.0)
 
     def lane_reached(env, tgt):
         in_lane = env.lane_index().to(env.dtype) == tgt[..., 1]

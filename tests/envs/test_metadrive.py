@@ -58,13 +58,16 @@ def _uniform_steps(env, steps: int, seed: int = 0):
 
 @pytest.mark.parametrize("name", METADRIVE_ENVS)
 def test_every_scenario_runs_a_short_episode_with_the_safety_layer(name):
+    from hmarl_cbf.envs.metadrive.observation import features_dim
+
     env = make_env(name, processes=False, n_agents=6, max_steps=40)
     try:
-        assert env.obs_dim == {"metadrive-tollgate": 156, "metadrive-bottleneck": 96}.get(name, 91)
-        skills, infos = _uniform_steps(env, 40)
+        state_dim = 11 if name == "metadrive-tollgate" else 19  # MetaDrive's ego (+ navigation), lidar off
+        assert env.obs_dim == features_dim(state_dim, env.cfg.max_neighbors, env.cfg.max_obstacles)
+        skills, infos = _uniform_steps(env, 2 * 40 + 30)  # no respawn after 40, each vehicle ≤ 40 steps
         res = infos[-1][0]
         assert res.obs.shape == (1, 6, env.obs_dim) and torch.isfinite(res.obs).all()
-        assert bool(res.done.all())  # the horizon ended the episode
+        assert bool(res.done.all())  # every vehicle finished: MetaDrive's end of the episode
         assert env.states.shape == (1, 6, 5)
         x = env.states[env.alive]
         assert (x[:, 3] > -1).all() and (x[:, 1].abs() < 20).all()  # sane speeds / lateral offsets
@@ -84,9 +87,8 @@ def test_slots_follow_vehicles_across_respawns():
             before = list(w.vehicle_in)
             out = w.step(full)
             for rec in out["finished"]:
-                if not rec["still_driving"]:
-                    assert before[rec["slot"]] is not None  # the slot held that vehicle
-                    finished_ids += 1
+                assert before[rec["slot"]] is not None  # the slot held that vehicle
+                finished_ids += 1
             now = list(w.vehicle_in)
             for s in range(10):
                 changed = now[s] is not None and now[s] != before[s]
@@ -227,7 +229,7 @@ def test_driving_skills_terminate_on_their_sets():
         target = skills.target[..., 0].clone()
         done_any = torch.zeros_like(lane, dtype=torch.bool)
         with torch.no_grad():
-            for _ in range(skills.t_max):
+            for _ in range(3 * skills.t_max):  # from rest accelerate aims at v_min + dv
                 u, _ = layer(env.safety_inputs(skills.clf_targets()), phi)
                 env.step(u)
                 ended = skills.advance(env)
@@ -244,7 +246,7 @@ def test_driving_skills_terminate_on_their_sets():
 def test_driving_rates_match_hand_counts():
     def rec(flags, length, energy):
         return {"flags": [f in flags for f in DONE_FLAGS], "episode_length": length, "episode_energy": energy,
-                "slot": 0, "still_driving": False}
+                "slot": 0}
 
     records = [rec({"arrive_dest"}, 100, 2.0), rec({"arrive_dest"}, 300, 4.0), rec({"crash_vehicle"}, 50, 1.0),
                rec({"out_of_road"}, 150, 1.0), rec(set(), 400, 2.0)]

@@ -11,15 +11,21 @@ by :class:`~.action_map.ActionMap`.
 The workers are started with ``multiprocessing``'s ``spawn`` method: a script that builds a
 MetaDrive env must guard its top level with ``if __name__ == "__main__":``.
 
-Safety (paper eqs. ``road_boundary``, ``CBF_Constraint``): an elliptic distance barrier to
-every vehicle within ``sensing_radius`` (relative degree 1 through the speed-dependent
-longitudinal radius), the same to tollgate booths, and the road boundary ``d_lo ≤ d ≤ d_hi``
-(drivable road edges, HOCBF of relative degree 2). CLFs: speed (eq. ``vclf``) and heading
-towards the target lane's centre (eq. ``vpsi``).
+Episodes end as MetaDrive's MARL envs end them (see :mod:`.worker`): no respawn after
+``max_steps`` (MetaDrive's ``horizon``), then the episode runs until every vehicle has finished;
+``episode_limit`` bounds a rollout's loop (MetaDrive's own hard end, ``5 × horizon``).
+
+Safety (paper eqs. ``road_boundary``, ``CBF_Constraint``): a super-elliptic distance HOCBF to
+every vehicle within ``sensing_radius`` (its longitudinal radius grows with the ego speed),
+the same to tollgate booths, the road boundary ``d_lo ≤ d ≤ d_hi`` (drivable road edges,
+HOCBF of relative degree 2), and the route's speed limit ``v ≤ v_lim`` (curves ahead and the
+end of an ending lane within braking distance, :mod:`.route`; relative degree 1). CLFs: speed
+(eq. ``vclf``) and heading towards the target lane's centre (eq. ``vpsi``).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -32,18 +38,27 @@ from ...safety import (
     SafetyLayer,
     corridor,
     frenet_ellipse_distance,
+    frenet_heading_limit,
     lateral_heading_tracking,
+    speed_limit,
     state_tracking,
 )
 from ..base import BatchedMultiAgentEnv, EnvArgumentError, StepResult, build_config
 from .action_map import ActionMap
+from .observation import OBSERVATIONS
 from .scenarios import SCENARIOS
 from .worker import VEHICLE_LENGTH, VEHICLE_WIDTH
 
 #: The true clearances every rollout measures (barrier families of the driving suite).
 CLEARANCES = ("vehicles", "obstacles", "road")
 #: Heading CLF: desired heading ``ψ_max tanh(k (d_T − d) / ψ_max)`` (gain ``k`` [rad/m], ``ψ_max`` [rad]).
-HEADING_GAIN, HEADING_MAX = 0.3, 0.35
+HEADING_GAIN, HEADING_MAX = 0.3, 0.2
+
+
+def body_extent(heading: float) -> float:
+    """Half the vehicle body's extent across its lane at relative heading ``heading`` [m]:
+    ``½ (W cos ψ + L |sin ψ|)`` (increasing in ``|ψ|`` up to ``atan(L / W)`` ≈ 68°)."""
+    return 0.5 * (VEHICLE_WIDTH * abs(math.cos(heading)) + VEHICLE_LENGTH * abs(math.sin(heading)))
 
 
 @dataclass
@@ -54,7 +69,15 @@ class MetaDriveEnvConfig:
         n_agents: agent slots per env, MetaDrive's ``num_agents`` (default: the paper's count).
         lane_width: lane width [m] (MetaDrive's ``map_config.lane_width``; the paper's
             generalization study varies it).
-        max_steps: env steps of an episode (0.1 s each), MetaDrive's ``horizon``.
+        max_steps: MetaDrive's ``horizon`` [env steps of 0.1 s]: no vehicle respawns after it,
+            and each vehicle's own step limit (a timeout); the episode goes on until every
+            vehicle has finished.
+        observation: ``"features"`` (our Frenet features over MetaDrive's ego and navigation
+            state, MetaDrive's lidar off: about twice the env steps per second) or ``"lidar"``
+            (MetaDrive's ``LidarStateObservation``, as CoPO's baselines use).
+        driver: ``"qp"`` (the safety layer's controls drive) or ``"idm"`` (MetaDrive's
+            ``IDMPolicy`` drives every vehicle and the controls are ignored: the rule-based
+            reference, ``--policy metadrive-idm``).
         processes: run each env in its own worker process (``False``: in this process; needs
             ``num_envs = 1``, and only one such env may exist per process — MetaDrive's engine
             is a singleton).
@@ -63,7 +86,12 @@ class MetaDriveEnvConfig:
         headway: time headway ``τ`` [s] of the speed-dependent safety radius.
         longitudinal_margin, lateral_margin: extra clearance of the vehicle barrier [m].
         road_margin: extra clearance of the body to the road edges [m].
+        heading_limit: the most the heading may differ from the lane's [rad] (a barrier); the
+            road corridor keeps room for the body's extent at this heading.
         cbf_gain: class-K gain of the vehicle/booth barriers; ``road_gain`` of the road's HOCBF.
+        lateral_accel: the lateral acceleration the route's speed limit allows in curves [m/s²].
+        route_brake: the deceleration it plans before curves and lane ends [m/s²].
+        speed_gain: class-K gain of the speed-limit barrier [1/s].
         torch_threads: torch threads of this (the main) process while the env exists; the
             workers use the other cores, and the per-step tensors are tiny (``0``: leave as is).
         metadrive: extra MetaDrive config entries (advanced; passed through unchecked; 3D
@@ -73,6 +101,8 @@ class MetaDriveEnvConfig:
     n_agents: int = 0
     lane_width: float = 3.5
     max_steps: int = 1000
+    observation: str = "features"
+    driver: str = "qp"
     processes: bool = True
     sensing_radius: float = 30.0
     max_neighbors: int = 6
@@ -80,9 +110,13 @@ class MetaDriveEnvConfig:
     headway: float = 0.6
     longitudinal_margin: float = 0.5
     lateral_margin: float = 0.3
-    road_margin: float = 0.4
+    road_margin: float = 0.15
+    heading_limit: float = 0.25
     cbf_gain: float = 2.0
     road_gain: float = 2.0
+    lateral_accel: float = 2.5
+    route_brake: float = 3.0
+    speed_gain: float = 2.0
     torch_threads: int = 1
     metadrive: dict[str, Any] = field(default_factory=dict)
 
@@ -93,6 +127,15 @@ class MetaDriveEnvConfig:
             raise EnvArgumentError(f"lane_width must be in [2, 6] m, got {self.lane_width}")
         if self.max_steps < 1:
             raise EnvArgumentError(f"max_steps must be >= 1, got {self.max_steps}")
+        if self.observation not in OBSERVATIONS:
+            raise EnvArgumentError(f"unknown observation {self.observation!r}; choose one of {', '.join(OBSERVATIONS)}")
+        if self.driver not in ("qp", "idm"):
+            raise EnvArgumentError(f"unknown driver {self.driver!r}; choose qp or idm")
+        if not HEADING_MAX < self.heading_limit < 1.0:
+            raise EnvArgumentError(f"heading_limit must be in ({HEADING_MAX}, 1) rad (above the heading CLF's "
+                                   f"{HEADING_MAX}), got {self.heading_limit}")
+        if self.lateral_accel <= 0 or self.route_brake <= 0:
+            raise EnvArgumentError("lateral_accel and route_brake must be > 0 m/s²")
         if self.max_neighbors < 1:
             raise EnvArgumentError(f"max_neighbors must be >= 1, got {self.max_neighbors}")
 
@@ -118,7 +161,8 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         worker_kwargs = dict(scenario=self.scenario, n_slots=self.n_agents, metadrive_config=md,
                              sensing_radius=c.sensing_radius, max_neighbors=c.max_neighbors,
                              max_obstacles=c.max_obstacles, horizon=c.max_steps,
-                             action_map=vars(self.action_map))
+                             action_map=vars(self.action_map), observation=c.observation,
+                             lateral_accel=c.lateral_accel, brake=c.route_brake, driver=c.driver)
         from .pool import WorkerPool
 
         if c.torch_threads > 0:
@@ -132,6 +176,10 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         self.reset(seed=seed)
         self.obs_dim = self._t["obs"].shape[-1]
         self.global_state_dim = 6 * self.n_agents
+
+    @property
+    def episode_limit(self) -> int:
+        return 5 * self.max_steps + 1  # MetaDrive force-ends an episode past 5 × horizon
 
     # ------------------------------------------------------------------ episode control
     def reset(self, seed: int | None = None, env_mask: torch.Tensor | None = None) -> torch.Tensor:
@@ -292,7 +340,10 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         barriers = [  # the features hold both bodies' extents and the headway term (see safety_inputs)
             frenet_ellipse_distance("vehicles", c.longitudinal_margin, c.lateral_margin, alpha_default=c.cbf_gain),
             frenet_ellipse_distance("obstacles", c.longitudinal_margin, c.lateral_margin, alpha_default=c.cbf_gain),
-            corridor("road", index=1, alpha_default=c.road_gain, learned_orders=(1,)),
+            # the road and the route's speed limit stay hard when an infeasible QP is relaxed
+            corridor("road", index=1, alpha_default=c.road_gain, learned_orders=(1,), relaxable=False),
+            speed_limit("speed_limit", alpha_default=c.speed_gain, relaxable=False),
+            frenet_heading_limit("heading_limit", c.heading_limit, alpha_default=c.road_gain, relaxable=False),
         ]
         clfs = [state_tracking("speed", (3,), rate_default=3.0, slack_weight_default=8.0),
                 lateral_heading_tracking("heading", HEADING_GAIN, HEADING_MAX, rate_default=2.0,
@@ -328,8 +379,9 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         arrays (a few dozen tiny operations: numpy's per-call cost is a fraction of torch's)."""
         a, c = self._np, self.cfg
         alive, speed, float_type = a["alive"], a["speed"], a["x"].dtype
-        psi = a["x"][..., 2]  # the body's extent across the lane at the current heading
-        body = 0.5 * (VEHICLE_WIDTH * np.abs(np.cos(psi)) + VEHICLE_LENGTH * np.abs(np.sin(psi))) + c.road_margin
+        psi = a["x"][..., 2]
+        # the body's extent across the lane at the heading limit (the heading barrier keeps |ψ| below it)
+        body = np.full_like(psi, body_extent(c.heading_limit) + c.road_margin)
         edges = np.stack([a["edges"][..., 0] + body, a["edges"][..., 1] - body], -1)
         bounded = np.isfinite(edges) & alive[..., None]
         edges = np.where(bounded, edges, 0.0).astype(float_type)
@@ -341,8 +393,12 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
             return y
 
         others = {"vehicles": with_radius(a["others"]), "obstacles": with_radius(a["obstacles"])}
+        limit = a["speed_limit"][..., None]
+        limited = np.isfinite(limit) & alive[..., None]
+        limit_ctx = np.where(limited, limit, 0.0).astype(float_type)
         masks = {"vehicles": a["others_mask"] & alive[..., None], "obstacles": a["obstacles_mask"] & alive[..., None],
-                 "road": np.ascontiguousarray(bounded[..., ::-1])}  # corridor rows are (upper, lower)
+                 "road": np.ascontiguousarray(bounded[..., ::-1]),  # corridor rows are (upper, lower)
+                 "speed_limit": limited}
         if targets and "drive" in targets:
             drive = targets["drive"].detach().cpu().numpy()
             clf_targets = {"speed": drive[..., :1], "heading": self._lateral_offset(drive[..., 1])[..., None]}
@@ -351,7 +407,8 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         lb, ub = self._control_bounds_np()
         t = lambda v: torch.from_numpy(np.ascontiguousarray(v)).to(self.device)  # noqa: E731
         return SafetyInputs(self.states, {k: t(v) for k, v in others.items()}, {k: t(v) for k, v in masks.items()},
-                            context={"road": t(edges)}, targets={k: t(v) for k, v in clf_targets.items()},
+                            context={"road": t(edges), "speed_limit": t(limit_ctx)},
+                            targets={k: t(v) for k, v in clf_targets.items()},
                             u_lb=t(lb), u_ub=t(ub))
 
 

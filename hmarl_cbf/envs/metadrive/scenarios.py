@@ -1,8 +1,10 @@
 """The driving scenarios: MetaDrive's multi-agent envs (and our merging env) by name.
 
-Every scenario class is a MetaDrive ``MultiAgentMetaDrive`` subclass with one change
-(:class:`SeededRespawn`): respawn places are drawn from a generator we seed, so that an
-episode is reproducible from its seed (MetaDrive draws them from fresh OS entropy).
+Every scenario class is a MetaDrive ``MultiAgentMetaDrive`` subclass with two additions that
+change nothing of MetaDrive's behaviour: respawn places are drawn from a generator we seed,
+so that an episode is reproducible from its seed (:class:`SeededRespawn`; MetaDrive draws
+them from fresh OS entropy), and the state of every vehicle at its termination is kept for
+the failure taxonomy (:class:`EndStates`).
 MetaDrive is imported lazily: the module can be imported without it.
 """
 
@@ -61,6 +63,24 @@ class SeededRespawn:
         self._hmarl_rng = np.random.default_rng(seed)
 
 
+class EndStates:
+    """Mixin: keeps, for every vehicle whose done test fires, what MetaDrive saw at that moment
+    (``end_states[vehicle_id]``): position, speed, lane index, and which of MetaDrive's
+    out-of-road tests fired (off every lane, on a continuous white / yellow line, on the
+    sidewalk). The vehicle may be recycled right after, so this is the only place to read it."""
+
+    def done_function(self, vehicle_id):
+        done, done_info = super().done_function(vehicle_id)
+        if done:
+            v = self.agents[vehicle_id]
+            self.__dict__.setdefault("end_states", {})[vehicle_id] = {
+                "position": tuple(float(c) for c in v.position), "speed": float(v.speed),
+                "lane_index": v.lane_index, "lane": v.lane,
+                "off_lane": not v.on_lane, "white_line": bool(v.on_white_continuous_line),
+                "yellow_line": bool(v.on_yellow_continuous_line), "sidewalk": bool(v.crash_sidewalk)}
+        return done, done_info
+
+
 _CLASSES: dict[str, type] = {}
 
 
@@ -69,5 +89,5 @@ def scenario_class(name: str) -> type:
     if name not in _CLASSES:
         module, cls = SCENARIOS[name].metadrive_class.split(":")
         base = getattr(importlib.import_module(module), cls)
-        _CLASSES[name] = type(f"Seeded{cls}", (SeededRespawn, base), {})
+        _CLASSES[name] = type(f"Seeded{cls}", (SeededRespawn, EndStates, base), {})
     return _CLASSES[name]

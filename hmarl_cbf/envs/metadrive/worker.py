@@ -4,12 +4,24 @@ vehicle (runs inside a worker process; numpy in, numpy out).
 MetaDrive's agents come and go: a vehicle that terminates is replaced by a new one with a
 new id. :class:`SlotWorker` gives the trainer ``n_slots`` fixed slots: a new vehicle takes
 the lowest free slot (``new[slot]`` is then true, and the slot's skill state must restart),
-``alive[slot]`` says whether the slot holds a vehicle. Every finished vehicle is reported
-once, with MetaDrive's own termination flags, ``episode_length`` and ``episode_energy``.
+``alive[slot]`` says whether the slot holds a vehicle.
+
+**Episodes end as MetaDrive ends them.** ``horizon`` is the env step after which no vehicle
+respawns; the episode then goes on until every vehicle has finished (MetaDrive's
+``__all__``), each vehicle with its own limit of ``horizon`` steps (``max_step``, a timeout).
+Once over, :meth:`SlotWorker.step` returns empty slots without stepping MetaDrive, so that the
+envs of a batch can finish at different steps.
+
+**Every vehicle is reported once**, when it finishes (``finished``): MetaDrive's termination
+flags, ``episode_length``, ``episode_energy``, ``episode_reward``, and its outcome —
+``spawned_at``, ``ended_at`` (env steps), ``result`` (``arrived | crash | out_of_road |
+timeout``), ``cause`` and ``place`` (see :func:`outcome`), ``x, y`` [m].
 
 Per step it returns (``N`` slots, ``K`` neighbours, ``O`` obstacles):
 
-- ``obs [N, obs_dim]``: MetaDrive's ``LidarStateObservation`` (zeros for empty slots);
+- ``obs [N, obs_dim]``: the observation (``observation="features"``: :mod:`.observation`'s
+  features over MetaDrive's ego and navigation state, MetaDrive's lidar off; ``"lidar"``:
+  MetaDrive's ``LidarStateObservation``); zeros for empty slots;
 - ``x [N, 5]``: Frenet state ``(p, d, ψ, v, κ)`` on the current lane (:mod:`.frenet`);
 - ``lane [N, 4]``: lane index (0 = leftmost), lanes of the road, lane width [m], road id
   (a checksum of the road's name: the same in every process, unlike ``hash``);
@@ -22,6 +34,9 @@ Per step it returns (``N`` slots, ``K`` neighbours, ``O`` obstacles):
   [N, O, 6]`` + mask: the same for tollgate booths;
 - ``clearance_*  [N]``: true clearances from the simulator's geometry [m] (``< 0`` unsafe):
   rectangle distance to the nearest vehicle / booth, margin of the body to the road edges;
+- ``speed_limit [N]`` [m/s], ``lane_end [N]`` [m], ``lane_escape [N]``: the route's speed
+  limit, the distance to the end of the path ahead (``inf``: none) and the side to change lanes
+  to out of it (``-1`` left, ``+1`` right), see :mod:`.route`;
 - ``reward``, ``done`` (the slot's vehicle terminated on this step), ``position``,
   ``heading``, ``speed``, ``odometer``, ``episode_over``, and ``timing`` (seconds inside
   MetaDrive's ``step`` and in the whole worker step, for the overhead benchmark).
@@ -37,6 +52,8 @@ import numpy as np
 
 from . import frenet
 from .action_map import ActionMap
+from .observation import OBSERVATIONS, feature_observation, features_dim
+from .route import RouteProfiles
 from .scenarios import SCENARIOS, scenario_class
 
 #: MetaDrive's per-vehicle termination flags, in the order of ``finished[...]["flags"]``.
@@ -46,6 +63,51 @@ VEHICLE_LENGTH, VEHICLE_WIDTH = 4.515, 1.852  # MetaDrive's static_default vehic
 NEAREST_CHECKED = 4
 #: How far beyond its lane edge a vehicle may go on a side without a line of its own [m].
 OPEN_SIDE_ALLOWANCE = 1.0
+#: A vehicle slower than this stands still [m/s]; a timeout after standing this long is "standing".
+STANDING_SPEED, STANDING_STEPS = 0.5, 30
+#: A standing vehicle ahead within this gap (and this far across) blocks the ego [m].
+BLOCKING_GAP, BLOCKING_LATERAL = 8.0, 1.5
+#: An out-of-road end within this distance of an ending lane's end happened at the lane end [m].
+LANE_END_ZONE = 15.0
+#: The outcome of a vehicle, and the causes / places of failures (see :func:`outcome`).
+RESULTS = ("arrived", "crash", "out_of_road", "timeout")
+OUT_OF_ROAD_CAUSES = ("off_lane", "white_line", "yellow_line", "sidewalk")
+OUT_OF_ROAD_PLACES = ("junction_turn", "lane_end", "elsewhere")
+TIMEOUT_CAUSES = ("standing_still", "blocked", "moving_off_route", "moving")
+
+
+def outcome(flags: list[bool], end: dict[str, Any], still_steps: int, blocked: bool) -> dict[str, Any]:
+    """``{result, cause, place, still_steps}`` of a finished vehicle from MetaDrive's ``flags``
+    (order :data:`DONE_FLAGS`) and its state at the end (``end``, see
+    :class:`~.scenarios.EndStates`, plus ``junction``, ``lane_end`` [m], ``on_route``):
+
+    - ``arrived``; ``crash`` (place = what it hit, ``vehicle | object | building``; the cause
+      is the recorder's, :data:`~hmarl_cbf.metrics.driving.CRASH_CAUSES`);
+    - ``out_of_road``: cause = the MetaDrive test that fired (:data:`OUT_OF_ROAD_CAUSES`),
+      place = ``junction_turn`` (a lane without lines of its own: junctions, roundabouts,
+      the bottleneck's merging curves), ``lane_end`` (within :data:`LANE_END_ZONE` of the end
+      of an ending lane), or ``elsewhere``;
+    - ``timeout`` (MetaDrive's ``max_step``, or the episode's hard end): ``standing_still``
+      (for ``still_steps`` ≥ :data:`STANDING_STEPS` steps), ``blocked`` (standing, behind a
+      standing vehicle), ``moving_off_route`` or ``moving``.
+    """
+    arrive, crash_v, crash_o, crash_b, out_of_road, _ = flags
+    res = {"result": "timeout", "cause": None, "place": None, "still_steps": int(still_steps)}
+    if arrive:
+        res["result"] = "arrived"
+    elif crash_v or crash_o or crash_b:
+        res["result"], res["place"] = "crash", "vehicle" if crash_v else "object" if crash_o else "building"
+    elif out_of_road:
+        res["result"] = "out_of_road"
+        fired = [c for c in OUT_OF_ROAD_CAUSES if end.get(c)]
+        res["cause"] = fired[0] if fired else "off_lane"
+        res["place"] = ("lane_end" if end.get("lane_end", np.inf) <= LANE_END_ZONE
+                        else "junction_turn" if end.get("junction") else "elsewhere")
+    elif still_steps >= STANDING_STEPS:
+        res["cause"] = "blocked" if blocked else "standing_still"
+    else:
+        res["cause"] = "moving" if end.get("on_route", True) else "moving_off_route"
+    return res
 
 
 class SlotWorker:
@@ -56,13 +118,18 @@ class SlotWorker:
         metadrive_config: extra MetaDrive config (``num_agents`` is set to ``n_slots``).
         sensing_radius: neighbours within this distance [m] are safety features.
         max_neighbors, max_obstacles: ``K`` and ``O`` (nearest first).
-        horizon: env steps of an episode.
+        horizon: MetaDrive's ``horizon``: no respawn after it, and each vehicle's step limit.
         action_map: parameters of :class:`~.action_map.ActionMap`.
+        observation: ``"features"`` (MetaDrive's lidar off) or ``"lidar"`` (see the module docstring).
+        lateral_accel, brake: the route speed limit's parameters (:mod:`.route`) [m/s²].
+        driver: ``"qp"`` (the given controls drive) or ``"idm"`` (MetaDrive's ``IDMPolicy``
+            drives every vehicle; the controls are ignored).
     """
 
     def __init__(self, scenario: str, n_slots: int, metadrive_config: dict[str, Any] | None = None,
                  sensing_radius: float = 30.0, max_neighbors: int = 8, max_obstacles: int = 4,
-                 horizon: int = 1000, action_map: dict[str, float] | None = None):
+                 horizon: int = 1000, action_map: dict[str, float] | None = None, observation: str = "features",
+                 lateral_accel: float = 2.5, brake: float = 3.0, driver: str = "qp"):
         from .assets import require_assets, require_render_assets
 
         require_assets()
@@ -71,7 +138,18 @@ class SlotWorker:
             require_render_assets("MetaDrive's 3D rendering (use_render / image_observation)")
         cfg = {"num_agents": n_slots, "use_render": False, "log_level": 50, "horizon": horizon,
                "force_seed_spawn_manager": True, "num_scenarios": 1_000_000, "start_seed": 0}
+        if observation not in OBSERVATIONS:
+            raise ValueError(f"unknown observation {observation!r}; choose one of {', '.join(OBSERVATIONS)}")
+        if observation == "features":  # MetaDrive's lidar is half of its step: off
+            off = {"num_lasers": 0}  # (and its side / lane-line detectors: our road edges stand in)
+            cfg["vehicle_config"] = {"lidar": {"num_lasers": 0, "num_others": 0}, "side_detector": off,
+                                     "lane_line_detector": off}
+        if driver == "idm":
+            from metadrive.policy.idm_policy import IDMPolicy
+
+            cfg["agent_policy"] = IDMPolicy
         cfg.update(extra)
+        self.observation, self.route_params = observation, (lateral_accel, brake)
         self.scenario, self.n_slots, self.horizon = SCENARIOS[scenario], n_slots, horizon
         self.env = scenario_class(scenario)(cfg)
         self.sensing_radius, self.K, self.O = sensing_radius, max_neighbors, max_obstacles
@@ -79,7 +157,14 @@ class SlotWorker:
         self.slot_of: dict[str, int] = {}
         self.vehicle_in: list[str | None] = [None] * n_slots
         self.odometer = np.zeros(n_slots)
+        self.spawned_at = np.zeros(n_slots, np.int64)
+        self.still_steps = np.zeros(n_slots, np.int64)  # consecutive steps below STANDING_SPEED
+        self.blocked = np.zeros(n_slots, bool)  # a standing vehicle right ahead, at the last step
+        self.lane_end = np.full(n_slots, np.inf)  # distance to the end of an ending lane, last step
+        self.route_of: dict[str, tuple[str, ...]] = {}
+        self.over = False
         self.booths = np.zeros((0, 5))
+        self.md_obs_dim = 0  # MetaDrive's own observation
         self.obs_dim = 0
         self.speed = np.zeros(n_slots)  # of the last features (the state the next action acts on)
         self._lane_cache: dict[int, tuple[np.ndarray, Any]] = {}  # id(lane) -> (frame, edges or None)
@@ -90,10 +175,13 @@ class SlotWorker:
         self.seed = int(seed)
         self.env.seed_respawns(seed)
         obs, info = self.env.reset(seed=int(seed))
-        self.slot_of, self.vehicle_in = {}, [None] * self.n_slots
+        self.slot_of, self.vehicle_in, self.route_of = {}, [None] * self.n_slots, {}
         self.odometer[:] = 0.0
-        self.spawned = 0
+        self.still_steps[:], self.blocked[:], self.lane_end[:] = 0, False, np.inf
+        self.spawned, self.over = 0, False
+        self.env.__dict__["end_states"] = {}
         self._lane_cache = {}  # lane objects may be rebuilt with the map
+        self.routes = RouteProfiles(self.env.current_map.road_network, *self.route_params)
         new = self._assign(obs)
         self.booths = self._booths()
         out = self._features(obs, new)
@@ -112,7 +200,14 @@ class SlotWorker:
             self._assign(obs)
 
     def step(self, controls: np.ndarray) -> dict[str, Any]:
-        """Apply QP controls ``[N, 2]`` = ``(tan δ, a)`` (empty slots ignored) for one env step."""
+        """Apply QP controls ``[N, 2]`` = ``(tan δ, a)`` (empty slots ignored) for one env step
+        (once the episode is over: empty slots, MetaDrive not stepped)."""
+        if self.over:
+            out = self._features({}, np.zeros(self.n_slots, bool))
+            out.update(reward=np.zeros(self.n_slots), done=np.zeros(self.n_slots, bool), finished=[],
+                       episode_over=True, episode_step=int(self.env.episode_step),
+                       timing={"metadrive_s": 0.0, "worker_s": 0.0})
+            return out
         normalized = self.action_map.to_metadrive(controls, self.speed)  # nothing moved since the features
         actions = {aid: normalized[s] for aid, s in self.slot_of.items()}
         start = time.perf_counter()
@@ -123,11 +218,8 @@ class SlotWorker:
             reward[s] = float(rew.get(aid, 0.0))
             self.odometer[s] += float(info.get(aid, {}).get("velocity", 0.0)) * 0.1
         finished = self._release_done(term, trunc, info, done)
-        episode_over = bool(term.get("__all__", False)) or self.env.episode_step >= self.horizon
-        if episode_over:  # vehicles still driving count as not successful
-            for aid, s in list(self.slot_of.items()):
-                finished.append(self._record(aid, info.get(aid, {}), ended_by_horizon=True))
-                done[s] = True
+        # MetaDrive's own end: every vehicle done (its __all__), respawns stopped at the horizon
+        self.over = episode_over = bool(term.get("__all__", False))
         new = self._assign(obs) if not episode_over else np.zeros(self.n_slots, bool)
         self._record_frame()
         out = self._features(obs, new)
@@ -190,16 +282,37 @@ class SlotWorker:
                 raise RuntimeError(f"MetaDrive has more active vehicles than the {self.n_slots} agent slots")
             s = free[0]
             self.slot_of[aid], self.vehicle_in[s] = s, aid
-            self.odometer[s] = 0.0
+            self.route_of[aid] = tuple(agents[aid].navigation.checkpoints)
+            self.odometer[s], self.still_steps[s], self.blocked[s] = 0.0, 0, False
+            self.spawned_at[s] = int(self.env.episode_step)
             self.spawned += 1
             new[s] = True
         return new
 
-    def _record(self, aid: str, info: dict, ended_by_horizon: bool = False) -> dict[str, Any]:
-        flags = [bool(info.get(f, False)) and not ended_by_horizon for f in DONE_FLAGS]
-        return {"slot": self.slot_of.get(aid, -1), "flags": flags, "episode_length": int(info.get("episode_length", 0)),
-                "episode_energy": float(info.get("episode_energy", 0.0)),
-                "episode_reward": float(info.get("episode_reward", 0.0)), "still_driving": ended_by_horizon}
+    def _record(self, aid: str, info: dict) -> dict[str, Any]:
+        """The finished vehicle ``aid``'s record (see the module docstring)."""
+        flags = [bool(info.get(f, False)) for f in DONE_FLAGS]
+        s = self.slot_of.get(aid, -1)
+        end = dict(self.env.__dict__.get("end_states", {}).pop(aid, {}))
+        lane = end.pop("lane", None)
+        if lane is not None:
+            net = self.env.current_map.road_network
+            lanes = net.graph.get(lane.index[0], {}).get(lane.index[1], [lane])
+            marked = self._edges(lane, lanes, end["position"])[2:]
+            route = self.route_of.get(aid, ())
+            end["junction"] = not (marked[0] or marked[1])
+            end["lane_end"] = self.routes.profile(lane, route)[3] - lane.local_coordinates(end["position"])[0]
+            end["on_route"] = any(lane.index[:2] == (route[i], route[i + 1]) for i in range(len(route) - 1))
+        x, y = end.get("position", (np.nan, np.nan))
+        rec = {"slot": s, "flags": flags, "episode_length": int(info.get("episode_length", 0)),
+               "episode_energy": float(info.get("episode_energy", 0.0)),
+               "episode_reward": float(info.get("episode_reward", 0.0)),
+               "spawned_at": int(self.spawned_at[s]) if s >= 0 else 0, "ended_at": int(self.env.episode_step),
+               "x": float(x), "y": float(y)}
+        rec.update(outcome(flags, end, int(self.still_steps[s]) if s >= 0 else 0,
+                           bool(self.blocked[s]) if s >= 0 else False))
+        self.route_of.pop(aid, None)
+        return rec
 
     def _release_done(self, term, trunc, info, done: np.ndarray | None = None) -> list[dict[str, Any]]:
         finished = []
@@ -235,9 +348,10 @@ class SlotWorker:
         net = self.env.current_map.road_network
         vehicles, pos, vel, head = self._scene_vehicles()
         index_of = {id(v): i for i, v in enumerate(vehicles)}
-        obs_dim = self.obs_dim = len(next(iter(obs.values()))) if obs else self.obs_dim
+        md_dim = self.md_obs_dim = len(next(iter(obs.values()))) if obs else self.md_obs_dim
+        self.obs_dim = features_dim(md_dim, K, O) if self.observation == "features" else md_dim
         out = {
-            "obs": np.zeros((N, obs_dim), np.float32), "alive": np.zeros(N, bool), "new": new,
+            "obs": np.zeros((N, md_dim), np.float32), "alive": np.zeros(N, bool), "new": new,
             "x": np.zeros((N, 5)), "lane": np.zeros((N, 4)), "edges": np.zeros((N, 2)),
             "marked": np.zeros((N, 2), bool),
             "position": np.zeros((N, 2)), "heading": np.zeros(N), "speed": np.zeros(N),
@@ -245,18 +359,23 @@ class SlotWorker:
             "obstacles": np.zeros((N, O, 6)), "obstacles_mask": np.zeros((N, O), bool),
             "clearance_vehicles": np.full(N, np.inf), "clearance_road": np.full(N, np.inf),
             "clearance_obstacles": np.full(N, np.inf), "odometer": self.odometer.copy(),
+            "speed_limit": np.full(N, np.inf), "lane_end": np.full(N, np.inf), "lane_escape": np.zeros(N),
         }
         agents = self.env.agents
         slots = [(s, aid, agents[aid]) for s, aid in enumerate(self.vehicle_in) if aid is not None and aid in agents]
         if not slots:
+            if self.observation == "features":
+                out["obs"] = np.zeros((N, self.obs_dim), np.float32)
             return out
         idx = np.array([s for s, _, _ in slots])
         self_index = np.array([index_of[id(v)] for _, _, v in slots])
         ego, ego_head = pos[self_index], head[self_index]
         ego_speed = (vel[self_index] * np.stack([np.cos(ego_head), np.sin(ego_head)], -1)).sum(-1)
         frames = np.zeros((len(slots), 8))
+        lanes_now = []
         for r, (s, aid, veh) in enumerate(slots):
             lane = veh.lane
+            lanes_now.append(lane)
             where = ego[r]
             p, lat = lane.local_coordinates(where)
             out["x"][s, :4] = (p, -lat, ego_head[r] - lane.heading_theta_at(p), ego_speed[r])  # ψ wrapped below
@@ -274,6 +393,10 @@ class SlotWorker:
         out["speed"][idx] = ego_speed
         self.speed = out["speed"].copy()
         x = out["x"][idx]
+        routes = [self.route_of.get(aid, ()) for _, aid, _ in slots]
+        out["speed_limit"][idx], out["lane_end"][idx], out["lane_escape"][idx] = self.routes.limits(
+            lanes_now, routes, x[:, 0])
+        self.lane_end[idx] = out["lane_end"][idx]
         # road margin of the body: lateral half-extent of the rotated rectangle
         half = 0.5 * (VEHICLE_WIDTH * np.abs(np.cos(x[:, 2])) + VEHICLE_LENGTH * np.abs(np.sin(x[:, 2])))
         out["clearance_road"][idx] = np.minimum(out["edges"][idx, 1] - x[:, 1], x[:, 1] - out["edges"][idx, 0]) - half
@@ -283,7 +406,26 @@ class SlotWorker:
             b = self.booths
             self._fill_objects(out, "obstacles", "clearance_obstacles", idx, frames, x, ego, ego_head,
                                np.full(len(idx), -1), b[:, :2], np.zeros_like(b[:, :2]), b[:, 2], b[:, 3], b[:, 4])
+        self._track_standing(out, idx, x)
+        if self.observation == "features":
+            state = out["obs"][idx]
+            obs = feature_observation(state, x, out["lane"][idx], out["edges"][idx], out["marked"][idx],
+                                      out["speed_limit"][idx], out["lane_end"][idx], out["others"][idx],
+                                      out["others_mask"][idx], out["obstacles"][idx], out["obstacles_mask"][idx])
+            out["obs"] = np.zeros((N, obs.shape[1]), np.float32)
+            out["obs"][idx] = obs
         return out
+
+    def _track_standing(self, out: dict[str, Any], idx: np.ndarray, x: np.ndarray) -> None:
+        """Count each slot's consecutive standing steps, and whether a standing vehicle is right
+        ahead of it in its lane (the timeout causes of :func:`outcome`)."""
+        standing = out["speed"][idx] < STANDING_SPEED
+        self.still_steps[idx] = np.where(standing, self.still_steps[idx] + 1, 0)
+        y, mask = out["others"][idx], out["others_mask"][idx]
+        gap = y[..., 0] - x[:, None, 0] - y[..., 4]
+        ahead = mask & (gap > -1.0) & (gap < BLOCKING_GAP) & (np.abs(y[..., 1] - x[:, None, 1]) < BLOCKING_LATERAL)
+        still = np.hypot(y[..., 2], y[..., 3]) < STANDING_SPEED
+        self.blocked[idx] = standing & (ahead & still).any(-1)
 
     def _fill_objects(self, out, key, clear_key, idx, frames, x, ego, ego_head, self_index, pos, vel, head, length,
                       width):

@@ -1,0 +1,59 @@
+"""The ``features`` observation of the driving suite: what a vehicle observes, as one vector.
+
+MetaDrive's ``LidarStateObservation`` spends about half of an env step on its 72-beam lidar
+per vehicle. With ``observation="features"`` (the default) MetaDrive's lidar and its side and
+lane-line detectors are off, and each vehicle observes MetaDrive's own ego and navigation state
+(19 values: speed, steering, heading to the lane, road-side distances, the next two
+checkpoints; the tollgate's own state observation has 11) plus the features the safety layer
+already has, scaled to about ``[-1, 1]``:
+
+- the ego's Frenet state: ``d / lane_width``, ``ψ``, ``v / 20``, ``10 κ``;
+- the road: edges ``d_lo / 10``, ``d_hi / 10``, whether each side is marked, lane index and
+  lane count over 4, the route's speed limit ahead ``/ 20`` and the distance to the end of an
+  ending lane ``/ 50`` (1 where the lane goes on);
+- the ``K`` nearest vehicles and ``O`` nearest booths in the ego's lane frame, each
+  ``(Δp / 30, Δd / 10, Δṗ / 20, ḋ / 10, ℓ / 5, w / 5, present)`` (zeros when absent).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+EGO_DIM, ROAD_DIM, OBJECT_DIM = 4, 8, 7
+OBSERVATIONS = ("features", "lidar")
+
+
+def features_dim(state_dim: int, max_neighbors: int, max_obstacles: int) -> int:
+    """Length of the ``features`` observation over MetaDrive's ``state_dim`` ego + navigation values."""
+    return state_dim + EGO_DIM + ROAD_DIM + OBJECT_DIM * (max_neighbors + max_obstacles)
+
+
+def _objects(objects: np.ndarray, mask: np.ndarray, x: np.ndarray, p_dot: np.ndarray) -> np.ndarray:
+    """``[A, K, 7]`` relative object features (see the module docstring)."""
+    rel = np.stack([(objects[..., 0] - x[:, None, 0]) / 30.0, (objects[..., 1] - x[:, None, 1]) / 10.0,
+                    (objects[..., 2] - p_dot[:, None]) / 20.0, objects[..., 3] / 10.0, objects[..., 4] / 5.0,
+                    objects[..., 5] / 5.0, np.ones_like(objects[..., 0])], -1)
+    return np.where(mask[..., None], rel, 0.0)
+
+
+def feature_observation(state: np.ndarray, x: np.ndarray, lane: np.ndarray, edges: np.ndarray,
+                        marked: np.ndarray, speed_limit: np.ndarray, lane_end: np.ndarray, others: np.ndarray,
+                        others_mask: np.ndarray, obstacles: np.ndarray, obstacles_mask: np.ndarray) -> np.ndarray:
+    """``[A, features_dim]`` float32 observations of ``A`` vehicles.
+
+    Args:
+        state: ``[A, S]`` MetaDrive's ego + navigation state.
+        x: ``[A, 5]`` Frenet state; ``lane [A, 4]``, ``edges [A, 2]``, ``marked [A, 2]`` as the
+            worker's arrays; ``speed_limit, lane_end [A]`` [m/s], [m] (``inf``: none).
+        others, obstacles: ``[A, K, 6]``, ``[A, O, 6]`` objects with masks ``[A, K]``, ``[A, O]``.
+    """
+    width = np.maximum(lane[:, 2], 1.0)
+    p_dot = x[:, 3] * np.cos(x[:, 2]) / np.maximum(1.0 - x[:, 1] * x[:, 4], 0.1)
+    ego = np.stack([x[:, 1] / width, x[:, 2], x[:, 3] / 20.0, 10.0 * x[:, 4]], -1)
+    road = np.stack([np.clip(edges[:, 0] / 10.0, -3, 3), np.clip(edges[:, 1] / 10.0, -3, 3),
+                     marked[:, 0], marked[:, 1], lane[:, 0] / 4.0, lane[:, 1] / 4.0,
+                     np.minimum(speed_limit, 30.0) / 20.0, np.minimum(lane_end, 50.0) / 50.0], -1)
+    A = len(x)
+    parts = [state, ego, road, _objects(others, others_mask, x, p_dot).reshape(A, -1),
+             _objects(obstacles, obstacles_mask, x, p_dot).reshape(A, -1)]
+    return np.concatenate(parts, -1).astype(np.float32)

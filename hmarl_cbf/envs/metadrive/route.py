@@ -1,0 +1,153 @@
+"""What lies ahead on a vehicle's route: the speed its lanes allow, and where its lane ends
+(runs in the env worker; MetaDrive lane objects in, numpy out).
+
+A vehicle on lane ``L`` follows its route (MetaDrive's ``navigation.checkpoints``): the next
+lane is the lane of the route's next road that starts where ``L`` ends (within
+:data:`CONTINUATION_GAP`); where none does, ``L`` *ends* (the merging scenario's acceleration
+lane). A next lane tighter than the vehicle can turn (radius below :data:`MIN_TURN_RADIUS`:
+the intersection's inner U-turn lane, 1.75 m) ends the path too: the vehicle must change to the
+lane beside it, whose turn it can drive (the *escape* side). The route's path from ``L``'s
+start is summarised once per (lane, route) as a *profile*: points ``S_m`` [m, arc length
+from ``L``'s start] with the speed allowed there,
+
+- ``sqrt(a_lat R)`` from the start of every circular lane of radius ``R`` (the lateral
+  acceleration of a vehicle following it stays within ``a_lat``),
+- ``0`` at :data:`STOP_MARGIN` before the end of an ending lane.
+
+At arc length ``p`` the limit is the braking envelope of those points,
+``v_lim(p) = min(sqrt(a_lat R_L), min_{S_m ≥ p} sqrt(V_m² + 2 a_brake (S_m − p)))``: a
+vehicle at ``v ≤ v_lim`` that brakes at ``a_brake`` reaches every point at or below its
+speed. The safety layer keeps ``v ≤ v_lim`` as a CBF (:func:`~hmarl_cbf.safety.speed_limit`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+#: A lane of the next road continues ``L`` when it starts within this distance of ``L``'s end [m].
+CONTINUATION_GAP = 1.5
+#: Where a vehicle must have stopped before the end of an ending lane (its centre) [m].
+STOP_MARGIN = 3.0
+#: How far ahead the profile reaches past the current lane's start [m].
+LOOKAHEAD = 120.0
+#: The tightest lane a vehicle can follow [m]: MetaDrive's wheelbase 2.47 m over tan 40°, 2.94 m.
+MIN_TURN_RADIUS = 2.94
+
+
+def _radius(lane) -> float:
+    return float(getattr(lane, "radius", 0.0)) if hasattr(lane, "center") else 0.0
+
+
+def _curve_speed(lane, lateral_accel: float) -> float:
+    radius = _radius(lane)
+    return math.sqrt(lateral_accel * radius) if radius > 0 else math.inf
+
+
+def _start(lane) -> np.ndarray:
+    return np.asarray(lane.position(0.0, 0.0), dtype=float)
+
+
+def _end(lane) -> np.ndarray:
+    return np.asarray(lane.position(lane.length, 0.0), dtype=float)
+
+
+class RouteProfiles:
+    """Profiles of one map's lanes along routes, cached (a new map needs a new instance).
+
+    Args:
+        network: MetaDrive's ``road_network`` (``graph[start][end] -> lanes``).
+        lateral_accel: ``a_lat`` [m/s²]; brake: ``a_brake`` [m/s²] (see the module docstring).
+    """
+
+    def __init__(self, network, lateral_accel: float, brake: float):
+        self.net, self.lateral_accel, self.brake = network, lateral_accel, brake
+        self._cache: dict[tuple, tuple[np.ndarray, np.ndarray, float, float]] = {}
+        self._escape: dict[tuple, int] = {}
+
+    def _next_roads(self, lane, route: tuple[str, ...]) -> tuple[list[tuple[str, str]], bool]:
+        """Roads after ``lane``'s along ``route`` (or every road leaving its end node, off the
+        route), and whether ``lane``'s road is the route's last (the destination)."""
+        start, end = lane.index[0], lane.index[1]
+        for i in range(len(route) - 1):
+            if route[i] == start and route[i + 1] == end:
+                return [(route[j], route[j + 1]) for j in range(i + 1, len(route) - 1)], i + 2 == len(route)
+        return [(end, nxt) for nxt in self.net.graph.get(end, {})][:1], False
+
+    def _continuation(self, lane, road: tuple[str, str]):
+        lanes = self.net.graph.get(road[0], {}).get(road[1], [])
+        if not lanes:
+            return None
+        end = _end(lane)
+        gap, best = min((float(np.linalg.norm(_start(c) - end)), k) for k, c in enumerate(lanes))
+        return lanes[best] if gap <= CONTINUATION_GAP else None
+
+    def profile(self, lane, route: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray, float, float]:
+        """``(S [M], V [M], own_limit, end_at)`` of ``lane`` on ``route``: the points ahead and
+        their speeds, ``lane``'s own curve speed, and the arc length of the end of the ending
+        lane the path reaches (``inf``: none within :data:`LOOKAHEAD`)."""
+        key = (lane.index, route)
+        hit = self._cache.get(key)
+        if hit is not None:
+            return hit
+        S, V, end_at = [], [], math.inf
+        roads, final = self._next_roads(lane, route)
+        cur, offset = lane, 0.0
+        for road in roads:
+            if offset + cur.length > LOOKAHEAD:
+                break
+            nxt = self._continuation(cur, road)
+            if nxt is None or 0.0 < _radius(nxt) < MIN_TURN_RADIUS:
+                end_at = offset + cur.length
+                break
+            offset += cur.length
+            v = _curve_speed(nxt, self.lateral_accel)
+            if math.isfinite(v):
+                S.append(offset)
+                V.append(v)
+            cur = nxt
+        else:
+            if not roads and not final and self.net.graph.get(lane.index[1]):
+                end_at = lane.length  # off the route with nowhere to go
+        if math.isfinite(end_at):
+            S.append(end_at - STOP_MARGIN)
+            V.append(0.0)
+        out = (np.array(S, dtype=float), np.array(V, dtype=float), _curve_speed(lane, self.lateral_accel), end_at)
+        self._cache[key] = out
+        return out
+
+    def escape(self, lane, route: tuple[str, ...]) -> int:
+        """Where to change lanes out of ``lane``, whose path on ``route`` ends: ``-1`` towards
+        the lower lane index (left), ``+1`` right, ``0`` where the path goes on (or no lane
+        beside it goes further)."""
+        key = (lane.index, route)
+        if key not in self._escape:
+            side, end_at = 0, self.profile(lane, route)[3]
+            lanes = self.net.graph.get(lane.index[0], {}).get(lane.index[1], [])
+            if math.isfinite(end_at):
+                best = end_at
+                for step in (-1, 1):
+                    k = lane.index[2] + step
+                    if 0 <= k < len(lanes) and self.profile(lanes[k], route)[3] > best:
+                        side, best = step, self.profile(lanes[k], route)[3]
+            self._escape[key] = side
+        return self._escape[key]
+
+    def limits(self, lanes: list, routes: list[tuple[str, ...]], p: np.ndarray) -> tuple[np.ndarray, ...]:
+        """``(v_lim [n], lane_end [n], escape [n])`` of ``n`` vehicles at arc lengths ``p [n]`` on
+        ``lanes``: the speed limit of the module docstring [m/s], the distance to the end of
+        the path ahead [m] (``inf`` for both where there is none) and :meth:`escape`."""
+        n = len(lanes)
+        v_lim, lane_end, side = np.full(n, math.inf), np.full(n, math.inf), np.zeros(n)
+        for i, (lane, route) in enumerate(zip(lanes, routes, strict=True)):
+            S, V, own, end_at = self.profile(lane, route)
+            lim = own
+            if len(S):
+                ahead = np.maximum(S - p[i], 0.0)
+                lim = min(lim, float(np.sqrt(V * V + 2.0 * self.brake * ahead).min()))
+            v_lim[i] = lim
+            lane_end[i] = end_at - p[i]
+            if math.isfinite(end_at):
+                side[i] = self.escape(lane, route)
+        return v_lim, lane_end, side

@@ -1,0 +1,216 @@
+"""Driving on the real MetaDrive 0.4.3: episodes that end as MetaDrive ends them, every
+vehicle's outcome and its cause, the route's speed limit and lane ends on real maps, the
+observation modes, and the rule-based and IDM policies."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from hmarl_cbf.envs import EnvArgumentError, make_env
+from hmarl_cbf.envs.metadrive.route import STOP_MARGIN, RouteProfiles
+from hmarl_cbf.envs.metadrive.worker import DONE_FLAGS, SlotWorker, outcome
+from hmarl_cbf.metrics import cause_rates
+
+
+def test_episode_runs_past_the_horizon_until_every_vehicle_has_finished():
+    """Respawns stop at the horizon; the episode then runs on, each vehicle limited to the
+    horizon's steps of its own; every spawned vehicle is reported exactly once, then the
+    worker idles without stepping MetaDrive."""
+    horizon = 300
+    w = SlotWorker("intersection", 10, horizon=horizon)
+    try:
+        w.reset(3)
+        records, held = [], {}
+        spawned_ids = {a for a in w.vehicle_in if a}
+        full = np.tile([0.0, 1.0], (10, 1))  # full throttle, no steering: early ends, respawns
+        for _ in range(5 * horizon):
+            before = list(w.vehicle_in)
+            out = w.step(full)
+            step = out["episode_step"]
+            for rec in out["finished"]:
+                records.append(rec)
+                aid = before[rec["slot"]]
+                assert aid is not None and aid not in held  # reported once, from the slot that held it
+                held[aid] = rec
+                assert rec["episode_length"] <= horizon
+                assert rec["ended_at"] - rec["spawned_at"] == rec["episode_length"]
+                if rec["flags"][DONE_FLAGS.index("max_step")]:
+                    assert rec["result"] == "timeout" and rec["episode_length"] == horizon
+            new = {a for a in w.vehicle_in if a} - spawned_ids
+            if step > horizon:
+                assert not new  # no respawn after the horizon
+            spawned_ids |= new
+            if out["episode_over"]:
+                break
+        assert out["episode_over"] and step > horizon  # the episode outlived its horizon
+        assert len(records) == w.spawned == len(spawned_ids) > 10
+        idle = w.step(full)  # over: nothing moves, nothing is reported again
+        assert idle["episode_over"] and not idle["alive"].any() and idle["finished"] == []
+        assert w.env.episode_step == step
+    finally:
+        w.close()
+
+
+def _end(**kw):
+    return {"off_lane": False, "white_line": False, "yellow_line": False, "sidewalk": False, "junction": False,
+            "lane_end": math.inf, "on_route": True, **kw}
+
+
+def test_outcome_names_each_result_cause_and_place():
+    flags = lambda *on: [f in on for f in DONE_FLAGS]  # noqa: E731
+    assert outcome(flags("arrive_dest"), _end(), 0, False)["result"] == "arrived"
+    crash = outcome(flags("crash_object"), _end(), 0, False)
+    assert (crash["result"], crash["place"]) == ("crash", "object")
+    off = outcome(flags("out_of_road"), _end(yellow_line=True, junction=True), 0, False)
+    assert (off["result"], off["cause"], off["place"]) == ("out_of_road", "yellow_line", "junction_turn")
+    assert outcome(flags("out_of_road"), _end(off_lane=True, lane_end=4.0), 0, False)["place"] == "lane_end"
+    assert outcome(flags("out_of_road"), _end(white_line=True), 0, False)["place"] == "elsewhere"
+    assert outcome(flags("max_step"), _end(), 100, False)["cause"] == "standing_still"
+    assert outcome(flags("max_step"), _end(), 100, True)["cause"] == "blocked"
+    assert outcome(flags("max_step"), _end(), 3, False)["cause"] == "moving"
+    assert outcome(flags("max_step"), _end(on_route=False), 3, False)["cause"] == "moving_off_route"
+
+
+def test_cause_rates_are_fractions_of_all_vehicles():
+    outs = [{"result": "arrived", "cause": None, "place": None},
+            {"result": "timeout", "cause": "standing_still", "place": None},
+            {"result": "out_of_road", "cause": "white_line", "place": "junction_turn"},
+            {"result": "timeout", "cause": "standing_still", "place": None}]
+    assert cause_rates(outs) == {"out_of_road/junction_turn": 0.25, "out_of_road/white_line": 0.25,
+                                 "timeout/standing_still": 0.5}
+    assert cause_rates([]) == {}
+
+
+@pytest.fixture(scope="module")
+def maps():
+    """The merging and intersection maps of real MetaDrive (one worker each, in this process)."""
+    out = {}
+    for scenario in ("merging", "intersection"):
+        w = SlotWorker(scenario, 2)
+        w.reset(0)
+        out[scenario] = w.env.current_map.road_network
+        w.close()
+    return out
+
+
+def test_the_merging_acceleration_lane_ends_and_a_vehicle_stops_before_its_end(maps):
+    net = maps["merging"]
+    routes = RouteProfiles(net, lateral_accel=2.5, brake=3.0)
+    acc = net.graph["1r0_0_"]["1r0_1_"][2]  # the ramp's acceleration lane (rightmost)
+    main = net.graph["1r0_0_"]["1r0_1_"][0]
+    route = ("1r0_0_", "1r0_1_", "1r0_2_", "2S0_0_")
+    S, V, own, end_at = routes.profile(acc, route)
+    assert end_at == pytest.approx(acc.length) and V[-1] == 0.0 and S[-1] == pytest.approx(acc.length - STOP_MARGIN)
+    assert math.isinf(routes.profile(main, route)[3])  # the main lane goes on
+    p = np.array([0.0, acc.length - 20.0, acc.length - STOP_MARGIN])
+    v_lim, lane_end, escape = routes.limits([acc] * 3, [route] * 3, p)
+    assert (escape == -1).all()  # out of it to the left, into the lane that goes on
+    # braking at 3 m/s² from v_lim stops exactly STOP_MARGIN before the lane's end
+    assert v_lim == pytest.approx(np.sqrt(2 * 3.0 * (acc.length - STOP_MARGIN - p)))
+    assert lane_end == pytest.approx(acc.length - p)
+
+
+def test_the_intersection_speed_limit_is_the_curve_speed_within_braking_distance(maps):
+    net = maps["intersection"]
+    routes = RouteProfiles(net, lateral_accel=2.5, brake=3.0)
+    entry = net.graph[">>"][">>>"][1]  # right lane, before the junction
+    turn = net.graph[">>>"]["1X0_0_"][1]  # its right turn, radius 10 m
+    route = (">", ">>", ">>>", "1X0_0_", "1X0_1_")
+    assert routes._continuation(entry, (">>>", "1X0_0_")) is turn
+    radius = turn.radius
+    for p in (0.0, entry.length - 30.0, entry.length):
+        v_lim, lane_end, _ = routes.limits([entry], [route], np.array([p]))
+        ahead = entry.length - p  # the arc begins where the entry lane ends
+        assert v_lim[0] == pytest.approx(math.sqrt(2.5 * radius + 2 * 3.0 * ahead))
+        assert math.isinf(lane_end[0])
+    inside, _, _ = routes.limits([turn], [route], np.array([3.0]))
+    assert inside[0] == pytest.approx(math.sqrt(2.5 * radius))  # on the arc: its own curve speed
+    # lateral acceleration v²/R at the limit is the configured 2.5 m/s²
+    assert inside[0] ** 2 / radius == pytest.approx(2.5)
+
+
+def test_observation_modes_and_bad_names():
+    with pytest.raises(EnvArgumentError, match="unknown observation 'radar'"):
+        make_env("metadrive-intersection", observation="radar")
+    with pytest.raises(EnvArgumentError, match="unknown driver"):
+        make_env("metadrive-intersection", driver="human")
+    env = make_env("metadrive-tollgate", processes=False, n_agents=4, observation="lidar")
+    try:
+        assert env.obs_dim == 156  # MetaDrive's LidarStateObservation (72 beams, tollgate)
+    finally:
+        env.close()
+
+
+def test_features_observation_holds_the_features_it_documents():
+    env = make_env("metadrive-intersection", processes=False, n_agents=8)
+    try:
+        for _ in range(10):
+            env.step(torch.zeros(1, 8, 2))
+        a, obs = env._np, env.observation()[0].numpy()
+        s = np.flatnonzero(a["alive"][0])[0]
+        state = 19  # MetaDrive's ego + navigation values come first
+        x = a["x"][0, s]
+        assert obs[s, state + 2] == pytest.approx(x[3] / 20.0, rel=1e-5)  # v / 20
+        assert obs[s, state + 3] == pytest.approx(10 * x[4], abs=1e-6)  # 10 κ
+        assert obs[s, state + 4] == pytest.approx(np.clip(a["edges"][0, s, 0] / 10, -3, 3), rel=1e-5)
+        first = state + 4 + 8  # the nearest neighbour, relative
+        if a["others_mask"][0, s, 0]:
+            assert obs[s, first] == pytest.approx((a["others"][0, s, 0, 0] - x[0]) / 30.0, abs=1e-5)
+            assert obs[s, first + 6] == 1.0
+        dead = ~a["alive"][0]
+        assert (obs[dead] == 0).all()
+    finally:
+        env.close()
+
+
+def test_unknown_policy_and_wrong_suite_fail_with_one_clear_line():
+    from hmarl_cbf.rollout import run_episodes
+
+    with pytest.raises(ValueError, match="unknown policy 'rule'; available: uniform, rules, metadrive-idm"):
+        run_episodes("metadrive-merging", policy="rule")
+    with pytest.raises(ValueError, match="drives the metadrive suite, not lidar-target"):
+        run_episodes("lidar-target", policy="rules")
+
+
+@pytest.mark.parametrize("policy", ["rules", "metadrive-idm"])
+def test_rules_and_idm_policies_drive_whole_episodes_with_outcomes(policy, tmp_path):
+    from hmarl_cbf.cli import main
+
+    out = tmp_path / "m.json"
+    args = ["rollout", "--env", "metadrive-merging", "--policy", policy, "--episodes", "1", "--seed", "3",
+            "--env-arg", "max_steps=60", "--env-arg", "n_agents=5", "--env-arg", "processes=false",
+            "--json", str(out), "--failures", str(tmp_path / "fail.png")]
+    assert main(args) == 0
+    d = json.loads(out.read_text())
+    outs = d["outcomes"]
+    assert len(outs) == d["spawned"] >= 5  # every spawned vehicle, once
+    assert {o["result"] for o in outs} <= {"arrived", "crash", "out_of_road", "timeout"}
+    for rate, result in (("success_rate", "arrived"), ("crash_rate", "crash"), ("out_of_road_rate", "out_of_road"),
+                         ("timeout_rate", "timeout")):
+        assert d[rate] == pytest.approx(sum(o["result"] == result for o in outs) / len(outs))
+    assert d["causes"] == pytest.approx(cause_rates(outs))
+    assert d["config"]["batch_seeds"] == [3]
+    assert (tmp_path / "fail.png").stat().st_size > 1000
+    if policy == "metadrive-idm":
+        assert d["config"]["env_args"]["driver"] == "idm"
+
+
+def test_the_inner_u_turn_is_too_tight_so_its_lane_ends_before_the_junction(maps):
+    """The intersection's inner U-turn lane (radius 1.75 m) is tighter than MetaDrive's vehicle
+    can turn (2.94 m): a U-turn route from the inner lane stops before the junction and
+    escapes to the right, whose 5.25 m U-turn it can drive."""
+    from hmarl_cbf.envs.metadrive.route import MIN_TURN_RADIUS
+
+    net = maps["intersection"]
+    routes = RouteProfiles(net, lateral_accel=2.5, brake=3.0)
+    inner, outer = net.graph[">>"][">>>"]
+    u_turn = (">", ">>", ">>>", "->>>", "->>", "->")
+    assert net.graph[">>>"]["->>>"][0].radius < MIN_TURN_RADIUS < net.graph[">>>"]["->>>"][1].radius
+    assert routes.profile(inner, u_turn)[3] == pytest.approx(inner.length)
+    assert math.isinf(routes.profile(outer, u_turn)[3])
+    assert routes.escape(inner, u_turn) == 1 and routes.escape(outer, u_turn) == 0
+    straight = (">", ">>", ">>>", "1X1_0_", "1X1_1_")
+    assert math.isinf(routes.profile(inner, straight)[3])  # straight on, the inner lane is fine
