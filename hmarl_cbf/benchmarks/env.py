@@ -101,15 +101,17 @@ def bench_metadrive(env_name: str, processes: int, mode: str, n_steps: int = 100
     block" would pick the emptiest traffic). The safety record also splits its time:
     ``metadrive_share`` is the fraction spent inside MetaDrive's ``step`` on the same steps, so
     ``overhead = 1 / metadrive_share − 1`` is the extra time per env step measured side by side,
-    independent of traffic differences; ``overhead_per_block`` shows its spread."""
+    independent of traffic differences; ``overhead_per_block`` shows its spread. Every record
+    names its ``observation`` mode (``features``: MetaDrive's lidar off; ``lidar``)."""
     env_args = dict(env_args or {})
     if mode == "raw":
         env = make_env(env_name, num_envs=processes, seed=seed, **env_args)
         pool, N = env.pool, env.n_agents
         action = [(np.tile([0.0, 0.3], (N, 1)),)] * processes
         dt = _time_steps(lambda: pool.call("raw_step", action), n_steps * repeats, warmup, 1)
+        observation = env.cfg.observation
         env.close()
-        return {"env": env_name, "processes": processes, "n_agents": N, "mode": mode,
+        return {"env": env_name, "processes": processes, "n_agents": N, "mode": mode, "observation": observation,
                 "env_steps_per_s": processes / dt, "agent_steps_per_s": processes * N / dt}
     if mode != "safety":
         raise ValueError(f"mode must be 'raw' or 'safety', got {mode!r}")
@@ -146,7 +148,7 @@ def bench_metadrive(env_name: str, processes: int, mode: str, n_steps: int = 100
     total, metadrive_s, layer_s = (sum(b[i] for b in blocks) for i in range(3))
     share = metadrive_s / total
     return {"env": env_name, "processes": processes, "n_agents": env.n_agents, "mode": mode,
-            "env_steps_per_s": processes * n_steps * repeats / total,
+            "observation": env.cfg.observation, "env_steps_per_s": processes * n_steps * repeats / total,
             "agent_steps_per_s": processes * env.n_agents * n_steps * repeats / total,
             "metadrive_share": share, "overhead": 1.0 / share - 1.0, "layer_ms": 1000 * layer_s / (n_steps * repeats),
             "overhead_per_block": [t / m - 1.0 if m else None for t, m, _ in blocks]}

@@ -309,6 +309,7 @@ def test_rollout_render_report_and_bench_commands(tmp_path, capsys):
     b = json.loads(bench.read_text())
     modes = {(r["mode"], r["processes"]) for r in b["records"]}
     assert modes == {("raw", 1), ("safety", 1)} and "raw_over_safety_sps_1_processes" in b["ratios"]
+    assert {r["observation"] for r in b["records"]} == {"features"}
     safety = next(r for r in b["records"] if r["mode"] == "safety")
     assert 0 < safety["metadrive_share"] < 1 and safety["overhead"] > 0
     assert len(safety["overhead_per_block"]) == 2 and min(safety["overhead_per_block"]) > 0

@@ -52,7 +52,7 @@ from .worker import VEHICLE_LENGTH, VEHICLE_WIDTH
 #: The true clearances every rollout measures (barrier families of the driving suite).
 CLEARANCES = ("vehicles", "obstacles", "road")
 #: Heading CLF: desired heading ``ψ_max tanh(k (d_T − d) / ψ_max)`` (gain ``k`` [rad/m], ``ψ_max`` [rad]).
-HEADING_GAIN, HEADING_MAX = 0.3, 0.2
+HEADING_GAIN, HEADING_MAX = 0.3, 0.15
 
 
 def body_extent(heading: float) -> float:
@@ -110,11 +110,11 @@ class MetaDriveEnvConfig:
     headway: float = 0.6
     longitudinal_margin: float = 0.5
     lateral_margin: float = 0.3
-    road_margin: float = 0.15
-    heading_limit: float = 0.25
+    road_margin: float = 0.25
+    heading_limit: float = 0.2
     cbf_gain: float = 2.0
     road_gain: float = 2.0
-    lateral_accel: float = 2.5
+    lateral_accel: float = 1.5
     route_brake: float = 3.0
     speed_gain: float = 2.0
     torch_threads: int = 1

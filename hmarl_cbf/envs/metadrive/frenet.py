@@ -65,8 +65,24 @@ def _frenet_point(frame, ex, ey, px, py, vx, vy):
 
 
 @njit(cache=True)
+def _extents(x_psi, lane_heading, head_j, length_j, width_j, ego_length, ego_width):
+    """Both bodies' summed half extents along and across a lane of heading ``lane_heading``."""
+    c_e, s_e = abs(math.cos(x_psi)), abs(math.sin(x_psi))
+    c_o, s_o = abs(math.cos(head_j - lane_heading)), abs(math.sin(head_j - lane_heading))
+    return (0.5 * (c_o * length_j + s_o * width_j + c_e * ego_length + s_e * ego_width),
+            0.5 * (s_o * length_j + c_o * width_j + s_e * ego_length + c_e * ego_width))
+
+
+@njit(cache=True)
+def _behind(frames, ego, ego_head, x, r, px, py, head_j, ego_length, ego_width) -> bool:
+    """Whether a body at ``(px, py)`` heading ``head_j`` is wholly behind ego ``r`` along its lane."""
+    dp = _frenet_point(frames[r], ego[r, 0], ego[r, 1], px, py, 0.0, 0.0)[0]
+    return dp <= -_extents(x[r, 2], ego_head[r] - x[r, 2], head_j, ego_length, ego_width, ego_length, ego_width)[0]
+
+
+@njit(cache=True)
 def object_features(frames, ego, ego_head, x, pos, vel, head, length, width, self_index, radius, ego_length,
-                    ego_width, n_near, feats, mask, clearance) -> None:
+                    ego_width, n_near, feats, mask, clearance, object_ego, road, priority) -> None:
     """The objects each ego is responsible for, and its true clearance to the nearest ones
     (one compiled pass; the worker's ``_fill_objects`` documents the rules).
 
@@ -75,7 +91,9 @@ def object_features(frames, ego, ego_head, x, pos, vel, head, length, width, sel
         frames, positions, headings and Frenet states; pos, vel ``[M, 2]``, head, length, width
         ``[M]`` the objects; self_index ``[n]`` each ego's own index among them (``−1``: none);
         radius: sensing radius [m]; ego_length, ego_width: the ego body [m]; n_near: how many of
-        the nearest objects the clearance checks.
+        the nearest objects the clearance checks; object_ego ``[M]`` the ego each object is
+        (``−1``: not an ego); road, priority ``[n]`` each ego's road id and right-of-way key
+        (lower goes first).
     Writes ``feats [n, K, 6]`` (``(p_j, d_j, ṗ_j, ḋ_j, ℓ, w)``, zero where unmasked), ``mask
     [n, K]`` (nearest eligible first) and ``clearance [n]``.
     """
@@ -83,17 +101,23 @@ def object_features(frames, ego, ego_head, x, pos, vel, head, length, width, sel
     dist, key = np.empty(M), np.empty(M)
     rel = np.empty((M, 6))  # dp, d, pd, dd, ext_p, ext_d
     for i in range(n):
-        c_e, s_e = abs(math.cos(x[i, 2])), abs(math.sin(x[i, 2]))
         lane_heading = ego_head[i] - x[i, 2]
         for j in range(M):
             dx, dy = ego[i, 0] - pos[j, 0], ego[i, 1] - pos[j, 1]
             dist[j] = math.inf if j == self_index[i] else math.sqrt(dx * dx + dy * dy)
             rel[j, 0], rel[j, 1], rel[j, 2], rel[j, 3] = _frenet_point(frames[i], ego[i, 0], ego[i, 1], pos[j, 0],
                                                                        pos[j, 1], vel[j, 0], vel[j, 1])
-            c_o, s_o = abs(math.cos(head[j] - lane_heading)), abs(math.sin(head[j] - lane_heading))
-            rel[j, 4] = 0.5 * (c_o * length[j] + s_o * width[j] + c_e * ego_length + s_e * ego_width)
-            rel[j, 5] = 0.5 * (s_o * length[j] + c_o * width[j] + s_e * ego_length + c_e * ego_width)
+            rel[j, 4], rel[j, 5] = _extents(x[i, 2], lane_heading, head[j], length[j], width[j], ego_length,
+                                            ego_width)
             eligible = dist[j] <= radius and rel[j, 0] > -rel[j, 4]
+            r = object_ego[j]
+            if (eligible and r >= 0 and r != i and road[r] != road[i] and priority[i] < priority[r]
+                    and dist[j] > 2.0 * ego_length):
+                # right of way: on another road, each ahead of the other (a crossing or merging
+                # conflict) and not yet close: the one with priority leaves the barrier to the one
+                # that yields (closer than two car lengths both keep it)
+                if not _behind(frames, ego, ego_head, x, r, ego[i, 0], ego[i, 1], ego_head[i], ego_length, ego_width):
+                    eligible = False
             key[j] = dist[j] if eligible else math.inf
         order = np.argsort(key)
         for k in range(K):

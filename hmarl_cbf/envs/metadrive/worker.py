@@ -62,7 +62,7 @@ VEHICLE_LENGTH, VEHICLE_WIDTH = 4.515, 1.852  # MetaDrive's static_default vehic
 #: How many of the nearest objects the true clearance checks (rectangle distances).
 NEAREST_CHECKED = 4
 #: How far beyond its lane edge a vehicle may go on a side without a line of its own [m].
-OPEN_SIDE_ALLOWANCE = 1.0
+OPEN_SIDE_ALLOWANCE = 0.0
 #: A vehicle slower than this stands still [m/s]; a timeout after standing this long is "standing".
 STANDING_SPEED, STANDING_STEPS = 0.5, 30
 #: A standing vehicle ahead within this gap (and this far across) blocks the ego [m].
@@ -161,6 +161,8 @@ class SlotWorker:
         self.still_steps = np.zeros(n_slots, np.int64)  # consecutive steps below STANDING_SPEED
         self.blocked = np.zeros(n_slots, bool)  # a standing vehicle right ahead, at the last step
         self.lane_end = np.full(n_slots, np.inf)  # distance to the end of an ending lane, last step
+        self.lane_of: list[Any] = [None] * n_slots  # the slot's lane index, and since which step
+        self.lane_since, self.lane_left = np.zeros(n_slots), np.zeros(n_slots)  # and the distance left on it
         self.route_of: dict[str, tuple[str, ...]] = {}
         self.over = False
         self.booths = np.zeros((0, 5))
@@ -283,7 +285,7 @@ class SlotWorker:
             s = free[0]
             self.slot_of[aid], self.vehicle_in[s] = s, aid
             self.route_of[aid] = tuple(agents[aid].navigation.checkpoints)
-            self.odometer[s], self.still_steps[s], self.blocked[s] = 0.0, 0, False
+            self.odometer[s], self.still_steps[s], self.blocked[s], self.lane_of[s] = 0.0, 0, False, None
             self.spawned_at[s] = int(self.env.episode_step)
             self.spawned += 1
             new[s] = True
@@ -378,6 +380,9 @@ class SlotWorker:
             lanes_now.append(lane)
             where = ego[r]
             p, lat = lane.local_coordinates(where)
+            if self.lane_of[s] != lane.index:
+                self.lane_of[s], self.lane_since[s] = lane.index, self.env.episode_step
+            self.lane_left[s] = lane.length - p
             out["x"][s, :4] = (p, -lat, ego_head[r] - lane.heading_theta_at(p), ego_speed[r])  # ψ wrapped below
             start, end, lane_idx = veh.lane_index
             lanes = net.graph[start][end] if start in net.graph and end in net.graph[start] else [lane]
@@ -435,17 +440,34 @@ class SlotWorker:
         queue's leader holds constraints it cannot act on), nearest first, with both bodies'
         half extents along / across the ego's lane (rotated rectangles); and the true
         rectangle clearance to the nearest object, whatever its place, into ``out[clear_key]``
-        (:func:`~.frenet.object_features`)."""
+        (:func:`~.frenet.object_features`).
+
+        **Right of way.** Two vehicles on different roads, each ahead of the other in its own
+        lane frame (a crossing or merging conflict: in a junction, at a merge), would each hold
+        a barrier to the other and could wait for each other for ever. Unless they are already
+        within two car lengths, the one with priority leaves that barrier to the other: a
+        vehicle already in the junction (a lane without lines of its own) before one outside
+        it, inside the junction the one that entered first, outside it the one nearer the end
+        of its lane (:meth:`_priority`)."""
         cap, n, M = out[key].shape[1], len(idx), len(pos)
         if M == 0 or cap == 0:
             return
         feats, mask, clearance = np.empty((n, cap, 6)), np.empty((n, cap), np.bool_), np.empty(n)
         f64 = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
+        object_ego = np.full(M, -1, np.int64)
+        if (self_index >= 0).any():
+            object_ego[self_index] = np.arange(n)
         frenet.object_features(f64(frames), f64(ego), f64(ego_head), f64(x), f64(pos), f64(vel), f64(head),
                                f64(length), f64(width), np.ascontiguousarray(self_index, dtype=np.int64),
                                float(self.sensing_radius), VEHICLE_LENGTH, VEHICLE_WIDTH, NEAREST_CHECKED, feats,
-                               mask, clearance)
+                               mask, clearance, object_ego, f64(out["lane"][idx, 3]), f64(self._priority(out, idx)))
         out[key][idx], out[key + "_mask"][idx], out[clear_key][idx] = feats, mask, clearance
+
+    def _priority(self, out: dict[str, Any], idx: np.ndarray) -> np.ndarray:
+        """``[n]`` right-of-way keys of the slots ``idx`` (lower goes first): in a junction the
+        step its lane was entered, outside ``10⁶`` plus the distance to its lane's end [m]."""
+        junction = ~out["marked"][idx].any(-1)
+        return np.where(junction, self.lane_since[idx], 1e6 + self.lane_left[idx])
 
     def _lane_geometry(self, lane, lanes, position) -> tuple[np.ndarray, tuple]:
         """``(frame, (d_lo, d_hi, lo_marked, hi_marked))`` of ``lane`` at ``position``, cached per
