@@ -383,6 +383,12 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         # the body's extent across the lane at the heading limit (the heading barrier keeps |ψ| below it)
         body = np.full_like(psi, body_extent(c.heading_limit) + c.road_margin)
         edges = np.stack([a["edges"][..., 0] + body, a["edges"][..., 1] - body], -1)
+        # a vehicle already outside its corridor (spawned off-centre, or the Bullet vehicle's
+        # drift from the kinematic model): the corridor is widened to where it is, so that the
+        # HOCBF asks it not to drift further instead of an instant return no control can give
+        # (at rest only reversing would): its body keeps the rest of the margin
+        d = a["x"][..., 1]
+        edges = np.stack([np.minimum(edges[..., 0], d), np.maximum(edges[..., 1], d)], -1)
         bounded = np.isfinite(edges) & alive[..., None]
         edges = np.where(bounded, edges, 0.0).astype(float_type)
         headway = (c.headway * np.maximum(speed, 0.0))[..., None]
