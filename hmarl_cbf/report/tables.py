@@ -252,4 +252,22 @@ def rollout_table(json_paths: list[str]) -> str:
                                                 else f"{v:.3f}"))
         cells.append(f"{PAPER_UNIFORM_SUCCESS[scenario]:.2f}" if scenario in PAPER_UNIFORM_SUCCESS else "—")
         lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n\n" + cause_table(json_paths)
+
+
+def cause_table(json_paths: list[str]) -> str:
+    """Markdown table of the failure taxonomy of driving-suite rollout JSONs: one row per file,
+    one column per ``result/cause`` or ``result/place`` any file has (rates over the vehicles
+    spawned; ``—``: no such failure)."""
+    import json
+
+    rows = [json.loads(Path(p).read_text()) for p in json_paths]
+    keys = sorted({k for d in rows for k in d.get("causes", {})})
+    head = ["env", "policy", "spawned", *keys]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for d in rows:
+        causes = d.get("causes", {})
+        cells = [d["config"]["env"], d["config"]["policy"], f"{d.get('spawned', 0):.0f}"]
+        cells += [f"{causes[k]:.3f}" if k in causes else "—" for k in keys]
+        lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"

@@ -123,8 +123,10 @@ def test_frenet_features_match_metadrive_lane_geometry(scenario):
             p, lat = lane.local_coordinates(v.position)
             assert out["x"][s, 0] == pytest.approx(p, abs=1e-6)
             assert out["x"][s, 1] == pytest.approx(-lat, abs=1e-6)  # left-positive
-            assert out["x"][s, 2] == pytest.approx(float(wrap_angle(v.heading_theta - lane.heading_theta_at(p))),
-                                                   abs=1e-6)
+            speed = float(np.dot(v.velocity, [math.cos(v.heading_theta), math.sin(v.heading_theta)]))
+            # ψ: the direction of travel relative to the lane when moving (the vehicle slips), the body's at rest
+            travel = math.atan2(v.velocity[1], v.velocity[0]) if speed > 1.0 else v.heading_theta
+            assert out["x"][s, 2] == pytest.approx(float(wrap_angle(travel - lane.heading_theta_at(p))), abs=1e-5)
             kappa = lane.direction / lane.radius if type(lane).__name__ == "CircularLane" else 0.0
             assert out["x"][s, 4] == pytest.approx(kappa, abs=1e-9)
             # neighbours: positions in the ego's lane frame as MetaDrive computes them (near the ego)

@@ -214,3 +214,63 @@ def test_the_inner_u_turn_is_too_tight_so_its_lane_ends_before_the_junction(maps
     assert routes.escape(inner, u_turn) == 1 and routes.escape(outer, u_turn) == 0
     straight = (">", ">>", ">>>", "1X1_0_", "1X1_1_")
     assert math.isinf(routes.profile(inner, straight)[3])  # straight on, the inner lane is fine
+
+
+def _crossing(priority, road, gap: float):
+    """Two egos on straight lanes crossing at right angles, each ``gap`` m before the crossing:
+    ego 0 drives +x along y = 0, ego 1 drives +y along x = 0."""
+    from hmarl_cbf.envs.metadrive import frenet
+    from hmarl_cbf.envs.metadrive.worker import VEHICLE_LENGTH, VEHICLE_WIDTH
+
+    frames = np.array([[frenet.STRAIGHT, -50.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+                       [frenet.STRAIGHT, 0.0, -50.0, 0.0, 1.0, 0.0, 0.0, 1.0]])
+    ego = np.array([[-gap, 0.0], [0.0, -gap]])
+    head = np.array([0.0, np.pi / 2])
+    x = np.array([[50.0 - gap, 0.0, 0.0, 5.0, 0.0], [50.0 - gap, 0.0, 0.0, 5.0, 0.0]])
+    vel = np.array([[5.0, 0.0], [0.0, 5.0]])
+    feats, mask, clearance = np.empty((2, 3, 6)), np.empty((2, 3), np.bool_), np.empty(2)
+    frenet.object_features(frames, ego, head, x, ego, vel, head, np.full(2, VEHICLE_LENGTH),
+                           np.full(2, VEHICLE_WIDTH), np.array([0, 1]), 30.0, VEHICLE_LENGTH, VEHICLE_WIDTH, 4,
+                           feats, mask, clearance, np.array([0, 1]), np.asarray(road, float),
+                           np.asarray(priority, float))
+    return mask.any(-1)
+
+
+def test_right_of_way_leaves_a_crossing_conflict_to_the_vehicle_that_yields():
+    """On different roads, each ahead of the other: the vehicle with priority (lower key)
+    drops the other from its barrier set, the other keeps it; equal keys, the same road, or
+    closer than two car lengths: both keep it."""
+    assert _crossing([0.0, 1.0], [1, 2], 15.0).tolist() == [False, True]  # ego 0 goes first
+    assert _crossing([1.0, 0.0], [1, 2], 15.0).tolist() == [True, False]
+    assert _crossing([0.0, 0.0], [1, 2], 15.0).tolist() == [True, True]  # a tie: both yield
+    assert _crossing([0.0, 1.0], [1, 1], 15.0).tolist() == [True, True]  # one road: both responsible
+    assert _crossing([0.0, 1.0], [1, 2], 5.0).tolist() == [True, True]  # already close: both
+
+
+def test_every_vehicle_starts_inside_its_road_corridor():
+    """Spawned off-centre or not, every vehicle's road barrier is non-negative at the start, so
+    no QP begins infeasible because of the road (the corridor is widened to where it is)."""
+    env = make_env("metadrive-intersection", processes=False, n_agents=20)
+    try:
+        layer = env.make_safety_layer()
+        _, info = layer(env.safety_inputs(), layer.spec.default(env.dtype).expand(1, env.n_agents, -1))
+        road = info.barrier_values["road"][env.alive]
+        assert road.numel() and (road >= -1e-6).all()
+        assert not bool(info.fallback[env.alive].any())
+    finally:
+        env.close()
+
+
+def test_report_tabulates_the_causes_of_every_rollout(tmp_path):
+    from hmarl_cbf.report.tables import cause_table
+
+    paths = []
+    for k, causes in enumerate(({"timeout/standing_still": 0.25, "crash/spawn": 0.05}, {"out_of_road/lane_end": 0.1})):
+        path = tmp_path / f"r{k}.json"
+        path.write_text(json.dumps({"config": {"env": "metadrive-merging", "policy": f"p{k}"}, "spawned": 20.0,
+                                    "causes": causes}))
+        paths.append(str(path))
+    lines = cause_table(paths).strip().splitlines()
+    assert lines[0] == "| env | policy | spawned | crash/spawn | out_of_road/lane_end | timeout/standing_still |"
+    assert lines[2] == "| metadrive-merging | p0 | 20 | 0.050 | — | 0.250 |"
+    assert lines[3] == "| metadrive-merging | p1 | 20 | — | 0.100 | — |"

@@ -22,7 +22,9 @@ Per step it returns (``N`` slots, ``K`` neighbours, ``O`` obstacles):
 - ``obs [N, obs_dim]``: the observation (``observation="features"``: :mod:`.observation`'s
   features over MetaDrive's ego and navigation state, MetaDrive's lidar off; ``"lidar"``:
   MetaDrive's ``LidarStateObservation``); zeros for empty slots;
-- ``x [N, 5]``: Frenet state ``(p, d, ψ, v, κ)`` on the current lane (:mod:`.frenet`);
+- ``x [N, 5]``: Frenet state ``(p, d, ψ, v, κ)`` on the current lane (:mod:`.frenet`); ``ψ`` is
+  the direction of travel relative to the lane above :data:`COURSE_SPEED` (the vehicle slips),
+  the body's below;
 - ``lane [N, 4]``: lane index (0 = leftmost), lanes of the road, lane width [m], road id
   (a checksum of the road's name: the same in every process, unlike ``hash``);
 - ``edges [N, 2]``: lateral offsets ``(d_lo, d_hi)`` of the drivable road's right and left edges,
@@ -63,6 +65,8 @@ VEHICLE_LENGTH, VEHICLE_WIDTH = 4.515, 1.852  # MetaDrive's static_default vehic
 NEAREST_CHECKED = 4
 #: How far beyond its lane edge a vehicle may go on a side without a line of its own [m].
 OPEN_SIDE_ALLOWANCE = 0.0
+#: Above this speed the Frenet heading ψ is the course (direction of travel), below it the body's [m/s].
+COURSE_SPEED = 1.0
 #: A vehicle slower than this stands still [m/s]; a timeout after standing this long is "standing".
 STANDING_SPEED, STANDING_STEPS = 0.5, 30
 #: A standing vehicle ahead within this gap (and this far across) blocks the ego [m].
@@ -412,6 +416,16 @@ class SlotWorker:
             self._fill_objects(out, "obstacles", "clearance_obstacles", idx, frames, x, ego, ego_head,
                                np.full(len(idx), -1), b[:, :2], np.zeros_like(b[:, :2]), b[:, 2], b[:, 3], b[:, 4])
         self._track_standing(out, idx, x)
+        # the planning model's ψ is the course (direction of travel) relative to the lane: the
+        # Bullet vehicle slips, its body turned up to ~0.1 rad from its velocity in a 10 m turn,
+        # while ḋ = v sin ψ holds for the course exactly (and the action map was identified on
+        # the path's curvature); at rest the course is undefined: the body heading stands in
+        ego_vel = vel[self_index]
+        moving = ego_speed > COURSE_SPEED
+        course = np.arctan2(ego_vel[:, 1], ego_vel[:, 0])
+        slip = frenet.wrap_angle(course - ego_head)
+        out["x"][idx, 2] = np.where(moving, frenet.wrap_angle(x[:, 2] + slip), x[:, 2])
+        x = out["x"][idx]
         if self.observation == "features":
             state = out["obs"][idx]
             obs = feature_observation(state, x, out["lane"][idx], out["edges"][idx], out["marked"][idx],
