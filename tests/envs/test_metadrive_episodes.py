@@ -216,7 +216,7 @@ def test_the_inner_u_turn_is_too_tight_so_its_lane_ends_before_the_junction(maps
     assert math.isinf(routes.profile(inner, straight)[3])  # straight on, the inner lane is fine
 
 
-def _crossing(priority, road, gap: float):
+def _crossing(priority, road, gap: float, speed: float = 5.0):
     """Two egos on straight lanes crossing at right angles, each ``gap`` m before the crossing:
     ego 0 drives +x along y = 0, ego 1 drives +y along x = 0."""
     from hmarl_cbf.envs.metadrive import frenet
@@ -226,8 +226,8 @@ def _crossing(priority, road, gap: float):
                        [frenet.STRAIGHT, 0.0, -50.0, 0.0, 1.0, 0.0, 0.0, 1.0]])
     ego = np.array([[-gap, 0.0], [0.0, -gap]])
     head = np.array([0.0, np.pi / 2])
-    x = np.array([[50.0 - gap, 0.0, 0.0, 5.0, 0.0], [50.0 - gap, 0.0, 0.0, 5.0, 0.0]])
-    vel = np.array([[5.0, 0.0], [0.0, 5.0]])
+    x = np.array([[50.0 - gap, 0.0, 0.0, speed, 0.0], [50.0 - gap, 0.0, 0.0, speed, 0.0]])
+    vel = np.array([[speed, 0.0], [0.0, speed]])
     feats, mask, clearance = np.empty((2, 3, 6)), np.empty((2, 3), np.bool_), np.empty(2)
     frenet.object_features(frames, ego, head, x, ego, vel, head, np.full(2, VEHICLE_LENGTH),
                            np.full(2, VEHICLE_WIDTH), np.array([0, 1]), 30.0, VEHICLE_LENGTH, VEHICLE_WIDTH, 4,
@@ -237,14 +237,16 @@ def _crossing(priority, road, gap: float):
 
 
 def test_right_of_way_leaves_a_crossing_conflict_to_the_vehicle_that_yields():
-    """On different roads, each ahead of the other: the vehicle with priority (lower key)
-    drops the other from its barrier set, the other keeps it; equal keys, the same road, or
-    closer than two car lengths: both keep it."""
+    """On different roads, each ahead of the other: the vehicle with priority (lower key; a
+    tie: the lower index) drops the other from its barrier set, the other keeps it; on the
+    same road, or when the other could no longer stop a car length short (4 m/s²), both keep it."""
     assert _crossing([0.0, 1.0], [1, 2], 15.0).tolist() == [False, True]  # ego 0 goes first
     assert _crossing([1.0, 0.0], [1, 2], 15.0).tolist() == [True, False]
-    assert _crossing([0.0, 0.0], [1, 2], 15.0).tolist() == [True, True]  # a tie: both yield
+    assert _crossing([0.0, 0.0], [1, 2], 15.0).tolist() == [False, True]  # a tie: the lower index
     assert _crossing([0.0, 1.0], [1, 1], 15.0).tolist() == [True, True]  # one road: both responsible
-    assert _crossing([0.0, 1.0], [1, 2], 5.0).tolist() == [True, True]  # already close: both
+    # 7 m apart: at 5 m/s the other needs 4.5 + 3.1 m, at 1 m/s 4.6 m
+    assert _crossing([0.0, 1.0], [1, 2], 5.0).tolist() == [True, True]
+    assert _crossing([0.0, 1.0], [1, 2], 5.0, speed=1.0).tolist() == [False, True]
 
 
 def test_every_vehicle_starts_inside_its_road_corridor():

@@ -20,6 +20,10 @@ import numpy as np
 from numba import njit
 
 STRAIGHT, CIRCULAR = 0.0, 1.0
+#: A vehicle is on the ego's path when its body overlaps the ego's lane band widened by this [m].
+PATH_MARGIN = 0.5
+#: The deceleration a yielding vehicle is counted on for stopping short of a conflict [m/s²].
+YIELD_BRAKE = 4.0
 
 
 def wrap_angle(a):
@@ -111,11 +115,15 @@ def object_features(frames, ego, ego_head, x, pos, vel, head, length, width, sel
                                             ego_width)
             eligible = dist[j] <= radius and rel[j, 0] > -rel[j, 4]
             r = object_ego[j]
-            if (eligible and r >= 0 and r != i and road[r] != road[i] and priority[i] < priority[r]
-                    and dist[j] > 2.0 * ego_length):
+            first = priority[i] < priority[r] or (priority[i] == priority[r] and i < r)
+            off_path = abs(rel[j, 1]) > rel[j, 5] + PATH_MARGIN
+            v_r = max(x[r, 3], 0.0) if r >= 0 else 0.0
+            can_stop = dist[j] >= ego_length + v_r * v_r / (2.0 * YIELD_BRAKE)
+            if eligible and r >= 0 and r != i and road[r] != road[i] and first and off_path and can_stop:
                 # right of way: on another road, each ahead of the other (a crossing or merging
-                # conflict) and not yet close: the one with priority leaves the barrier to the one
-                # that yields (closer than two car lengths both keep it)
+                # conflict): the one with priority (ties: the lower index) leaves the barrier to
+                # the one that yields — while that one is not yet on its path and can still stop
+                # a car length short of it (else both keep it)
                 if not _behind(frames, ego, ego_head, x, r, ego[i, 0], ego[i, 1], ego_head[i], ego_length, ego_width):
                     eligible = False
             key[j] = dist[j] if eligible else math.inf

@@ -66,15 +66,6 @@ class RouteProfiles:
         self._cache: dict[tuple, tuple[np.ndarray, np.ndarray, float, float]] = {}
         self._escape: dict[tuple, int] = {}
 
-    def _next_roads(self, lane, route: tuple[str, ...]) -> tuple[list[tuple[str, str]], bool]:
-        """Roads after ``lane``'s along ``route`` (or every road leaving its end node, off the
-        route), and whether ``lane``'s road is the route's last (the destination)."""
-        start, end = lane.index[0], lane.index[1]
-        for i in range(len(route) - 1):
-            if route[i] == start and route[i + 1] == end:
-                return [(route[j], route[j + 1]) for j in range(i + 1, len(route) - 1)], i + 2 == len(route)
-        return [(end, nxt) for nxt in self.net.graph.get(end, {})][:1], False
-
     def _continuation(self, lane, road: tuple[str, str]):
         lanes = self.net.graph.get(road[0], {}).get(road[1], [])
         if not lanes:
@@ -83,33 +74,60 @@ class RouteProfiles:
         gap, best = min((float(np.linalg.norm(_start(c) - end)), k) for k, c in enumerate(lanes))
         return lanes[best] if gap <= CONTINUATION_GAP else None
 
+    def _next_lanes(self, lane, route: tuple[str, ...], at: int) -> tuple[list, int]:
+        """The lanes that continue ``lane`` (whose end node is ``route[at]``; ``at = −1``: off the
+        route) towards the route's next node, and the route index they reach: the route's own
+        next road, else a parallel way of one or two roads that rejoins the route further on (the
+        bottleneck's merging curves: the route runs through the straight lane, the outer lanes
+        merge by their own roads). ``([], at)`` where nothing continues ``lane``."""
+        node = lane.index[1]
+        if 0 <= at < len(route) - 1:
+            nxt = self._continuation(lane, (node, route[at + 1]))
+            if nxt is not None:
+                return [nxt], at + 1
+        later = {n: k for k, n in enumerate(route) if k > at} if at >= 0 else {}
+        for m in self.net.graph.get(node, {}):
+            first = self._continuation(lane, (node, m))
+            if first is None:
+                continue
+            if m in later:
+                return [first], later[m]
+            for k in self.net.graph.get(m, {}):
+                second = self._continuation(first, (m, k))
+                if second is not None and k in later:
+                    return [first, second], later[k]
+        if at < 0:  # off the route: follow the first road that goes on
+            for m in self.net.graph.get(node, {}):
+                first = self._continuation(lane, (node, m))
+                if first is not None:
+                    return [first], -1
+        return [], at
+
     def profile(self, lane, route: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray, float, float]:
         """``(S [M], V [M], own_limit, end_at)`` of ``lane`` on ``route``: the points ahead and
-        their speeds, ``lane``'s own curve speed, and the arc length of the end of the ending
-        lane the path reaches (``inf``: none within :data:`LOOKAHEAD`)."""
+        their speeds, ``lane``'s own curve speed, and the arc length of the end of the path
+        (``inf``: it goes on to the destination, or past :data:`LOOKAHEAD`)."""
         key = (lane.index, route)
         hit = self._cache.get(key)
         if hit is not None:
             return hit
         S, V, end_at = [], [], math.inf
-        roads, final = self._next_roads(lane, route)
+        start, node = lane.index[0], lane.index[1]
+        at = next((i + 1 for i in range(len(route) - 1) if route[i] == start and route[i + 1] == node), -1)
         cur, offset = lane, 0.0
-        for road in roads:
-            if offset + cur.length > LOOKAHEAD:
+        while offset + cur.length <= LOOKAHEAD and at != len(route) - 1:  # the route's last node: arrived
+            lanes, at = self._next_lanes(cur, route, at)
+            if not lanes or any(0.0 < _radius(n) < MIN_TURN_RADIUS for n in lanes):
+                if lanes or self.net.graph.get(cur.index[1]):  # a dead end inside the map
+                    end_at = offset + cur.length
                 break
-            nxt = self._continuation(cur, road)
-            if nxt is None or 0.0 < _radius(nxt) < MIN_TURN_RADIUS:
-                end_at = offset + cur.length
-                break
-            offset += cur.length
-            v = _curve_speed(nxt, self.lateral_accel)
-            if math.isfinite(v):
-                S.append(offset)
-                V.append(v)
-            cur = nxt
-        else:
-            if not roads and not final and self.net.graph.get(lane.index[1]):
-                end_at = lane.length  # off the route with nowhere to go
+            for nxt in lanes:
+                offset += cur.length
+                v = _curve_speed(nxt, self.lateral_accel)
+                if math.isfinite(v):
+                    S.append(offset)
+                    V.append(v)
+                cur = nxt
         if math.isfinite(end_at):
             S.append(end_at - STOP_MARGIN)
             V.append(0.0)

@@ -458,11 +458,12 @@ class SlotWorker:
 
         **Right of way.** Two vehicles on different roads, each ahead of the other in its own
         lane frame (a crossing or merging conflict: in a junction, at a merge), would each hold
-        a barrier to the other and could wait for each other for ever. Unless they are already
-        within two car lengths, the one with priority leaves that barrier to the other: a
-        vehicle already in the junction (a lane without lines of its own) before one outside
-        it, inside the junction the one that entered first, outside it the one nearer the end
-        of its lane (:meth:`_priority`)."""
+        a barrier to the other and could wait for each other for ever. The one with priority
+        leaves that barrier to the other while the other is not yet on its path (bodies apart
+        across the lane) and can still stop a car length short of it braking at 4 m/s². Priority:
+        a vehicle already in the junction (a lane without lines of its own) before one outside
+        it, inside the junction the one that entered first, outside it the one nearer the end of
+        its lane (:meth:`_priority`), ties by slot."""
         cap, n, M = out[key].shape[1], len(idx), len(pos)
         if M == 0 or cap == 0:
             return
