@@ -89,6 +89,13 @@ def test_eval_needs_only_the_run_dir_and_rejects_foreign_checkpoints(tmp_path):
     data = json.loads(out.read_text())
     for key in ("success_rate", "safety_rate", "safety_rate_exact", "reward", "min_barrier", "qp_infeasible_rate"):
         assert key in data
+    # held-out episodes: another seed gives other episodes, and the JSON records the seeds
+    held = tmp_path / "held.json"
+    assert main(["eval", str(run), "--json", str(held), "--episodes", "2", "--seed", "777"]) == 0
+    other = json.loads(held.read_text())
+    assert other["config"]["seed"] == 777 and other["config"]["batch_seeds"] == [777]
+    assert data["config"]["seed"] == tiny().eval_seed
+    assert other["per_episode"]["reward"] != data["per_episode"]["reward"]
     # a checkpoint of lidar-target loaded for lidar-spread is refused with a clear message
     text = (run / "config.yaml").read_text().replace("env: lidar-target", "env: lidar-spread")
     (run / "config.yaml").write_text(text)

@@ -13,7 +13,8 @@ which it ends. With ``v₀`` the speed and ``ℓ₀`` the lane at initiation:
   above ``tol``: it slows down, it never holds a vehicle at rest);
 - left / right lane change: lane ``ℓ₀ ∓ 1`` (lane 0 is the leftmost), ``v_des = max(v₀, v_min)``;
   ends when the vehicle is in the target lane within ``lane_tolerance`` of its centre; only
-  available when that lane exists, and not inside junctions (the mask).
+  available when that lane exists, no continuous line lies between (``env.lane_change_room``),
+  and not inside junctions (the mask).
 
 No skill keeps a vehicle at rest: whether it waits (behind a vehicle, before a curve or the
 end of its lane) is the barriers' decision, which the QP takes every step. Every skill also
@@ -81,8 +82,9 @@ def driving_skills(config: DrivingSkillConfig | None = None) -> SkillSet:
               lambda env, t: env.speed() >= t[..., 0] - c.tolerance),
         Skill("yield", lambda env: env.alive & (env.speed() > c.tolerance), slower,
               lambda env, t: env.speed() <= t[..., 0] + c.tolerance),
-        Skill("left_lane_change", lambda env: env.on_marked_road() & (env.lane_index() > 0), left, lane_reached),
-        Skill("right_lane_change", lambda env: env.on_marked_road() & (env.lane_index() < env.lane_count() - 1),
-              right, lane_reached),
+        Skill("left_lane_change", lambda env: env.on_marked_road() & (env.lane_index() > 0)
+              & env.lane_change_room()[..., 0], left, lane_reached),
+        Skill("right_lane_change", lambda env: env.on_marked_road() & (env.lane_index() < env.lane_count() - 1)
+              & env.lane_change_room()[..., 1], right, lane_reached),
     ]
     return SkillSet(skills, "drive", c.t_max)

@@ -55,7 +55,8 @@ def test_episode_runs_past_the_horizon_until_every_vehicle_has_finished():
 
 
 def _end(**kw):
-    return {"off_lane": False, "white_line": False, "yellow_line": False, "sidewalk": False, "junction": False,
+    return {"off_lane": False, "white_line": False, "yellow_line": False, "sidewalk": False, "toll_too_fast": False,
+            "junction": False,
             "lane_end": math.inf, "on_route": True, **kw}
 
 
@@ -68,6 +69,10 @@ def test_outcome_names_each_result_cause_and_place():
     assert (off["result"], off["cause"], off["place"]) == ("out_of_road", "yellow_line", "junction_turn")
     assert outcome(flags("out_of_road"), _end(off_lane=True, lane_end=4.0), 0, False)["place"] == "lane_end"
     assert outcome(flags("out_of_road"), _end(white_line=True), 0, False)["place"] == "elsewhere"
+    # several tests fired (off every lane and on the sidewalk): the physical one is named
+    assert outcome(flags("out_of_road"), _end(off_lane=True, sidewalk=True), 0, False)["cause"] == "sidewalk"
+    toll = outcome(flags("out_of_road"), _end(off_lane=True, toll_too_fast=True), 0, False)
+    assert (toll["cause"], toll["place"]) == ("toll_too_fast", "tollgate")
     assert outcome(flags("max_step"), _end(), 100, False)["cause"] == "standing_still"
     assert outcome(flags("max_step"), _end(), 100, True)["cause"] == "blocked"
     assert outcome(flags("max_step"), _end(), 3, False)["cause"] == "moving"

@@ -298,6 +298,11 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         """``[B, N]`` bool: both sides of the current road are marked (not inside a junction)."""
         return self._t["on_marked_road"]
 
+    def lane_change_room(self) -> torch.Tensor:
+        """``[B, N, 2]`` bool: the drivable road goes on for a whole lane to the (left, right) of
+        the current lane (no continuous line or road edge on that side)."""
+        return self._t["lane_change_room"]
+
     def odometer(self) -> torch.Tensor:
         """``[B, N]`` distance driven by the slot's vehicle since it spawned [m]."""
         return self._t["odometer"]
@@ -437,6 +442,9 @@ _DERIVED = {
     "lane_index": lambda a: np.rint(a["lane"][..., 0]).astype(np.int64),
     "lane_count": lambda a: np.rint(a["lane"][..., 1]).astype(np.int64),
     "on_marked_road": lambda a: a["marked"].all(-1) & a["alive"],
+    "lane_change_room": lambda a: np.stack([a["edges"][..., 1] >= 1.5 * a["lane"][..., 2] - 0.05,
+                                            a["edges"][..., 0] <= -1.5 * a["lane"][..., 2] + 0.05], -1)
+    & a["alive"][..., None],
 }
 
 

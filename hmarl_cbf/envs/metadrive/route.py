@@ -12,7 +12,9 @@ from ``L``'s start] with the speed allowed there,
 
 - ``sqrt(a_lat R)`` from the start of every circular lane of radius ``R`` (the lateral
   acceleration of a vehicle following it stays within ``a_lat``),
-- ``0`` at :data:`STOP_MARGIN` before the end of an ending lane.
+- ``0`` at :data:`STOP_MARGIN` before the end of an ending lane,
+- :data:`TOLL_SPEED` from the start of a tollgate lane (MetaDrive counts a vehicle that
+  passes its 10 m in under 3 s as out of road).
 
 At arc length ``p`` the limit is the braking envelope of those points,
 ``v_lim(p) = min(sqrt(a_lat R_L), min_{S_m ≥ p} sqrt(V_m² + 2 a_brake (S_m − p)))``: a
@@ -36,13 +38,25 @@ LOOKAHEAD = 120.0
 MIN_TURN_RADIUS = 2.94
 
 
+#: The speed through the tollgate's booth lanes [m/s] (10 m in at least 30 steps: ≤ 3.3 m/s).
+TOLL_SPEED = 2.5
+
+
+def _is_toll(lane) -> bool:
+    """A lane of MetaDrive's TollGate block (``$``; a road belongs to its end node's block)."""
+    start, end = lane.index[0], lane.index[1]
+    return "$" in (start if start.startswith("-") else end)
+
+
 def _radius(lane) -> float:
     return float(getattr(lane, "radius", 0.0)) if hasattr(lane, "center") else 0.0
 
 
 def _curve_speed(lane, lateral_accel: float) -> float:
+    """The speed ``lane`` allows everywhere: its curve speed, and :data:`TOLL_SPEED` in a tollgate."""
     radius = _radius(lane)
-    return math.sqrt(lateral_accel * radius) if radius > 0 else math.inf
+    curve = math.sqrt(lateral_accel * radius) if radius > 0 else math.inf
+    return min(curve, TOLL_SPEED) if _is_toll(lane) else curve
 
 
 def _start(lane) -> np.ndarray:

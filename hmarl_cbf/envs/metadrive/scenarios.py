@@ -67,7 +67,16 @@ class EndStates:
     """Mixin: keeps, for every vehicle whose done test fires, what MetaDrive saw at that moment
     (``end_states[vehicle_id]``): position, speed, lane index, and which of MetaDrive's
     out-of-road tests fired (off every lane, on a continuous white / yellow line, on the
-    sidewalk). The vehicle may be recycled right after, so this is the only place to read it."""
+    sidewalk, through the tollgate too fast). The vehicle may be recycled right after, so this
+    is the only place to read it."""
+
+    def _left_toll_too_fast(self, vehicle_id) -> bool:
+        """The tollgate's rule: out of road for passing its booths in under ``min_pass_steps``."""
+        stay = getattr(self, "stay_time_manager", None)
+        if stay is None or vehicle_id not in stay.entry_time or vehicle_id not in stay.exit_time:
+            return False
+        passed = stay.exit_time[vehicle_id] - stay.entry_time[vehicle_id]
+        return passed < self.config["vehicle_config"]["min_pass_steps"]
 
     def done_function(self, vehicle_id):
         done, done_info = super().done_function(vehicle_id)
@@ -77,7 +86,8 @@ class EndStates:
                 "position": tuple(float(c) for c in v.position), "speed": float(v.speed),
                 "lane_index": v.lane_index, "lane": v.lane,
                 "off_lane": not v.on_lane, "white_line": bool(v.on_white_continuous_line),
-                "yellow_line": bool(v.on_yellow_continuous_line), "sidewalk": bool(v.crash_sidewalk)}
+                "yellow_line": bool(v.on_yellow_continuous_line), "sidewalk": bool(v.crash_sidewalk),
+                "toll_too_fast": self._left_toll_too_fast(vehicle_id)}
         return done, done_info
 
 

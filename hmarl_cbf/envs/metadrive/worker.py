@@ -63,8 +63,6 @@ DONE_FLAGS = ("arrive_dest", "crash_vehicle", "crash_object", "crash_building", 
 VEHICLE_LENGTH, VEHICLE_WIDTH = 4.515, 1.852  # MetaDrive's static_default vehicle [m]
 #: How many of the nearest objects the true clearance checks (rectangle distances).
 NEAREST_CHECKED = 4
-#: How far beyond its lane edge a vehicle may go on a side without a line of its own [m].
-OPEN_SIDE_ALLOWANCE = 0.0
 #: Above this speed the Frenet heading ψ is the course (direction of travel), below it the body's [m/s].
 COURSE_SPEED = 1.0
 #: A vehicle slower than this stands still [m/s]; a timeout after standing this long is "standing".
@@ -75,8 +73,8 @@ BLOCKING_GAP, BLOCKING_LATERAL = 8.0, 1.5
 LANE_END_ZONE = 15.0
 #: The outcome of a vehicle, and the causes / places of failures (see :func:`outcome`).
 RESULTS = ("arrived", "crash", "out_of_road", "timeout")
-OUT_OF_ROAD_CAUSES = ("off_lane", "white_line", "yellow_line", "sidewalk")
-OUT_OF_ROAD_PLACES = ("junction_turn", "lane_end", "elsewhere")
+OUT_OF_ROAD_CAUSES = ("toll_too_fast", "sidewalk", "yellow_line", "white_line", "off_lane")  # the rule, then physical
+OUT_OF_ROAD_PLACES = ("tollgate", "junction_turn", "lane_end", "elsewhere")
 TIMEOUT_CAUSES = ("standing_still", "blocked", "moving_off_route", "moving")
 
 
@@ -87,10 +85,11 @@ def outcome(flags: list[bool], end: dict[str, Any], still_steps: int, blocked: b
 
     - ``arrived``; ``crash`` (place = what it hit, ``vehicle | object | building``; the cause
       is the recorder's, :data:`~hmarl_cbf.metrics.driving.CRASH_CAUSES`);
-    - ``out_of_road``: cause = the MetaDrive test that fired (:data:`OUT_OF_ROAD_CAUSES`),
-      place = ``junction_turn`` (a lane without lines of its own: junctions, roundabouts,
-      the bottleneck's merging curves), ``lane_end`` (within :data:`LANE_END_ZONE` of the end
-      of an ending lane), or ``elsewhere``;
+    - ``out_of_road``: cause = the MetaDrive test that fired, the tollgate's rule (through its
+      booths in under 3 s) or else the most physical first where several did
+      (:data:`OUT_OF_ROAD_CAUSES`), place = ``tollgate`` for that rule, ``junction_turn`` (a lane
+      without lines of its own: junctions, roundabouts, the bottleneck's merging curves),
+      ``lane_end`` (within :data:`LANE_END_ZONE` of the end of an ending lane), or ``elsewhere``;
     - ``timeout`` (MetaDrive's ``max_step``, or the episode's hard end): ``standing_still``
       (for ``still_steps`` ≥ :data:`STANDING_STEPS` steps), ``blocked`` (standing, behind a
       standing vehicle), ``moving_off_route`` or ``moving``.
@@ -105,7 +104,8 @@ def outcome(flags: list[bool], end: dict[str, Any], still_steps: int, blocked: b
         res["result"] = "out_of_road"
         fired = [c for c in OUT_OF_ROAD_CAUSES if end.get(c)]
         res["cause"] = fired[0] if fired else "off_lane"
-        res["place"] = ("lane_end" if end.get("lane_end", np.inf) <= LANE_END_ZONE
+        res["place"] = ("tollgate" if res["cause"] == "toll_too_fast"
+                        else "lane_end" if end.get("lane_end", np.inf) <= LANE_END_ZONE
                         else "junction_turn" if end.get("junction") else "elsewhere")
     elif still_steps >= STANDING_STEPS:
         res["cause"] = "blocked" if blocked else "standing_still"
@@ -501,20 +501,31 @@ class SlotWorker:
 
     @staticmethod
     def _edges(lane, lanes, position) -> tuple[float, float, bool, bool]:
-        """``(d_lo, d_hi, lo_marked, hi_marked)``: right and left edges of the road's lane group,
-        as lateral offsets (left-positive) in ``lane``'s frame at the vehicle's position. A side
-        without a line of its own (junction and roundabout lanes: the nearby lines belong to
-        other roads) is reported as unmarked; on the right such a side gets
-        :data:`OPEN_SIDE_ALLOWANCE` m beyond the lane edge, on the left none (the leftmost
-        lane's left edge is where the centre divider of the oncoming roads runs)."""
-        def offset(other, side):  # side +1 left edge, −1 right edge
-            line = other.line_types[0 if side > 0 else 1] if getattr(other, "line_types", None) else None
-            marked = not (line is None or "UNKNOWN" in str(line) or "NONE" in str(line).upper())
+        """``(d_lo, d_hi, lo_marked, hi_marked)``: the right and left edges of the drivable part
+        of the road around ``lane``, as lateral offsets (left-positive) in ``lane``'s frame at
+        the vehicle's position: from ``lane`` outwards across broken lines, up to the first
+        continuous line or road edge (crossing either is out of road for MetaDrive; the
+        tollgate's booth lanes are walled in by them). A side without a line of its own
+        (junction and roundabout lanes: the nearby lines belong to other roads) is reported as
+        unmarked and ends at the group's outermost lane edge."""
+        def line(other, side):  # side +1 left line, −1 right line
+            return str(other.line_types[0 if side > 0 else 1]) if getattr(other, "line_types", None) else ""
+
+        def offset(other, side):
+            kind = line(other, side)
+            marked = bool(kind) and "UNKNOWN" not in kind and "NONE" not in kind.upper()
             long_o, _ = other.local_coordinates(position)
             point = other.position(long_o, -side * other.width_at(long_o) / 2)  # MetaDrive lateral: right-positive
-            # the left edge of the leftmost lane is the centre divider: never open
-            allowance = 0.0 if marked or side > 0 else side * OPEN_SIDE_ALLOWANCE
-            return -lane.local_coordinates(point)[1] + allowance, marked
+            return -lane.local_coordinates(point)[1], marked
 
-        (lo, lo_marked), (hi, hi_marked) = offset(lanes[-1], -1), offset(lanes[0], +1)
+        def edge(side):
+            k = next((i for i, other in enumerate(lanes) if other is lane), 0)
+            step = -1 if side > 0 else 1  # lane 0 is the leftmost
+            while 0 <= k + step < len(lanes) and "BROKEN" in line(lanes[k], side):
+                k += step
+            if all("BROKEN" in line(lanes[j], side) or not offset(lanes[j], side)[1] for j in range(len(lanes))):
+                k = 0 if side > 0 else len(lanes) - 1  # no line at all on this side: the group's edge
+            return offset(lanes[k], side)
+
+        (lo, lo_marked), (hi, hi_marked) = edge(-1), edge(+1)
         return lo, hi, lo_marked, hi_marked
