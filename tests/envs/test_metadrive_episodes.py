@@ -11,7 +11,15 @@ import torch
 
 from hmarl_cbf.envs import EnvArgumentError, make_env
 from hmarl_cbf.envs.metadrive.route import STOP_MARGIN, RouteProfiles
-from hmarl_cbf.envs.metadrive.worker import DONE_FLAGS, SlotWorker, outcome
+from hmarl_cbf.envs.metadrive.worker import (
+    DONE_FLAGS,
+    OUT_OF_ROAD_CAUSES,
+    OUT_OF_ROAD_PLACES,
+    RESULTS,
+    TIMEOUT_CAUSES,
+    SlotWorker,
+    outcome,
+)
 from hmarl_cbf.metrics import cause_rates
 
 
@@ -192,7 +200,14 @@ def test_rules_and_idm_policies_drive_whole_episodes_with_outcomes(policy, tmp_p
     d = json.loads(out.read_text())
     outs = d["outcomes"]
     assert len(outs) == d["spawned"] >= 5  # every spawned vehicle, once
-    assert {o["result"] for o in outs} <= {"arrived", "crash", "out_of_road", "timeout"}
+    assert {o["result"] for o in outs} <= set(RESULTS)
+    for o in outs:  # every cause and place is one of the documented taxonomy's
+        if o["result"] == "out_of_road":
+            assert o["cause"] in OUT_OF_ROAD_CAUSES and o["place"] in OUT_OF_ROAD_PLACES
+        elif o["result"] == "timeout":
+            assert o["cause"] in TIMEOUT_CAUSES and o["place"] is None
+        elif o["result"] == "crash":
+            assert o["place"] in ("vehicle", "object", "building")
     for rate, result in (("success_rate", "arrived"), ("crash_rate", "crash"), ("out_of_road_rate", "out_of_road"),
                          ("timeout_rate", "timeout")):
         assert d[rate] == pytest.approx(sum(o["result"] == result for o in outs) / len(outs))

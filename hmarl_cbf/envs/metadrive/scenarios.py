@@ -82,7 +82,9 @@ class EndStates:
         done, done_info = super().done_function(vehicle_id)
         if done:
             v = self.agents[vehicle_id]
-            self.__dict__.setdefault("end_states", {})[vehicle_id] = {
+            if not hasattr(self, "end_states"):
+                self.end_states = {}
+            self.end_states[vehicle_id] = {
                 "position": tuple(float(c) for c in v.position), "speed": float(v.speed),
                 "lane_index": v.lane_index, "lane": v.lane,
                 "off_lane": not v.on_lane, "white_line": bool(v.on_white_continuous_line),

@@ -71,7 +71,7 @@ STANDING_SPEED, STANDING_STEPS = 0.5, 30
 BLOCKING_GAP, BLOCKING_LATERAL = 8.0, 1.5
 #: An out-of-road end within this distance of an ending lane's end happened at the lane end [m].
 LANE_END_ZONE = 15.0
-#: The outcome of a vehicle, and the causes / places of failures (see :func:`outcome`).
+#: The vocabulary of :func:`outcome`: results, and the causes / places of failures.
 RESULTS = ("arrived", "crash", "out_of_road", "timeout")
 OUT_OF_ROAD_CAUSES = ("toll_too_fast", "sidewalk", "yellow_line", "white_line", "off_lane")  # the rule, then physical
 OUT_OF_ROAD_PLACES = ("tollgate", "junction_turn", "lane_end", "elsewhere")
@@ -133,7 +133,7 @@ class SlotWorker:
     def __init__(self, scenario: str, n_slots: int, metadrive_config: dict[str, Any] | None = None,
                  sensing_radius: float = 30.0, max_neighbors: int = 8, max_obstacles: int = 4,
                  horizon: int = 1000, action_map: dict[str, float] | None = None, observation: str = "features",
-                 lateral_accel: float = 2.5, brake: float = 3.0, driver: str = "qp"):
+                 lateral_accel: float = 1.5, brake: float = 3.0, driver: str = "qp"):
         from .assets import require_assets, require_render_assets
 
         require_assets()
@@ -164,7 +164,6 @@ class SlotWorker:
         self.spawned_at = np.zeros(n_slots, np.int64)
         self.still_steps = np.zeros(n_slots, np.int64)  # consecutive steps below STANDING_SPEED
         self.blocked = np.zeros(n_slots, bool)  # a standing vehicle right ahead, at the last step
-        self.lane_end = np.full(n_slots, np.inf)  # distance to the end of an ending lane, last step
         self.lane_of: list[Any] = [None] * n_slots  # the slot's lane index, and since which step
         self.lane_since, self.lane_left = np.zeros(n_slots), np.zeros(n_slots)  # and the distance left on it
         self.route_of: dict[str, tuple[str, ...]] = {}
@@ -183,9 +182,9 @@ class SlotWorker:
         obs, info = self.env.reset(seed=int(seed))
         self.slot_of, self.vehicle_in, self.route_of = {}, [None] * self.n_slots, {}
         self.odometer[:] = 0.0
-        self.still_steps[:], self.blocked[:], self.lane_end[:] = 0, False, np.inf
+        self.still_steps[:], self.blocked[:] = 0, False
         self.spawned, self.over = 0, False
-        self.env.__dict__["end_states"] = {}
+        self.env.end_states = {}
         self._lane_cache = {}  # lane objects may be rebuilt with the map
         self.routes = RouteProfiles(self.env.current_map.road_network, *self.route_params)
         new = self._assign(obs)
@@ -299,7 +298,7 @@ class SlotWorker:
         """The finished vehicle ``aid``'s record (see the module docstring)."""
         flags = [bool(info.get(f, False)) for f in DONE_FLAGS]
         s = self.slot_of.get(aid, -1)
-        end = dict(self.env.__dict__.get("end_states", {}).pop(aid, {}))
+        end = dict(self.env.end_states.pop(aid, {}))
         lane = end.pop("lane", None)
         if lane is not None:
             net = self.env.current_map.road_network
@@ -405,7 +404,6 @@ class SlotWorker:
         routes = [self.route_of.get(aid, ()) for _, aid, _ in slots]
         out["speed_limit"][idx], out["lane_end"][idx], out["lane_escape"][idx] = self.routes.limits(
             lanes_now, routes, x[:, 0])
-        self.lane_end[idx] = out["lane_end"][idx]
         # road margin of the body: lateral half-extent of the rotated rectangle
         half = 0.5 * (VEHICLE_WIDTH * np.abs(np.cos(x[:, 2])) + VEHICLE_LENGTH * np.abs(np.sin(x[:, 2])))
         out["clearance_road"][idx] = np.minimum(out["edges"][idx, 1] - x[:, 1], x[:, 1] - out["edges"][idx, 0]) - half
