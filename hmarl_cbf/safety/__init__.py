@@ -9,6 +9,7 @@ from .barriers import (
     frenet_agent_distance,
     frenet_ellipse_distance,
     frenet_heading_limit,
+    frenet_path_corridor,
     halfspace,
     speed_limit,
 )
@@ -23,6 +24,7 @@ __all__ = [
     "CLASS_K", "CLF", "Barrier", "ControlAffineDynamics", "DoubleIntegrator", "FrenetBicycle",
     "QPParameterSpec", "SafetyInfo", "SafetyInputs", "SafetyLayer", "UnicycleBicycle",
     "agent_distance", "bicycle_agent_distance", "circle_obstacle", "corridor", "frenet_agent_distance",
-    "frenet_ellipse_distance", "frenet_heading_limit", "get_class_k", "halfspace", "lateral_heading_tracking",
+    "frenet_ellipse_distance", "frenet_heading_limit", "frenet_path_corridor", "get_class_k", "halfspace",
+    "lateral_heading_tracking",
     "nearest_neighbors", "speed_limit", "state_tracking", "velocity_vector_tracking_bicycle",
 ]

@@ -523,31 +523,97 @@ def corridor(name: str, index: int = 1, lower: float | None = None, upper: float
     return Barrier(name, fn, relative_degree, False, 2, None, analytic=analytic, compiled=compiled, **kw)
 
 
-def speed_limit(name: str, index: int = 3, **kw) -> Barrier:
-    """Keep a speed coordinate under a per-agent limit: ``b = v_lim − x_k`` with ``v_lim`` read
-    from the family's context ``y = [v_lim]`` (held constant over the step; ``+inf``: no limit).
+def frenet_path_corridor(name: str, recovery: float = 0.1, **kw) -> Barrier:
+    """Keep the Frenet bicycle's lateral offset ``d`` inside ``[lo, hi]`` read per agent from the
+    family's context ``y = [lo, hi]`` (the drivable road edges): ``b = [hi − d, d − lo]``, a
+    second-order barrier **along the path** (in the lane's arc length ``p``, gains ``k₁, k₂``
+    per metre): ``b'' + (k₁ + k₂) b' + k₁ k₂ b ≥ 0`` with ``' = d/dp``.
 
-    Relative degree 1 wherever ``ẋ_k`` is one control times a constant (the Frenet bicycle's
-    ``v̇ = a``): the row is ``g_k u ≤ f_k-term + α b``, one control only, so it is folded into
-    that control's bounds (``as_bounds``). The driving suite uses it for the speed that the
-    route's curves and an ending lane allow within braking distance (:mod:`hmarl_cbf.envs.metadrive.route`).
+    Along the path ``d' = m tan ψ`` (``m = 1 − dκ``) and ``d'' = m² ω / (L cos³ψ) − κ m (tan²ψ +
+    sec²ψ)``: the steering alone decides ``d''``, at any speed, so each row bounds ``ω`` only.
+    The time-domain HOCBF (:func:`corridor`) has ``d̈ = a sin ψ + …`` instead, which at rest
+    reads ``a sin ψ ≤ 0`` at the edge: a vehicle standing at its corridor's edge, heading
+    slightly outwards, could never drive off (no acceleration allowed, and the steering acts only
+    once it moves). Along the path it drives off steering inwards. Valid while the vehicle moves
+    forwards along its lane (``ṗ > 0``; at rest the path it will take is still bounded).
+
+    Outside the corridor (``b < 0``: spawned off-centre, or the Bullet vehicle's drift) the
+    return is asked for at a bounded rate: the last term is ``k₁ k₂ max(b, −recovery)`` (a
+    saturated class-K function), so the curvature it asks for stays within the steering.
     """
+    if recovery <= 0:
+        raise ValueError(f"barrier {name!r}: recovery must be > 0, got {recovery}")
 
     def fn(x, y, shape):
-        return (y[..., 0] - x[..., index]).unsqueeze(-1)
+        return torch.stack([y[..., 1] - x[..., 1], x[..., 1] - y[..., 0]], dim=-1)
 
     class_k = kw.get("class_k", "linear")
 
     def analytic(x, y, shape, dyn, gains):
-        if not _is_frenet(dyn) or index != 3 or class_k != "linear":
-            return None
-        b = fn(x, y, shape)  # ḃ = −a: the row −ḃ ≤ α b reads a ≤ α b
+        if not _is_frenet(dyn) or class_k != "linear":
+            raise ValueError(f"barrier {name!r}: frenet_path_corridor needs FrenetBicycle dynamics and a linear "
+                             f"class-K function, got {type(dyn).__name__} and {class_k!r}")
+        b = fn(x, y, shape)
+        d, psi, kappa = x[..., 1], x[..., 2], x[..., 4]
+        m, cos, tan = 1.0 - d * kappa, torch.cos(psi), torch.tan(psi)
+        d1 = (m * tan).unsqueeze(-1)  # d'
+        free = (-kappa * m * (tan * tan + 1.0 / (cos * cos))).unsqueeze(-1)  # d'' without ω
+        gain = (m * m / (dyn.wheelbase * cos ** 3)).unsqueeze(-1)  # ∂d''/∂ω
+        sign = x.new_tensor([1.0, -1.0])  # upper: d'' ≤ …; lower: −d'' ≤ …
+        k1, k2 = gains[..., 0], gains[..., 1]
         G = torch.zeros(*b.shape, 2, dtype=x.dtype, device=x.device)
-        G[..., 1] = 1.0
-        return G, gains[..., 0] * b, b
+        G[..., 0] = sign * gain
+        return G, -sign * free - sign * (k1 + k2) * d1 + k1 * k2 * b.clamp(min=-recovery), b
 
     def compiled(dyn):
-        if not _is_frenet(dyn) or index != 3 or class_k != "linear":
+        if not _is_frenet(dyn) or class_k != "linear":
+            return None  # the analytic rows raise the configuration error
+        wheelbase = float(dyn.wheelbase)
+        return lambda x, y, shape, gains, mask: kernels.frenet_path_corridor_rows(x, y, gains, mask, recovery,
+                                                                                   wheelbase)
+
+    kw.setdefault("learned_orders", (1,))
+    return Barrier(name, fn, 2, False, 2, None, analytic=analytic, compiled=compiled, **kw)
+
+
+def speed_limit(name: str, index: int = 3, position_index: int = 0, **kw) -> Barrier:
+    """Keep a speed coordinate under a per-agent limit that may fall along the path:
+    ``b = v_lim + s (x_p − p_0) − x_k``, from the family's context ``y = [v_lim, s, p_0]``: the
+    limit at the current position ``p_0`` [m/s] and its slope ``s = dv_lim/dp`` there [1/s]
+    (``y = [v_lim]``: a constant limit; ``+inf``: none), held over the step. At the current
+    state ``b = v_lim − v``; the slope makes ``ḃ = s ṗ − v̇``, so a vehicle at the limit brakes
+    as fast as the limit falls ahead of it (the braking envelope before a stop line asks for
+    exactly its deceleration) instead of lagging behind it.
+
+    Relative degree 1 wherever ``ẋ_k`` is one control times a constant (the Frenet bicycle's
+    ``v̇ = a``): the row is ``a ≤ α b + s ṗ``, one control only, so it is folded into that
+    control's bounds (``as_bounds``). The driving suite uses it for the speed that the route's
+    curves, an ending lane and a stop line allow within braking distance
+    (:mod:`hmarl_cbf.envs.metadrive.route`, :mod:`hmarl_cbf.envs.metadrive.conflicts`).
+    """
+
+    def fn(x, y, shape):
+        b = y[..., 0] - x[..., index]
+        if y.shape[-1] >= 3:
+            b = b + y[..., 1] * (x[..., position_index] - y[..., 2])
+        return b.unsqueeze(-1)
+
+    class_k = kw.get("class_k", "linear")
+    frenet_rows = index == 3 and position_index == 0 and class_k == "linear"
+
+    def analytic(x, y, shape, dyn, gains):
+        if not _is_frenet(dyn) or not frenet_rows:
+            return None
+        b = fn(x, y, shape)  # ḃ = s ṗ − a: the row −ḃ ≤ α b reads a ≤ α b + s ṗ
+        G = torch.zeros(*b.shape, 2, dtype=x.dtype, device=x.device)
+        G[..., 1] = 1.0
+        h = gains[..., 0] * b
+        if y.shape[-1] >= 3:
+            h = h + (y[..., 1] * _frenet_rates(x, dyn)[0]).unsqueeze(-1)
+        return G, h, b
+
+    def compiled(dyn):
+        if not _is_frenet(dyn) or not frenet_rows:
             return None
 
         def rows(x, y, shape, gains, mask):
@@ -556,6 +622,9 @@ def speed_limit(name: str, index: int = 3, **kw) -> Barrier:
             G = np.zeros((A, 1, 2))
             G[:, 0, 1] = 1.0
             h = gains[:, :, 0] * b
+            if y.shape[1] >= 3:
+                b = b + (y[:, 1] * (x[:, 0] - y[:, 2]))[:, None]
+                h = gains[:, :, 0] * b + (y[:, 1] * x[:, 3] * np.cos(x[:, 2]) / (1.0 - x[:, 1] * x[:, 4]))[:, None]
             G[~mask] = 0.0
             h, b = np.where(mask, h, np.inf), np.where(mask, b, np.inf)
             return G, h, b
@@ -566,41 +635,60 @@ def speed_limit(name: str, index: int = 3, **kw) -> Barrier:
     return Barrier(name, fn, 1, False, 1, None, analytic=analytic, compiled=compiled, **kw)
 
 
-def frenet_heading_limit(name: str, limit: float, **kw) -> Barrier:
-    """Keep the Frenet bicycle's heading relative to its lane within ``±limit`` [rad]:
-    ``b = [limit − ψ, ψ + limit]``, relative degree 1 through the steering
-    (``ψ̇ = v ω / L − κ ṗ``), so each row involves ``ω`` only and is folded into its bounds.
+def frenet_heading_limit(name: str, limit: float, recovery: float = 0.05, **kw) -> Barrier:
+    """Keep the Frenet bicycle's body heading relative to its lane within ``±limit`` [rad]:
+    ``b = [limit − θ, θ + limit]`` with ``θ = ψ − o``, where ``o`` is the family's context
+    ``y = [o]`` (optional, held over the step): how far the planning heading ``ψ`` (the course,
+    where the driving suite uses it) is turned from the body's. Relative degree 1 through the
+    steering (``ψ̇ = v ω / L − κ ṗ``), so each row involves ``ω`` only and is folded into its
+    bounds.
 
-    With it, the body's extent across the lane, ``½ (W cos ψ + L |sin ψ|)``, never exceeds its
-    value at ``limit`` (it grows with ``|ψ|`` while ``tan |ψ| < L / W``), so a road corridor on
+    With it, the body's extent across the lane, ``½ (W cos θ + L |sin θ|)``, never exceeds its
+    value at ``limit`` (it grows with ``|θ|`` while ``tan |θ| < L / W``), so a road corridor on
     ``d`` that keeps that much room to each edge keeps the whole body on the road — without a
     bound that moves with the state (see :meth:`MetaDriveEnv.make_safety_layer
     <hmarl_cbf.envs.metadrive.env.MetaDriveEnv.make_safety_layer>`).
+
+    **Per metre travelled.** The condition is ``ḃ ≥ −α |v| max(b, −recovery)`` (``α`` [1/m]):
+    the heading only changes as the vehicle moves, so the class-K rate scales with the speed,
+    and each row is a bound on the path's curvature, the same at any speed. At rest it reads
+    ``0 ≥ 0``: a vehicle that stopped beyond the limit may start again, and steers back as it
+    moves, at no more than ``α · recovery`` rad per metre (a saturated class-K function, so
+    that the return asks for a curvature the steering has). Forward invariance of ``b ≥ 0``
+    holds for any bounded gain ``α |v| ≥ 0`` (comparison lemma: ``b(t) ≥ b(0) exp(−∫ α |v|
+    dt)``). Needs the Frenet bicycle.
     """
-    if limit <= 0:
-        raise ValueError(f"barrier {name!r}: limit must be > 0, got {limit}")
+    if limit <= 0 or recovery <= 0:
+        raise ValueError(f"barrier {name!r}: limit and recovery must be > 0, got {limit}, {recovery}")
 
     def fn(x, y, shape):
-        return torch.stack([limit - x[..., 2], x[..., 2] + limit], -1)
+        theta = x[..., 2] if y is None else x[..., 2] - y[..., 0]
+        return torch.stack([limit - theta, theta + limit], -1)
 
     class_k = kw.get("class_k", "linear")
 
     def analytic(x, y, shape, dyn, gains):
         if not _is_frenet(dyn) or class_k != "linear":
-            return None
+            raise ValueError(f"barrier {name!r}: frenet_heading_limit needs FrenetBicycle dynamics and a linear "
+                             f"class-K function, got {type(dyn).__name__} and {class_k!r}")
         b = fn(x, y, shape)
         v, kappa = x[..., 3], x[..., 4]
         p_dot, _ = _frenet_rates(x, dyn)
-        sign = x.new_tensor([1.0, -1.0])  # upper: ψ̇ ≤ α b; lower: −ψ̇ ≤ α b
+        sign = x.new_tensor([1.0, -1.0])  # upper: ψ̇ ≤ α |v| b; lower: −ψ̇ ≤ α |v| b
         G = torch.zeros(*b.shape, 2, dtype=x.dtype, device=x.device)
         G[..., 0] = sign * (v / dyn.wheelbase).unsqueeze(-1)
-        return G, gains[..., 0] * b + sign * (kappa * p_dot).unsqueeze(-1), b
+        rate = gains[..., 0] * v.abs().unsqueeze(-1) * b.clamp(min=-recovery)
+        return G, rate + sign * (kappa * p_dot).unsqueeze(-1), b
 
     def compiled(dyn):
         if not _is_frenet(dyn) or class_k != "linear":
-            return None
+            return None  # the analytic rows raise the configuration error
         wheelbase = float(dyn.wheelbase)
-        return lambda x, y, shape, gains, mask: kernels.frenet_heading_rows(x, gains, mask, limit, wheelbase)
+
+        def rows(x, y, shape, gains, mask):
+            offset = np.zeros(x.shape[0]) if y is None else np.ascontiguousarray(y[:, 0])
+            return kernels.frenet_heading_rows(x, offset, gains, mask, limit, recovery, wheelbase)
+        return rows
 
     kw.setdefault("learned_orders", ())
     kw.setdefault("as_bounds", True)

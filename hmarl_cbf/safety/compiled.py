@@ -104,21 +104,46 @@ def frenet_corridor_rows(x, bounds, gains, mask, wheelbase):
 
 
 @_jit
-def frenet_heading_rows(x, gains, mask, limit, wheelbase):
-    """Rows of :func:`~.barriers.frenet_heading_limit` (relative degree 1, linear class-K):
-    ``b = [limit − ψ, ψ + limit]``, ``±(v/L) ω ≤ α b ± κ ṗ``."""
+def frenet_path_corridor_rows(x, bounds, gains, mask, recovery, wheelbase):
+    """Rows of :func:`~.barriers.frenet_path_corridor`: ``b = [hi − d, d − lo]`` with ``bounds
+    [A, 2] = (lo, hi)``, second order along the path (``d'' = m² ω / (L cos³ψ) − κ m (tan²ψ + sec²ψ)``),
+    the last term saturated at ``b = −recovery``."""
+    A, K = mask.shape
+    G, h, b = _empty_rows(A, K)
+    for a in range(A):
+        d, psi, kappa = x[a, 1], x[a, 2], x[a, 4]
+        m, cos, tan = 1.0 - d * kappa, math.cos(psi), math.tan(psi)
+        d1, free, gain = m * tan, -kappa * m * (tan * tan + 1.0 / (cos * cos)), m * m / (wheelbase * cos ** 3)
+        for k in range(2):
+            if not mask[a, k]:
+                continue
+            sign = 1.0 if k == 0 else -1.0  # upper, lower
+            bk = bounds[a, 1] - d if k == 0 else d - bounds[a, 0]
+            k1, k2 = gains[a, k, 0], gains[a, k, 1]
+            G[a, k, 0] = sign * gain
+            h[a, k] = -sign * free - sign * (k1 + k2) * d1 + k1 * k2 * max(bk, -recovery)
+            b[a, k] = bk
+    return G, h, b
+
+
+@_jit
+def frenet_heading_rows(x, offset, gains, mask, limit, recovery, wheelbase):
+    """Rows of :func:`~.barriers.frenet_heading_limit` (relative degree 1, linear class-K per
+    metre, saturated): ``θ = ψ − offset``, ``b = [limit − θ, θ + limit]``,
+    ``±(v/L) ω ≤ α |v| max(b, −recovery) ± κ ṗ``."""
     A, K = mask.shape
     G, h, b = _empty_rows(A, K)
     for a in range(A):
         d, psi, v, kappa = x[a, 1], x[a, 2], x[a, 3], x[a, 4]
+        theta = psi - offset[a]
         p_dot = v * math.cos(psi) / (1.0 - d * kappa)
         for k in range(2):
             if not mask[a, k]:
                 continue
             sign = 1.0 if k == 0 else -1.0
-            bk = limit - psi if k == 0 else psi + limit
+            bk = limit - theta if k == 0 else theta + limit
             G[a, k, 0] = sign * v / wheelbase
-            h[a, k] = gains[a, k, 0] * bk + sign * kappa * p_dot
+            h[a, k] = gains[a, k, 0] * abs(v) * max(bk, -recovery) + sign * kappa * p_dot
             b[a, k] = bk
     return G, h, b
 

@@ -176,9 +176,11 @@ class FrenetBicycle(ControlAffineDynamics):
         return torch.tensor([-w, -self.max_brake]), torch.tensor([w, self.max_accel])
 
     def fallback_control(self, x):
-        return torch.stack(
-            [torch.zeros_like(x[..., 3]), torch.full_like(x[..., 3], -self.max_brake)], dim=-1
-        )
+        """Brake as hard as allowed while following the lane: ``ω = L κ cos ψ / (1 − dκ)`` keeps
+        ``ψ̇ = 0``, so a vehicle braking in a curve does not run straight off it."""
+        d, psi, kappa = x[..., 1], x[..., 2], x[..., 4]
+        omega = self.wheelbase * kappa * torch.cos(psi) / (1.0 - d * kappa)
+        return torch.stack([omega, torch.full_like(omega, -self.max_brake)], dim=-1)
 
     @staticmethod
     def steering_angle(u: torch.Tensor) -> torch.Tensor:

@@ -119,10 +119,15 @@ def test_the_merging_acceleration_lane_ends_and_a_vehicle_stops_before_its_end(m
     assert end_at == pytest.approx(acc.length) and V[-1] == 0.0 and S[-1] == pytest.approx(acc.length - STOP_MARGIN)
     assert math.isinf(routes.profile(main, route)[3])  # the main lane goes on
     p = np.array([0.0, acc.length - 20.0, acc.length - STOP_MARGIN])
-    v_lim, lane_end, escape = routes.limits([acc] * 3, [route] * 3, p)
+    v_lim, slope, lane_end, escape = routes.limits([acc] * 3, [route] * 3, p)
     assert (escape == -1).all()  # out of it to the left, into the lane that goes on
     # braking at 3 m/s² from v_lim stops exactly STOP_MARGIN before the lane's end
     assert v_lim == pytest.approx(np.sqrt(2 * 3.0 * (acc.length - STOP_MARGIN - p)))
+    # the envelope's slope dv/dp = −a / v on it (finite differences), flat once at the stop
+    h = 1e-4
+    ahead, _, _, _ = routes.limits([acc] * 2, [route] * 2, p[:2] + h)
+    assert slope[:2] == pytest.approx((ahead - v_lim[:2]) / h, rel=1e-3)
+    assert slope[:2] == pytest.approx(-3.0 / v_lim[:2]) and slope[2] == 0.0
     assert lane_end == pytest.approx(acc.length - p)
 
 
@@ -135,11 +140,13 @@ def test_the_intersection_speed_limit_is_the_curve_speed_within_braking_distance
     assert routes._continuation(entry, (">>>", "1X0_0_")) is turn
     radius = turn.radius
     for p in (0.0, entry.length - 30.0, entry.length):
-        v_lim, lane_end, _ = routes.limits([entry], [route], np.array([p]))
+        v_lim, slope, lane_end, _ = routes.limits([entry], [route], np.array([p]))
         ahead = entry.length - p  # the arc begins where the entry lane ends
         assert v_lim[0] == pytest.approx(math.sqrt(2.5 * radius + 2 * 3.0 * ahead))
         assert math.isinf(lane_end[0])
-    inside, _, _ = routes.limits([turn], [route], np.array([3.0]))
+        assert slope[0] == (pytest.approx(-3.0 / v_lim[0]) if ahead > 0 else 0.0)  # on the envelope, or at its point
+    inside, slope, _, _ = routes.limits([turn], [route], np.array([3.0]))
+    assert slope[0] == 0.0
     assert inside[0] == pytest.approx(math.sqrt(2.5 * radius))  # on the arc: its own curve speed
     # lateral acceleration v²/R at the limit is the configured 2.5 m/s²
     assert inside[0] ** 2 / radius == pytest.approx(2.5)
@@ -218,25 +225,38 @@ def test_rules_and_idm_policies_drive_whole_episodes_with_outcomes(policy, tmp_p
         assert d["config"]["env_args"]["driver"] == "idm"
 
 
-def test_the_inner_u_turn_is_too_tight_so_its_lane_ends_before_the_junction(maps):
+def test_the_inner_u_turn_is_too_tight_so_the_path_takes_a_wider_half_circle(maps):
     """The intersection's inner U-turn lane (radius 1.75 m) is tighter than MetaDrive's vehicle
-    can turn (2.94 m): a U-turn route from the inner lane stops before the junction and
-    escapes to the right, whose 5.25 m U-turn it can drive."""
+    can turn (2.94 m): its followable stand-in starts where and as it does, turns through a
+    half circle of 3.5 m, and ends at the start of the exit road's second lane, so the route's
+    path goes on there; nothing ends, so nothing escapes, and the curve speed is the wider one's."""
     from hmarl_cbf.envs.metadrive.route import MIN_TURN_RADIUS
 
     net = maps["intersection"]
     routes = RouteProfiles(net, lateral_accel=2.5, brake=3.0)
     inner, outer = net.graph[">>"][">>>"]
     u_turn = (">", ">>", ">>>", "->>>", "->>", "->")
-    assert net.graph[">>>"]["->>>"][0].radius < MIN_TURN_RADIUS < net.graph[">>>"]["->>>"][1].radius
-    assert routes.profile(inner, u_turn)[3] == pytest.approx(inner.length)
-    assert math.isinf(routes.profile(outer, u_turn)[3])
-    assert routes.escape(inner, u_turn) == 1 and routes.escape(outer, u_turn) == 0
-    straight = (">", ">>", ">>>", "1X1_0_", "1X1_1_")
-    assert math.isinf(routes.profile(inner, straight)[3])  # straight on, the inner lane is fine
+    tight, wide_turn = net.graph[">>>"]["->>>"]
+    assert tight.radius < MIN_TURN_RADIUS < wide_turn.radius
+    half = routes.followable(tight)
+    assert half is routes.followable(tight) and routes.followable(wide_turn) is wide_turn
+    assert routes.followable(inner) is inner  # straight lanes stay
+    assert MIN_TURN_RADIUS < half.radius == pytest.approx(tight.radius + tight.width / 2) and half.index == tight.index
+    assert np.allclose(half.position(0.0, 0.0), tight.position(0.0, 0.0), atol=1e-9)
+    assert half.heading_theta_at(0.0) == pytest.approx(tight.heading_theta_at(0.0))
+    exits = net.graph["->>>"]["->>"]
+    assert np.allclose(half.position(half.length, 0.0), exits[1].position(0.0, 0.0), atol=1e-6)
+    for lane in (inner, outer):
+        path = routes.path(lane, u_turn)
+        turn = path[1][0]
+        assert path[0] == (lane, 0.0) and path[1][1] == pytest.approx(lane.length)
+        assert turn is (half if lane is inner else wide_turn) and path[2][0] is exits[1]
+        assert math.isinf(routes.profile(lane, u_turn)[3]) and routes.escape(lane, u_turn) == 0
+        v_lim = routes.limits([lane], [u_turn], np.array([lane.length]))[0][0]
+        assert v_lim == pytest.approx(math.sqrt(2.5 * turn.radius))
 
 
-def _crossing(priority, road, gap: float, speed: float = 5.0):
+def _crossing(priority, road, gap: float, speed: float = 5.0, gives_way=(-1, -1)):
     """Two egos on straight lanes crossing at right angles, each ``gap`` m before the crossing:
     ego 0 drives +x along y = 0, ego 1 drives +y along x = 0."""
     from hmarl_cbf.envs.metadrive import frenet
@@ -252,32 +272,37 @@ def _crossing(priority, road, gap: float, speed: float = 5.0):
     frenet.object_features(frames, ego, head, x, ego, vel, head, np.full(2, VEHICLE_LENGTH),
                            np.full(2, VEHICLE_WIDTH), np.array([0, 1]), 30.0, VEHICLE_LENGTH, VEHICLE_WIDTH, 4,
                            feats, mask, clearance, np.array([0, 1]), np.asarray(road, float),
-                           np.asarray(priority, float))
+                           np.asarray(priority, float), np.asarray(gives_way, np.int64))
     return mask.any(-1)
 
 
 def test_right_of_way_leaves_a_crossing_conflict_to_the_vehicle_that_yields():
     """On different roads, each ahead of the other: the vehicle with priority (lower key; a
     tie: the lower index) drops the other from its barrier set, the other keeps it; on the
-    same road, or when the other could no longer stop a car length short (4 m/s²), both keep it."""
+    same road, or when the other could no longer stop a car length short (4 m/s²), both keep it;
+    one that gives way at a conflict zone is left out by the one it gives way to, on any road."""
     assert _crossing([0.0, 1.0], [1, 2], 15.0).tolist() == [False, True]  # ego 0 goes first
     assert _crossing([1.0, 0.0], [1, 2], 15.0).tolist() == [True, False]
     assert _crossing([0.0, 0.0], [1, 2], 15.0).tolist() == [False, True]  # a tie: the lower index
     assert _crossing([0.0, 1.0], [1, 1], 15.0).tolist() == [True, True]  # one road: both responsible
+    # ... unless one gives way to the other at a conflict zone (whatever the keys)
+    assert _crossing([0.0, 1.0], [1, 1], 15.0, gives_way=(1, -1)).tolist() == [True, False]
+    assert _crossing([0.0, 1.0], [1, 1], 5.0, gives_way=(1, -1)).tolist() == [True, False]  # however near
     # 7 m apart: at 5 m/s the other needs 4.5 + 3.1 m, at 1 m/s 4.6 m
     assert _crossing([0.0, 1.0], [1, 2], 5.0).tolist() == [True, True]
     assert _crossing([0.0, 1.0], [1, 2], 5.0, speed=1.0).tolist() == [False, True]
 
 
-def test_every_vehicle_starts_inside_its_road_corridor():
-    """Spawned off-centre or not, every vehicle's road barrier is non-negative at the start, so
-    no QP begins infeasible because of the road (the corridor is widened to where it is)."""
+def test_every_vehicle_starts_with_a_feasible_road():
+    """Spawned off-centre or not (MetaDrive spawns some vehicles outside the corridor that keeps
+    the body's room at the heading limit), no QP begins in the fallback because of the road:
+    the corridor asks a vehicle outside it to return at a bounded rate."""
     env = make_env("metadrive-intersection", processes=False, n_agents=20)
     try:
         layer = env.make_safety_layer()
         _, info = layer(env.safety_inputs(), layer.spec.default(env.dtype).expand(1, env.n_agents, -1))
         road = info.barrier_values["road"][env.alive]
-        assert road.numel() and (road >= -1e-6).all()
+        assert road.numel() and torch.isfinite(road).all()
         assert not bool(info.fallback[env.alive].any())
     finally:
         env.close()
@@ -296,3 +321,33 @@ def test_report_tabulates_the_causes_of_every_rollout(tmp_path):
     assert lines[0] == "| env | policy | spawned | crash/spawn | out_of_road/lane_end | timeout/standing_still |"
     assert lines[2] == "| metadrive-merging | p0 | 20 | 0.050 | — | 0.250 |"
     assert lines[3] == "| metadrive-merging | p1 | 20 | — | 0.100 | — |"
+
+
+def test_the_tollgates_booth_lanes_are_closed_so_paths_into_them_end():
+    """MetaDrive's tollgate stands a booth in every other booth lane: those lanes are closed,
+    a path that would lead into one ends before it (with an escape side to an open lane
+    beside), and a path into an open booth lane goes on."""
+    from hmarl_cbf.envs.metadrive.route import closed_lanes
+
+    w = SlotWorker("tollgate", 2)
+    try:
+        w.reset(0)
+        net = w.env.current_map.road_network
+        booth_lanes = net.graph["1Y0_1_"]["2$0_0_"]
+        closed = closed_lanes(net, w.booths)
+        assert {lane.index for lane in booth_lanes if lane.index in closed} == {
+            booth_lanes[k].index for k in (1, 3, 5, 7)}
+        # every booth centre lies in a closed lane (and no lane is closed without one)
+        assert len(closed) == len(w.booths)
+        route = (">>", ">>>", "1Y0_0_", "1Y0_1_", "2$0_0_", "3y0_0_", "3y0_1_")
+        before = net.graph["1Y0_0_"]["1Y0_1_"]
+        for k, lane in enumerate(before):
+            end_at = w.routes.profile(lane, route)[3]
+            if k % 2:  # leads into a booth: ends at the booths, escapes to an open neighbour
+                assert end_at == pytest.approx(lane.length) and w.routes.escape(lane, route) in (-1, 1)
+                side = w.routes.escape(lane, route)
+                assert math.isinf(w.routes.profile(before[k + side], route)[3])
+            else:
+                assert math.isinf(end_at)
+    finally:
+        w.close()

@@ -19,6 +19,7 @@ from hmarl_cbf.safety import (
     corridor,
     frenet_ellipse_distance,
     frenet_heading_limit,
+    frenet_path_corridor,
     speed_limit,
 )
 from hmarl_cbf.safety.class_k import linear
@@ -34,20 +35,30 @@ def _states(seed: int, A: int = 40) -> torch.Tensor:
     return torch.stack([20 * u(A), 2 * u(A) - 1, 0.6 * u(A) - 0.3, 12 * u(A), 0.3 * (u(A) - 0.5)], -1)
 
 
-@pytest.mark.parametrize("family", ["speed", "heading"])
+@pytest.mark.parametrize("family", ["speed", "speed_slope", "heading", "heading_offset"])
 def test_closed_form_and_compiled_rows_equal_autodiff(family):
     """Rows from the hand derivation, the compiled kernel and autodiff of ``b`` agree; masked
-    slots get ``G = 0, h = b = +inf``; other dynamics get no closed form."""
+    slots get ``G = 0, h = b = +inf``; other dynamics get no closed form. The speed limit with
+    a slope (``y = [v_lim, dv/dp, p_0]``, taken away from the current ``p``) and the heading limit
+    with the body's offset from the course (``y = [o]``) included."""
     x = _states(1)
     A = x.shape[0]
-    if family == "speed":
-        bar, y = speed_limit("limit"), (5 + 10 * torch.rand(A, 1, generator=torch.Generator().manual_seed(2),
-                                                             dtype=D64))
+    rand = lambda seed, *shape: torch.rand(*shape, generator=torch.Generator().manual_seed(seed), dtype=D64)  # noqa: E731
+    if family.startswith("speed"):
+        bar, y = speed_limit("limit"), 5 + 10 * rand(2, A, 1)
+        if family == "speed_slope":
+            y = torch.cat([y, -2 * rand(4, A, 1), x[:, :1] - rand(5, A, 1)], -1)
     else:
         bar, y = frenet_heading_limit("heading", 0.25), None
+        if family == "heading_offset":
+            y = 0.4 * rand(6, A, 1) - 0.2
     gains = 0.5 + torch.rand(A, bar.n_values, 1, generator=torch.Generator().manual_seed(3), dtype=D64)
     G_a, h_a, b_a = bar.analytic(x, y, x.new_zeros(A, 0), DYN, gains)
-    alphas = [lambda v: linear(v, gains[..., 0])]
+    # the heading limit's rate is per metre travelled (α |v| per second), saturated at b = −0.05
+    if family.startswith("heading"):
+        alphas = [lambda v: gains[..., 0] * x[:, 3:4].abs() * v.clamp(min=-0.05)]
+    else:
+        alphas = [lambda v: linear(v, gains[..., 0])]
     G_d, h_d, b_d = cbf_rows(lambda a, o: bar.fn(a, o, None), x, y, DYN, None, 1, alphas)
     for a, d in ((G_a, G_d), (h_a, h_d), (b_a, b_d)):
         assert torch.allclose(a, d, rtol=1e-10, atol=1e-12)
@@ -57,7 +68,11 @@ def test_closed_form_and_compiled_rows_equal_autodiff(family):
     assert np.allclose(b_c[mask], b_a.numpy()[mask])
     assert (G_c[~mask] == 0).all() and (h_c[~mask] == math.inf).all() and (b_c[~mask] == math.inf).all()
     assert (np.count_nonzero(G_c, -1) <= 1).all()  # one control per row: folded into its bounds
-    assert bar.analytic(x, y, x.new_zeros(A, 0), UnicycleBicycle(), gains) is None
+    if family.startswith("speed"):
+        assert bar.analytic(x, y, x.new_zeros(A, 0), UnicycleBicycle(), gains) is None
+    else:
+        with pytest.raises(ValueError, match="needs FrenetBicycle"):
+            bar.analytic(x, y, x.new_zeros(A, 0), UnicycleBicycle(), gains)
 
 
 def test_heading_limit_and_corridor_keep_the_whole_body_on_the_road():
@@ -121,3 +136,127 @@ def test_relaxation_never_softens_a_hard_family():
         assert (rows[1:] <= 1e-7).all()  # ... the road's rows hold
         results.append(u)
     assert torch.allclose(results[0], results[1], atol=1e-6)
+
+
+def test_heading_limit_lets_a_vehicle_beyond_it_start_and_steers_it_back_per_metre():
+    """Per metre travelled: at rest beyond the limit the rows read ``0 ≤ 0`` (feasible, where a
+    per-second rate could not be met by any control); driving off, the heading returns inside
+    the limit within about ``recovery``-limited metres, never asking for more steering than
+    the bounds give, and the QP stays feasible throughout."""
+    limit = 0.25
+    layer = SafetyLayer(DYN, [frenet_heading_limit("heading", limit, alpha_default=1.0)], warm_start=False)
+    x = torch.tensor([[[0.0, 0.0, 0.4, 0.0, 0.05]]], dtype=D64)  # 0.15 rad beyond, on a left curve
+    u_nominal = torch.tensor([[[0.0, 2.0]]], dtype=D64)  # drive off straight
+    G, h, b = layer.barriers[0].analytic(x, None, x.new_zeros(1, 1, 0), DYN, torch.ones(1, 1, 2, 1, dtype=D64))
+    assert float(b.min()) < 0 and (G == 0).all() and (h >= 0).all()  # at rest: 0 ≤ h
+    travelled = 0.0
+    for _ in range(80):
+        u, info = layer.certify(SafetyInputs(x, {}, {}), u_nominal)
+        assert not bool(info.infeasible.any()) and float(u[..., 0].abs()) <= math.tan(DYN.max_steer) + 1e-9
+        travelled += 0.1 * float(x[..., 3])
+        x = x + 0.1 * (DYN.f(x) + (DYN.g(x) @ u.unsqueeze(-1)).squeeze(-1))
+        if float(x[..., 2]) <= limit:
+            break
+    assert float(x[..., 2]) <= limit + 1e-6 and 0.0 < travelled < 5.0
+
+
+def test_the_speed_limits_slope_stops_a_vehicle_at_its_stop_line():
+    """A braking envelope ``v_lim(p) = sqrt(2 a (S − p))`` to a stop at ``S``: with its slope in
+    the context the vehicle, braking as the limit falls, stops at ``S``; held constant over
+    each step it lags behind the envelope and runs past ``S``."""
+    a_brake, S = 3.0, 20.0
+    ends = {}
+    for with_slope in (True, False):
+        layer = SafetyLayer(DYN, [speed_limit("limit", alpha_default=2.0)], warm_start=False)
+        x = torch.tensor([[[0.0, 0.0, 0.0, 10.0, 0.0]]], dtype=D64)
+        for _ in range(200):
+            p, v = float(x[..., 0]), float(x[..., 3])
+            v_lim = math.sqrt(2 * a_brake * max(S - p, 0.0))
+            slope = -a_brake / v_lim if v_lim > 0 else 0.0
+            ctx = [v_lim, slope, p] if with_slope else [v_lim]
+            inputs = SafetyInputs(x, {}, {}, context={"limit": torch.tensor([[ctx]], dtype=D64)})
+            u, info = layer.certify(inputs, torch.tensor([[[0.0, 1.0]]], dtype=D64))
+            x = x + 0.1 * (DYN.f(x) + (DYN.g(x) @ u.unsqueeze(-1)).squeeze(-1))
+            x[..., 3] = x[..., 3].clamp(min=0.0)  # a braking vehicle stops, it does not reverse
+            if v < 1e-3 and p > 0:
+                break
+        ends[with_slope] = float(x[..., 0])
+    assert ends[True] <= S + 0.3
+    assert ends[False] > S + 1.0
+
+
+def test_frenet_fallback_brakes_along_the_lane():
+    """The emergency control brakes as hard as allowed and steers with the lane (``ψ̇ = 0``)."""
+    x = torch.tensor([[0.0, 0.5, 0.1, 8.0, 0.08], [3.0, -0.2, -0.05, 4.0, -0.1]], dtype=D64)
+    u = DYN.fallback_control(x)
+    assert (u[:, 1] == -DYN.max_brake).all()
+    psi_dot = (DYN.f(x) + (DYN.g(x) @ u.unsqueeze(-1)).squeeze(-1))[:, 2]
+    assert torch.allclose(psi_dot, torch.zeros(2, dtype=D64), atol=1e-12)
+
+
+def test_path_corridor_rows_are_the_path_derivatives_of_d():
+    """The rows of the corridor along the path: ``d'`` and ``d''`` (per metre of lane) against
+    finite differences of the kinematic bicycle's path under the row's steering; the compiled
+    kernel equals the closed form; masked rows are empty."""
+    x = _states(7)
+    A = x.shape[0]
+    edges = torch.stack([x[:, 1] - 1.5, x[:, 1] + 1.0], -1)
+    bar = frenet_path_corridor("road")
+    gains = 0.3 + torch.rand(A, 2, 2, generator=torch.Generator().manual_seed(8), dtype=D64)
+    G, h, b = bar.analytic(x, edges, None, DYN, gains)
+    assert torch.allclose(b, torch.stack([torch.full((A,), 1.0), torch.full((A,), 1.5)], -1).to(D64))
+    omega = 0.4 * torch.rand(A, generator=torch.Generator().manual_seed(9), dtype=D64) - 0.2
+    u = torch.stack([omega, torch.zeros(A, dtype=D64)], -1)
+
+    def d_at(dp):  # integrate the model over an arc length dp of the lane (fine Euler steps)
+        y = x.clone()
+        steps = 2000
+        for _ in range(steps):
+            rate = DYN.f(y) + (DYN.g(y) @ u.unsqueeze(-1)).squeeze(-1)
+            y = y + (dp / steps) * rate / rate[:, :1]  # d/dp = (d/dt) / ṗ
+        return y[:, 1]
+    e = 0.05
+    d_plus, d_minus = d_at(e), d_at(-e)
+    d1 = (d_plus - d_minus) / (2 * e)
+    d2 = (d_plus - 2 * x[:, 1] + d_minus) / e ** 2
+    k1, k2 = gains[..., 0], gains[..., 1]
+    # upper row: −b'' ≤ k1 b' + k2 (b' + k1 b) with b = hi − d, i.e. G u − h = d'' + (k1+k2) d' − k1 k2 b
+    residual_up = (G[:, 0] * u).sum(-1) - h[:, 0]
+    assert torch.allclose(residual_up, d2 + (k1[:, 0] + k2[:, 0]) * d1 - k1[:, 0] * k2[:, 0] * b[:, 0], atol=2e-3)
+    residual_lo = (G[:, 1] * u).sum(-1) - h[:, 1]
+    assert torch.allclose(residual_lo, -d2 - (k1[:, 1] + k2[:, 1]) * d1 - k1[:, 1] * k2[:, 1] * b[:, 1], atol=2e-3)
+    assert (G[..., 1] == 0).all()  # the steering alone
+    mask = np.random.default_rng(1).random((A, 2)) < 0.7
+    G_c, h_c, b_c = bar.compiled(DYN)(x.numpy(), edges.numpy(), None, gains.numpy(), mask)
+    assert np.allclose(G_c[mask], G.numpy()[mask]) and np.allclose(h_c[mask], h.numpy()[mask])
+    assert np.allclose(b_c[mask], b.numpy()[mask]) and (h_c[~mask] == math.inf).all()
+    with pytest.raises(ValueError, match="needs FrenetBicycle"):
+        bar.analytic(x, edges, None, UnicycleBicycle(), gains)
+    # outside the corridor the return is asked for at the saturated rate: b = −0.5 counts as −0.1
+    outside = torch.stack([x[:, 1] + 0.5, x[:, 1] + 1.0], -1)  # d is 0.5 m below lo
+    _, h_out, b_out = bar.analytic(x, outside, None, DYN, gains)
+    _, h_in, _ = bar.analytic(x, torch.stack([x[:, 1] + 0.1, x[:, 1] + 1.0], -1), None, DYN, gains)
+    assert torch.allclose(b_out[:, 1], torch.full((A,), -0.5, dtype=D64))
+    assert torch.allclose(h_out[:, 1], h_in[:, 1])  # −0.5 and −0.1 ask for the same return
+
+
+def test_a_vehicle_at_its_corridor_edge_heading_out_can_drive_off_along_the_path():
+    """At rest at the road corridor's upper edge, heading 0.05 rad outwards: the time-domain
+    HOCBF allows no acceleration at all (``a sin ψ ≤ 0``), the corridor along the path drives
+    off steering inwards and stays within a few centimetres of the edge."""
+    x0 = torch.tensor([[[0.0, 1.0, 0.05, 0.0, 0.0]]], dtype=D64)
+    edges = torch.tensor([[[-1.0, 1.0]]], dtype=D64)
+    u_nominal = torch.tensor([[[0.0, 2.0]]], dtype=D64)
+    time_layer = SafetyLayer(DYN, [corridor("road", index=1, alpha_default=2.0)], warm_start=False)
+    u, _ = time_layer.certify(SafetyInputs(x0, {}, {}, context={"road": edges}), u_nominal)
+    assert float(u[..., 1]) <= 1e-9  # stuck
+    layer = SafetyLayer(DYN, [frenet_path_corridor("road", alpha_default=0.5)], warm_start=False)
+    x = x0.clone()
+    for _ in range(60):
+        u, info = layer.certify(SafetyInputs(x, {}, {}, context={"road": edges}), u_nominal)
+        assert not bool(info.infeasible.any())
+        x = x + 0.1 * (DYN.f(x) + (DYN.g(x) @ u.unsqueeze(-1)).squeeze(-1))
+        # it starts outside the HOCBF's first-order set (b' + k₁b = −0.05 < 0): a few cm past the
+        # edge (the same for finer steps), within the road margin
+        assert float(x[..., 1]) <= 1.0 + 0.05
+    assert float(x[..., 0]) > 5.0 and float(x[..., 3]) > 3.0  # it drove off

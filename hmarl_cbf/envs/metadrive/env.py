@@ -36,9 +36,9 @@ from ...safety import (
     FrenetBicycle,
     SafetyInputs,
     SafetyLayer,
-    corridor,
     frenet_ellipse_distance,
     frenet_heading_limit,
+    frenet_path_corridor,
     lateral_heading_tracking,
     speed_limit,
     state_tracking,
@@ -88,10 +88,18 @@ class MetaDriveEnvConfig:
         road_margin: extra clearance of the body to the road edges [m].
         heading_limit: the most the heading may differ from the lane's [rad] (a barrier); the
             road corridor keeps room for the body's extent at this heading.
-        cbf_gain: class-K gain of the vehicle/booth barriers; ``road_gain`` of the road's HOCBF.
+        cbf_gain: class-K gain of the vehicle/booth barriers [1/s]; ``road_gain`` of the road
+            corridor, a second-order barrier along the path [1/m] (see
+            :func:`~hmarl_cbf.safety.frenet_path_corridor`).
+        heading_gain: class-K gain of the heading limit, per metre travelled [1/m] (see
+            :func:`~hmarl_cbf.safety.frenet_heading_limit`).
         lateral_accel: the lateral acceleration the route's speed limit allows in curves [m/s²].
         route_brake: the deceleration it plans before curves and lane ends [m/s²].
         speed_gain: class-K gain of the speed-limit barrier [1/s].
+        right_of_way: vehicles give way at conflict zones (junction crossings, merges, a
+            roundabout's entries): the one that goes first by a fixed order, the others brake
+            to a stop line before the zone through the speed limit (:mod:`.conflicts`);
+            ``False``: the vehicle barriers alone decide.
         torch_threads: torch threads of this (the main) process while the env exists; the
             workers use the other cores, and the per-step tensors are tiny (``0``: leave as is).
         metadrive: extra MetaDrive config entries (advanced; passed through unchecked; 3D
@@ -113,10 +121,12 @@ class MetaDriveEnvConfig:
     road_margin: float = 0.25
     heading_limit: float = 0.2
     cbf_gain: float = 2.0
-    road_gain: float = 2.0
+    road_gain: float = 0.5
+    heading_gain: float = 1.0
     lateral_accel: float = 1.5
     route_brake: float = 3.0
     speed_gain: float = 2.0
+    right_of_way: bool = True
     torch_threads: int = 1
     metadrive: dict[str, Any] = field(default_factory=dict)
 
@@ -162,7 +172,8 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
                              sensing_radius=c.sensing_radius, max_neighbors=c.max_neighbors,
                              max_obstacles=c.max_obstacles, horizon=c.max_steps,
                              action_map=vars(self.action_map), observation=c.observation,
-                             lateral_accel=c.lateral_accel, brake=c.route_brake, driver=c.driver)
+                             lateral_accel=c.lateral_accel, brake=c.route_brake, driver=c.driver,
+                             right_of_way=c.right_of_way)
         from .pool import WorkerPool
 
         if c.torch_threads > 0:
@@ -346,9 +357,9 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
             frenet_ellipse_distance("vehicles", c.longitudinal_margin, c.lateral_margin, alpha_default=c.cbf_gain),
             frenet_ellipse_distance("obstacles", c.longitudinal_margin, c.lateral_margin, alpha_default=c.cbf_gain),
             # the road and the route's speed limit stay hard when an infeasible QP is relaxed
-            corridor("road", index=1, alpha_default=c.road_gain, learned_orders=(1,), relaxable=False),
+            frenet_path_corridor("road", alpha_default=c.road_gain, relaxable=False),
             speed_limit("speed_limit", alpha_default=c.speed_gain, relaxable=False),
-            frenet_heading_limit("heading_limit", c.heading_limit, alpha_default=c.road_gain, relaxable=False),
+            frenet_heading_limit("heading_limit", c.heading_limit, alpha_default=c.heading_gain, relaxable=False),
         ]
         clfs = [state_tracking("speed", (3,), rate_default=3.0, slack_weight_default=8.0),
                 lateral_heading_tracking("heading", HEADING_GAIN, HEADING_MAX, rate_default=2.0,
@@ -388,12 +399,6 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         # the body's extent across the lane at the heading limit (the heading barrier keeps |ψ| below it)
         body = np.full_like(psi, body_extent(c.heading_limit) + c.road_margin)
         edges = np.stack([a["edges"][..., 0] + body, a["edges"][..., 1] - body], -1)
-        # a vehicle already outside its corridor (spawned off-centre, or the Bullet vehicle's
-        # drift from the kinematic model): the corridor is widened to where it is, so that the
-        # HOCBF asks it not to drift further instead of an instant return no control can give
-        # (at rest only reversing would): its body keeps the rest of the margin
-        d = a["x"][..., 1]
-        edges = np.stack([np.minimum(edges[..., 0], d), np.maximum(edges[..., 1], d)], -1)
         bounded = np.isfinite(edges) & alive[..., None]
         edges = np.where(bounded, edges, 0.0).astype(float_type)
         headway = (c.headway * np.maximum(speed, 0.0))[..., None]
@@ -406,7 +411,9 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         others = {"vehicles": with_radius(a["others"]), "obstacles": with_radius(a["obstacles"])}
         limit = a["speed_limit"][..., None]
         limited = np.isfinite(limit) & alive[..., None]
-        limit_ctx = np.where(limited, limit, 0.0).astype(float_type)
+        # the limit, its slope along the lane and where it was taken (see safety.speed_limit)
+        limit_ctx = np.where(limited, np.concatenate([limit, a["speed_limit_slope"][..., None],
+                                                      a["x"][..., :1]], -1), 0.0).astype(float_type)
         masks = {"vehicles": a["others_mask"] & alive[..., None], "obstacles": a["obstacles_mask"] & alive[..., None],
                  "road": np.ascontiguousarray(bounded[..., ::-1]),  # corridor rows are (upper, lower)
                  "speed_limit": limited}
@@ -418,7 +425,8 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         lb, ub = self._control_bounds_np()
         t = lambda v: torch.from_numpy(np.ascontiguousarray(v)).to(self.device)  # noqa: E731
         return SafetyInputs(self.states, {k: t(v) for k, v in others.items()}, {k: t(v) for k, v in masks.items()},
-                            context={"road": t(edges), "speed_limit": t(limit_ctx)},
+                            context={"road": t(edges), "speed_limit": t(limit_ctx),
+                                     "heading_limit": t(a["heading_offset"][..., None].astype(float_type))},
                             targets={k: t(v) for k, v in clf_targets.items()},
                             u_lb=t(lb), u_ub=t(ub))
 

@@ -86,7 +86,7 @@ def _behind(frames, ego, ego_head, x, r, px, py, head_j, ego_length, ego_width) 
 
 @njit(cache=True)
 def object_features(frames, ego, ego_head, x, pos, vel, head, length, width, self_index, radius, ego_length,
-                    ego_width, n_near, feats, mask, clearance, object_ego, road, priority) -> None:
+                    ego_width, n_near, feats, mask, clearance, object_ego, road, priority, gives_way) -> None:
     """The objects each ego is responsible for, and its true clearance to the nearest ones
     (one compiled pass; the worker's ``_fill_objects`` documents the rules).
 
@@ -97,7 +97,8 @@ def object_features(frames, ego, ego_head, x, pos, vel, head, length, width, sel
         radius: sensing radius [m]; ego_length, ego_width: the ego body [m]; n_near: how many of
         the nearest objects the clearance checks; object_ego ``[M]`` the ego each object is
         (``−1``: not an ego); road, priority ``[n]`` each ego's road id and right-of-way key
-        (lower goes first).
+        (lower goes first); gives_way ``[n]`` the ego each ego gives way to at a conflict zone
+        (:mod:`.conflicts`; ``−1``: none), whatever the roads.
     Writes ``feats [n, K, 6]`` (``(p_j, d_j, ṗ_j, ḋ_j, ℓ, w)``, zero where unmasked), ``mask
     [n, K]`` (nearest eligible first) and ``clearance [n]``.
     """
@@ -119,11 +120,14 @@ def object_features(frames, ego, ego_head, x, pos, vel, head, length, width, sel
             off_path = abs(rel[j, 1]) > rel[j, 5] + PATH_MARGIN
             v_r = max(x[r, 3], 0.0) if r >= 0 else 0.0
             can_stop = dist[j] >= ego_length + v_r * v_r / (2.0 * YIELD_BRAKE)
-            if eligible and r >= 0 and r != i and road[r] != road[i] and first and off_path and can_stop:
-                # right of way: on another road, each ahead of the other (a crossing or merging
-                # conflict): the one with priority (ties: the lower index) leaves the barrier to
-                # the one that yields — while that one is not yet on its path and can still stop
-                # a car length short of it (else both keep it)
+            # (one that gives way at a conflict zone brakes to its stop line: however near)
+            yields = r >= 0 and (gives_way[r] == i or (road[r] != road[i] and first and can_stop))
+            if eligible and r >= 0 and r != i and yields and off_path:
+                # right of way: the one it gives way to at a conflict zone, or on another road,
+                # each ahead of the other (a crossing or merging conflict), the one with priority
+                # (ties: the lower index) leaves the barrier to the one that yields — while that
+                # one is not yet on its path and can still stop a car length short of it (else
+                # both keep it)
                 if not _behind(frames, ego, ego_head, x, r, ego[i, 0], ego[i, 1], ego_head[i], ego_length, ego_width):
                     eligible = False
             key[j] = dist[j] if eligible else math.inf

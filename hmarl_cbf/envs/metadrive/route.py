@@ -4,11 +4,15 @@
 A vehicle on lane ``L`` follows its route (MetaDrive's ``navigation.checkpoints``): the next
 lane is the lane of the route's next road that starts where ``L`` ends (within
 :data:`CONTINUATION_GAP`); where none does, ``L`` *ends* (the merging scenario's acceleration
-lane). A next lane tighter than the vehicle can turn (radius below :data:`MIN_TURN_RADIUS`:
-the intersection's inner U-turn lane, 1.75 m) ends the path too: the vehicle must change to the
-lane beside it, whose turn it can drive (the *escape* side). The route's path from ``L``'s
-start is summarised once per (lane, route) as a *profile*: points ``S_m`` [m, arc length
-from ``L``'s start] with the speed allowed there,
+lane; a lane that leads into one of the tollgate's booths, :func:`closed_lanes`): the vehicle must
+change to the lane beside it that goes on (the *escape* side). A U-turn
+lane tighter than the vehicle can turn (radius below :data:`MIN_TURN_RADIUS`: the
+intersection's inner U-turn, 1.75 m) is replaced by a wider half circle that the vehicle can
+follow (:meth:`RouteProfiles.followable`): from the same start, ending one lane further out
+(radius 1.75 + 1.75 = 3.5 m, into the exit road's second lane), inside the junction's drivable
+area; on the path, and as the lane a vehicle on the tight one drives by. The route's path from ``L``'s start is
+summarised once per (lane, route) as a *profile*: points ``S_m`` [m, arc length from ``L``'s
+start] with the speed allowed there,
 
 - ``sqrt(a_lat R)`` from the start of every circular lane of radius ``R`` (the lateral
   acceleration of a vehicle following it stays within ``a_lat``),
@@ -59,6 +63,18 @@ def _curve_speed(lane, lateral_accel: float) -> float:
     return min(curve, TOLL_SPEED) if _is_toll(lane) else curve
 
 
+def closed_lanes(network, boxes: np.ndarray) -> frozenset:
+    """Indices of the lanes of ``network`` with an obstacle's centre on them (``boxes [O, ≥2]``,
+    centres first: the tollgate's booths stand in every other booth lane)."""
+    out = set()
+    for lane in (lane for ends in network.graph.values() for group in ends.values() for lane in group):
+        for centre in boxes[:, :2]:
+            long, lat = lane.local_coordinates(centre)
+            if 0.0 <= long <= lane.length and abs(lat) < 0.5 * lane.width_at(long):
+                out.add(lane.index)
+    return frozenset(out)
+
+
 def _start(lane) -> np.ndarray:
     return np.asarray(lane.position(0.0, 0.0), dtype=float)
 
@@ -73,15 +89,36 @@ class RouteProfiles:
     Args:
         network: MetaDrive's ``road_network`` (``graph[start][end] -> lanes``).
         lateral_accel: ``a_lat`` [m/s²]; brake: ``a_brake`` [m/s²] (see the module docstring).
+        closed: indices of lanes no vehicle can drive through (the tollgate's lanes with a booth
+            in them, :func:`closed_lanes`): no path continues into one, so the path before it ends.
     """
 
-    def __init__(self, network, lateral_accel: float, brake: float):
-        self.net, self.lateral_accel, self.brake = network, lateral_accel, brake
+    def __init__(self, network, lateral_accel: float, brake: float, closed: frozenset = frozenset()):
+        self.net, self.lateral_accel, self.brake, self.closed = network, lateral_accel, brake, closed
         self._cache: dict[tuple, tuple[np.ndarray, np.ndarray, float, float]] = {}
+        self._paths: dict[tuple, list[tuple[object, float]]] = {}
         self._escape: dict[tuple, int] = {}
+        self._wide: dict[tuple, object] = {}
+
+    def followable(self, lane):
+        """``lane``, or for a U-turn lane tighter than :data:`MIN_TURN_RADIUS` the half circle
+        of the module docstring (a MetaDrive ``CircularLane`` with ``lane``'s index and width;
+        the same object for the same lane)."""
+        radius = _radius(lane)
+        if not 0.0 < radius < MIN_TURN_RADIUS or abs(lane.angle - math.pi) > 0.1:
+            return lane
+        if lane.index not in self._wide:
+            from metadrive.component.lane.circular_lane import CircularLane
+
+            w, phase = float(lane.width), float(lane.start_phase)
+            centre = np.asarray(lane.center, dtype=float) - 0.5 * w * np.array([math.cos(phase), math.sin(phase)])
+            wide = CircularLane(centre, radius + 0.5 * w, phase, math.pi, lane.is_clockwise(), w, lane.line_types)
+            wide.index = lane.index
+            self._wide[lane.index] = wide
+        return self._wide[lane.index]
 
     def _continuation(self, lane, road: tuple[str, str]):
-        lanes = self.net.graph.get(road[0], {}).get(road[1], [])
+        lanes = [c for c in self.net.graph.get(road[0], {}).get(road[1], []) if c.index not in self.closed]
         if not lanes:
             return None
         end = _end(lane)
@@ -125,29 +162,40 @@ class RouteProfiles:
         hit = self._cache.get(key)
         if hit is not None:
             return hit
-        S, V, end_at = [], [], math.inf
+        S, V, end_at, path = [], [], math.inf, [(lane, 0.0)]
         start, node = lane.index[0], lane.index[1]
         at = next((i + 1 for i in range(len(route) - 1) if route[i] == start and route[i + 1] == node), -1)
         cur, offset = lane, 0.0
         while offset + cur.length <= LOOKAHEAD and at != len(route) - 1:  # the route's last node: arrived
             lanes, at = self._next_lanes(cur, route, at)
-            if not lanes or any(0.0 < _radius(n) < MIN_TURN_RADIUS for n in lanes):
-                if lanes or self.net.graph.get(cur.index[1]):  # a dead end inside the map
+            if not lanes:
+                if self.net.graph.get(cur.index[1]):  # a dead end inside the map
                     end_at = offset + cur.length
                 break
+            lanes = [self.followable(n) for n in lanes]
             for nxt in lanes:
                 offset += cur.length
                 v = _curve_speed(nxt, self.lateral_accel)
                 if math.isfinite(v):
                     S.append(offset)
                     V.append(v)
+                path.append((nxt, offset))
                 cur = nxt
         if math.isfinite(end_at):
             S.append(end_at - STOP_MARGIN)
             V.append(0.0)
         out = (np.array(S, dtype=float), np.array(V, dtype=float), _curve_speed(lane, self.lateral_accel), end_at)
-        self._cache[key] = out
+        self._cache[key], self._paths[key] = out, path
         return out
+
+    def path(self, lane, route: tuple[str, ...]) -> list[tuple[object, float]]:
+        """The lanes of the route's path from ``lane`` on, ``[(lane, offset)]`` with ``offset`` the
+        arc length of each lane's start from ``lane``'s start [m] (``lane`` itself first, at 0;
+        as far as :meth:`profile` looks)."""
+        key = (lane.index, route)
+        if key not in self._paths:
+            self.profile(lane, route)
+        return self._paths[key]
 
     def escape(self, lane, route: tuple[str, ...]) -> int:
         """Where to change lanes out of ``lane``, whose path on ``route`` ends: ``-1`` towards
@@ -167,19 +215,25 @@ class RouteProfiles:
         return self._escape[key]
 
     def limits(self, lanes: list, routes: list[tuple[str, ...]], p: np.ndarray) -> tuple[np.ndarray, ...]:
-        """``(v_lim [n], lane_end [n], escape [n])`` of ``n`` vehicles at arc lengths ``p [n]`` on
-        ``lanes``: the speed limit of the module docstring [m/s], the distance to the end of
-        the path ahead [m] (``inf`` for both where there is none) and :meth:`escape`."""
+        """``(v_lim [n], slope [n], lane_end [n], escape [n])`` of ``n`` vehicles at arc lengths
+        ``p [n]`` on ``lanes``: the speed limit of the module docstring [m/s] and its slope
+        ``dv_lim/dp`` there [1/s] (``−a_brake / v_lim`` on a braking envelope, else 0), the
+        distance to the end of the path ahead [m] (``inf`` for both where there is none) and
+        :meth:`escape`."""
         n = len(lanes)
-        v_lim, lane_end, side = np.full(n, math.inf), np.full(n, math.inf), np.zeros(n)
+        v_lim, slope, lane_end, side = np.full(n, math.inf), np.zeros(n), np.full(n, math.inf), np.zeros(n)
         for i, (lane, route) in enumerate(zip(lanes, routes, strict=True)):
             S, V, own, end_at = self.profile(lane, route)
             lim = own
             if len(S):
-                ahead = np.maximum(S - p[i], 0.0)
-                lim = min(lim, float(np.sqrt(V * V + 2.0 * self.brake * ahead).min()))
+                ahead = S - p[i]
+                envelope = np.sqrt(V * V + 2.0 * self.brake * np.maximum(ahead, 0.0))
+                m = int(np.argmin(envelope))
+                if envelope[m] < lim:
+                    lim = float(envelope[m])
+                    slope[i] = -self.brake / lim if ahead[m] > 0.0 and lim > 0.0 else 0.0
             v_lim[i] = lim
             lane_end[i] = end_at - p[i]
             if math.isfinite(end_at):
                 side[i] = self.escape(lane, route)
-        return v_lim, lane_end, side
+        return v_lim, slope, lane_end, side

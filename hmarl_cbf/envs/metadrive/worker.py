@@ -23,8 +23,8 @@ Per step it returns (``N`` slots, ``K`` neighbours, ``O`` obstacles):
   features over MetaDrive's ego and navigation state, MetaDrive's lidar off; ``"lidar"``:
   MetaDrive's ``LidarStateObservation``); zeros for empty slots;
 - ``x [N, 5]``: Frenet state ``(p, d, ψ, v, κ)`` on the current lane (:mod:`.frenet`); ``ψ`` is
-  the direction of travel relative to the lane above :data:`COURSE_SPEED` (the vehicle slips),
-  the body's below;
+  the direction of travel (course) relative to the lane when moving, the body's at rest, blended
+  in between (:data:`COURSE_SPEEDS`); ``heading_offset [N]`` = ``ψ`` minus the body's heading;
 - ``lane [N, 4]``: lane index (0 = leftmost), lanes of the road, lane width [m], road id
   (a checksum of the road's name: the same in every process, unlike ``hash``);
 - ``edges [N, 2]``: lateral offsets ``(d_lo, d_hi)`` of the drivable road's right and left edges,
@@ -54,8 +54,9 @@ import numpy as np
 
 from . import frenet
 from .action_map import ActionMap
+from .conflicts import STOP_BRAKE, ConflictZones
 from .observation import OBSERVATIONS, feature_observation, features_dim
-from .route import RouteProfiles
+from .route import RouteProfiles, closed_lanes
 from .scenarios import SCENARIOS, scenario_class
 
 #: MetaDrive's per-vehicle termination flags, in the order of ``finished[...]["flags"]``.
@@ -63,8 +64,9 @@ DONE_FLAGS = ("arrive_dest", "crash_vehicle", "crash_object", "crash_building", 
 VEHICLE_LENGTH, VEHICLE_WIDTH = 4.515, 1.852  # MetaDrive's static_default vehicle [m]
 #: How many of the nearest objects the true clearance checks (rectangle distances).
 NEAREST_CHECKED = 4
-#: Above this speed the Frenet heading ψ is the course (direction of travel), below it the body's [m/s].
-COURSE_SPEED = 1.0
+#: Below the first speed the Frenet heading ψ is the body's, above the second the course (direction
+#: of travel), linearly blended in between (continuous in the speed) [m/s].
+COURSE_SPEEDS = (0.5, 1.5)
 #: A vehicle slower than this stands still [m/s]; a timeout after standing this long is "standing".
 STANDING_SPEED, STANDING_STEPS = 0.5, 30
 #: A standing vehicle ahead within this gap (and this far across) blocks the ego [m].
@@ -128,12 +130,14 @@ class SlotWorker:
         lateral_accel, brake: the route speed limit's parameters (:mod:`.route`) [m/s²].
         driver: ``"qp"`` (the given controls drive) or ``"idm"`` (MetaDrive's ``IDMPolicy``
             drives every vehicle; the controls are ignored).
+        right_of_way: stop lines before conflict zones for the vehicles that give way
+            (:mod:`.conflicts`), in the route's speed limit.
     """
 
     def __init__(self, scenario: str, n_slots: int, metadrive_config: dict[str, Any] | None = None,
                  sensing_radius: float = 30.0, max_neighbors: int = 8, max_obstacles: int = 4,
                  horizon: int = 1000, action_map: dict[str, float] | None = None, observation: str = "features",
-                 lateral_accel: float = 1.5, brake: float = 3.0, driver: str = "qp"):
+                 lateral_accel: float = 1.5, brake: float = 3.0, driver: str = "qp", right_of_way: bool = True):
         from .assets import require_assets, require_render_assets
 
         require_assets()
@@ -154,6 +158,7 @@ class SlotWorker:
             cfg["agent_policy"] = IDMPolicy
         cfg.update(extra)
         self.observation, self.route_params = observation, (lateral_accel, brake)
+        self.right_of_way, self.conflicts = right_of_way, None
         self.scenario, self.n_slots, self.horizon = SCENARIOS[scenario], n_slots, horizon
         self.env = scenario_class(scenario)(cfg)
         self.sensing_radius, self.K, self.O = sensing_radius, max_neighbors, max_obstacles
@@ -164,8 +169,7 @@ class SlotWorker:
         self.spawned_at = np.zeros(n_slots, np.int64)
         self.still_steps = np.zeros(n_slots, np.int64)  # consecutive steps below STANDING_SPEED
         self.blocked = np.zeros(n_slots, bool)  # a standing vehicle right ahead, at the last step
-        self.lane_of: list[Any] = [None] * n_slots  # the slot's lane index, and since which step
-        self.lane_since, self.lane_left = np.zeros(n_slots), np.zeros(n_slots)  # and the distance left on it
+        self.lane_left = np.zeros(n_slots)  # the distance left on the slot's lane [m]
         self.route_of: dict[str, tuple[str, ...]] = {}
         self.over = False
         self.booths = np.zeros((0, 5))
@@ -186,9 +190,13 @@ class SlotWorker:
         self.spawned, self.over = 0, False
         self.env.end_states = {}
         self._lane_cache = {}  # lane objects may be rebuilt with the map
-        self.routes = RouteProfiles(self.env.current_map.road_network, *self.route_params)
-        new = self._assign(obs)
         self.booths = self._booths()
+        net = self.env.current_map.road_network
+        self.routes = RouteProfiles(net, *self.route_params, closed=closed_lanes(net, self.booths))
+        if self.conflicts is None:  # the same map every episode (zones by lane index)
+            self.conflicts = ConflictZones(self.env.current_map.road_network, self.routes.followable)
+        self.conflicts.reset()
+        new = self._assign(obs)
         out = self._features(obs, new)
         out.update(reward=np.zeros(self.n_slots), done=np.zeros(self.n_slots, bool), finished=[],
                    episode_over=False, episode_step=0)
@@ -288,7 +296,7 @@ class SlotWorker:
             s = free[0]
             self.slot_of[aid], self.vehicle_in[s] = s, aid
             self.route_of[aid] = tuple(agents[aid].navigation.checkpoints)
-            self.odometer[s], self.still_steps[s], self.blocked[s], self.lane_of[s] = 0.0, 0, False, None
+            self.odometer[s], self.still_steps[s], self.blocked[s] = 0.0, 0, False
             self.spawned_at[s] = int(self.env.episode_step)
             self.spawned += 1
             new[s] = True
@@ -365,6 +373,7 @@ class SlotWorker:
             "clearance_vehicles": np.full(N, np.inf), "clearance_road": np.full(N, np.inf),
             "clearance_obstacles": np.full(N, np.inf), "odometer": self.odometer.copy(),
             "speed_limit": np.full(N, np.inf), "lane_end": np.full(N, np.inf), "lane_escape": np.zeros(N),
+            "speed_limit_slope": np.zeros(N), "heading_offset": np.zeros(N), "stop_line": np.full(N, np.inf),
         }
         agents = self.env.agents
         slots = [(s, aid, agents[aid]) for s, aid in enumerate(self.vehicle_in) if aid is not None and aid in agents]
@@ -379,17 +388,16 @@ class SlotWorker:
         frames = np.zeros((len(slots), 8))
         lanes_now = []
         for r, (s, aid, veh) in enumerate(slots):
-            lane = veh.lane
+            start, end = veh.lane.index[:2]
+            lanes = net.graph[start][end] if start in net.graph and end in net.graph[start] else [veh.lane]
+            lane = self.routes.followable(veh.lane)  # the inner U-turn: a wider half circle
             lanes_now.append(lane)
             where = ego[r]
             p, lat = lane.local_coordinates(where)
-            if self.lane_of[s] != lane.index:
-                self.lane_of[s], self.lane_since[s] = lane.index, self.env.episode_step
             self.lane_left[s] = lane.length - p
             out["x"][s, :4] = (p, -lat, ego_head[r] - lane.heading_theta_at(p), ego_speed[r])  # ψ wrapped below
-            start, end, lane_idx = veh.lane_index
-            lanes = net.graph[start][end] if start in net.graph and end in net.graph[start] else [lane]
-            out["lane"][s] = (lane_idx, len(lanes), lane.width, zlib.crc32(f"{start}>{end}".encode()) % 1_000_003)
+            out["lane"][s] = (lane.index[2], len(lanes), lane.width,
+                              zlib.crc32(f"{start}>{end}".encode()) % 1_000_003)
             frames[r], edges = self._lane_geometry(lane, lanes, where)
             out["edges"][s], out["marked"][s] = edges[:2], edges[2:]
             if aid in obs:
@@ -402,8 +410,21 @@ class SlotWorker:
         self.speed = out["speed"].copy()
         x = out["x"][idx]
         routes = [self.route_of.get(aid, ()) for _, aid, _ in slots]
-        out["speed_limit"][idx], out["lane_end"][idx], out["lane_escape"][idx] = self.routes.limits(
-            lanes_now, routes, x[:, 0])
+        limit, slope, out["lane_end"][idx], out["lane_escape"][idx] = self.routes.limits(lanes_now, routes, x[:, 0])
+        paths = [self.routes.path(lane, route) for lane, route in zip(lanes_now, routes, strict=True)]
+        ids = [aid for _, aid, _ in slots]
+        stop, self._keys = self.conflicts.stop_lines(ids, paths, x[:, 0], x[:, 3], int(self.env.episode_step),
+                                                     VEHICLE_LENGTH)
+        row = {aid: r for r, aid in enumerate(ids)}  # who gives way to whom, as rows of idx
+        self._gives_way = np.array([row.get(self.conflicts.yields.get(aid, (None, None, None))[2], -1) if
+                                    self.right_of_way else -1 for aid in ids], np.int64)
+        if self.right_of_way:  # a vehicle that gives way brakes to its stop line (the braking envelope)
+            out["stop_line"][idx] = stop
+            v_stop = np.sqrt(2.0 * STOP_BRAKE * np.maximum(stop, 0.0))
+            stopping = v_stop < limit
+            limit = np.where(stopping, v_stop, limit)
+            slope = np.where(stopping, np.where(stop > 0.0, -STOP_BRAKE / np.maximum(v_stop, 1e-9), 0.0), slope)
+        out["speed_limit"][idx], out["speed_limit_slope"][idx] = limit, slope
         # road margin of the body: lateral half-extent of the rotated rectangle
         half = 0.5 * (VEHICLE_WIDTH * np.abs(np.cos(x[:, 2])) + VEHICLE_LENGTH * np.abs(np.sin(x[:, 2])))
         out["clearance_road"][idx] = np.minimum(out["edges"][idx, 1] - x[:, 1], x[:, 1] - out["edges"][idx, 0]) - half
@@ -415,14 +436,18 @@ class SlotWorker:
                                np.full(len(idx), -1), b[:, :2], np.zeros_like(b[:, :2]), b[:, 2], b[:, 3], b[:, 4])
         self._track_standing(out, idx, x)
         # the planning model's ψ is the course (direction of travel) relative to the lane: the
-        # Bullet vehicle slips, its body turned up to ~0.1 rad from its velocity in a 10 m turn,
-        # while ḋ = v sin ψ holds for the course exactly (and the action map was identified on
-        # the path's curvature); at rest the course is undefined: the body heading stands in
+        # centre of the vehicle moves at the kinematic bicycle's side-slip angle from its body
+        # (atan(l_r tan δ / L): ~0.1 rad in a 10 m turn, ~0.25 rad in a 5 m one), and ḋ = v sin ψ
+        # holds for the course exactly (the action map was identified on the path's curvature);
+        # at rest the course is undefined: the body heading stands in, blended into the course
+        # between COURSE_SPEEDS so that ψ never jumps; the heading limit bounds the body's heading
         ego_vel = vel[self_index]
-        moving = ego_speed > COURSE_SPEED
+        lo, hi = COURSE_SPEEDS
+        blend = np.clip((ego_speed - lo) / (hi - lo), 0.0, 1.0)
         course = np.arctan2(ego_vel[:, 1], ego_vel[:, 0])
-        slip = frenet.wrap_angle(course - ego_head)
-        out["x"][idx, 2] = np.where(moving, frenet.wrap_angle(x[:, 2] + slip), x[:, 2])
+        offset = blend * frenet.wrap_angle(course - ego_head)
+        out["x"][idx, 2] = frenet.wrap_angle(x[:, 2] + offset)
+        out["heading_offset"][idx] = offset
         x = out["x"][idx]
         if self.observation == "features":
             state = out["obs"][idx]
@@ -459,9 +484,7 @@ class SlotWorker:
         a barrier to the other and could wait for each other for ever. The one with priority
         leaves that barrier to the other while the other is not yet on its path (bodies apart
         across the lane) and can still stop a car length short of it braking at 4 m/s². Priority:
-        a vehicle already in the junction (a lane without lines of its own) before one outside
-        it, inside the junction the one that entered first, outside it the one nearer the end of
-        its lane (:meth:`_priority`), ties by slot."""
+        the conflict zones' order (:mod:`.conflicts`, :meth:`_priority`), ties by slot."""
         cap, n, M = out[key].shape[1], len(idx), len(pos)
         if M == 0 or cap == 0:
             return
@@ -473,14 +496,15 @@ class SlotWorker:
         frenet.object_features(f64(frames), f64(ego), f64(ego_head), f64(x), f64(pos), f64(vel), f64(head),
                                f64(length), f64(width), np.ascontiguousarray(self_index, dtype=np.int64),
                                float(self.sensing_radius), VEHICLE_LENGTH, VEHICLE_WIDTH, NEAREST_CHECKED, feats,
-                               mask, clearance, object_ego, f64(out["lane"][idx, 3]), f64(self._priority(out, idx)))
+                               mask, clearance, object_ego, f64(out["lane"][idx, 3]), f64(self._priority(idx)),
+                               self._gives_way)
         out[key][idx], out[key + "_mask"][idx], out[clear_key][idx] = feats, mask, clearance
 
-    def _priority(self, out: dict[str, Any], idx: np.ndarray) -> np.ndarray:
-        """``[n]`` right-of-way keys of the slots ``idx`` (lower goes first): in a junction the
-        step its lane was entered, outside ``10⁶`` plus the distance to its lane's end [m]."""
-        junction = ~out["marked"][idx].any(-1)
-        return np.where(junction, self.lane_since[idx], 1e6 + self.lane_left[idx])
+    def _priority(self, idx: np.ndarray) -> np.ndarray:
+        """``[n]`` right-of-way keys of the slots ``idx`` (lower goes first): the conflict zones'
+        key (:mod:`.conflicts`) of a vehicle that sees a zone ahead, else ``10⁶`` plus the
+        distance to its lane's end [m]."""
+        return np.where(np.isfinite(self._keys), self._keys, 1e6 + self.lane_left[idx])
 
     def _lane_geometry(self, lane, lanes, position) -> tuple[np.ndarray, tuple]:
         """``(frame, (d_lo, d_hi, lo_marked, hi_marked))`` of ``lane`` at ``position``, cached per

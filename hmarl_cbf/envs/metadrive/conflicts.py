@@ -1,0 +1,198 @@
+"""Right of way where paths cross or merge: which vehicle goes first through each conflict
+zone, and where the others stop (runs in the env worker; MetaDrive lanes in, numpy out).
+
+**Conflict zones.** Two lanes of different roads *conflict* where their centrelines come
+closer than :data:`CONFLICT_DISTANCE` (two bodies side by side would touch), or closer than
+:data:`CROSSING_DISTANCE` where they cross, at more than :data:`CROSSING_ANGLE` from parallel
+or antiparallel (a body standing across the other lane reaches half its length into it;
+opposite lanes of a two-way road, 3.5 m apart, are no crossing): junction crossings, the
+merge of two turns into one exit, a roundabout's entry into its ring, the bottleneck's
+merging curves. Lanes that follow each other, or that leave from the same
+place (one lane forking into turns: its vehicles are queued, the vehicle barrier orders
+them), do not conflict. For each such pair the zone is the stretch of each lane, ``[enter,
+exit]`` in arc length, within that distance of the other lane (computed once per map from
+sampled centrelines).
+
+**Who goes first.** Each vehicle looks :data:`HORIZON` metres along its route
+(:meth:`~.route.RouteProfiles.path`) for zones it has not yet left (its rear past ``exit``).
+Two vehicles whose paths reach the two sides of one zone are in conflict; one of them yields:
+
+- a vehicle whose front is already in its zone, or that can no longer stop its front before
+  the zone braking at :data:`COMMIT_BRAKE`, is *committed*: it never yields to one that is
+  not (both committed: neither yields, their vehicle barriers keep them apart);
+- a vehicle on a *main lane* (a line of its own on both sides: a roundabout's ring, a road
+  beside a junction's connector) goes before one on a lane without (an entry curve, a
+  junction connector): the roundabout's rule, and no waiting round the ring;
+- otherwise the vehicle with the lower *priority key* goes first. A vehicle's key is fixed
+  the first time it comes within :data:`KEY_DISTANCE` of any zone: the env step plus its
+  time to reach that zone (at no less than :data:`ETA_SPEED`), in steps; it is dropped once
+  the vehicle sees no zone. One fixed key per vehicle orders all of them at once, so waiting
+  never goes round in a circle (with keys per pair, A may wait for B, B for C and C for A).
+  A vehicle without a key (farther out, or queued far back) makes nobody wait, and waits
+  for nobody: it can still stop before its zone once it has one.
+
+A vehicle committed to one of its zones is committed to all of them (it never stops inside
+a junction to give way). A yielding vehicle gets a *stop line*: its centre :data:`STOP_MARGIN`
+short of the ``enter`` of its first zone ahead, whichever zone it yields at. The worker turns
+the stop line into the route's speed limit (the braking envelope ``sqrt(2 a s)``), so the
+speed-limit CBF holds it there, and the vehicle it gives way to leaves it out of its vehicle
+barrier while it is off its path (:func:`~.frenet.object_features`).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+#: Lanes whose centrelines come closer than this conflict [m] (two 1.85 m bodies plus 0.6 m).
+CONFLICT_DISTANCE = 2.5
+#: Lanes crossing at more than CROSSING_ANGLE [rad] conflict within CROSSING_DISTANCE [m]: the other's
+#: half width, half a body length across, and the barrier's 0.3 m margin.
+CROSSING_ANGLE, CROSSING_DISTANCE = 0.35, 3.6
+#: Centreline sampling of the zone computation [m].
+SAMPLE_SPACING = 0.5
+#: Lane ends closer than this are the same place (lanes that follow or fork) [m].
+SAME_PLACE = 1.5
+#: How far ahead along its route a vehicle looks for zones [m].
+HORIZON = 40.0
+#: Where a yielding vehicle's centre stops before its zone [m] (half a body, plus 1 m).
+STOP_MARGIN = 3.3
+#: A vehicle this close to a zone takes its priority key [m]: beyond the braking distance
+#: (plus :data:`STOP_MARGIN`) at the junctions' approach speeds (≲ 8 m/s: the curve speeds).
+KEY_DISTANCE = 25.0
+#: The deceleration a vehicle is counted on to stop before a zone [m/s²]; slower than the route's.
+STOP_BRAKE = 3.0
+#: The hardest braking a vehicle that must yield is counted on for (MetaDrive's brake: 6 m/s², less a margin) [m/s²].
+COMMIT_BRAKE = 5.0
+#: The speed floor of the time to a zone in the priority key [m/s].
+ETA_SPEED = 2.0
+
+
+def _marked(line_type) -> bool:
+    """A real line (not MetaDrive's ``UNKNOWN`` / ``NONE`` placeholder of junction sides)."""
+    kind = str(line_type).upper()
+    return bool(kind) and "UNKNOWN" not in kind and "NONE" not in kind
+
+
+def _centreline(lane) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Arc lengths, points and headings of ``lane``'s centreline, every :data:`SAMPLE_SPACING` m."""
+    s = np.linspace(0.0, lane.length, max(2, int(math.ceil(lane.length / SAMPLE_SPACING)) + 1))
+    return (s, np.array([lane.position(float(x), 0.0) for x in s], dtype=float),
+            np.array([lane.heading_theta_at(float(x)) for x in s], dtype=float))
+
+
+class ConflictZones:
+    """The conflict zones of one map (see the module docstring).
+
+    Args:
+        network: MetaDrive's ``road_network``.
+        followable: the lane a vehicle drives by on each lane (:meth:`~.route.RouteProfiles.followable`).
+
+    ``zones[lane_index]`` is a list of ``(other_lane_index, enter, exit)``: the other lane, and
+    this lane's stretch ``[enter, exit]`` [m] in conflict with it.
+    """
+
+    def __init__(self, network, followable=lambda lane: lane):
+        lanes = [followable(lane) for ends in network.graph.values() for group in ends.values() for lane in group]
+        lines = [_centreline(lane) for lane in lanes]
+        boxes = np.array([[*pts.min(0), *pts.max(0)] for _, pts, _ in lines])
+        self.zones: dict[tuple, list[tuple[tuple, float, float]]] = {}
+        for a in range(len(lanes)):
+            for b in range(a + 1, len(lanes)):
+                la, lb = lanes[a], lanes[b]
+                if la.index[:2] == lb.index[:2]:
+                    continue  # lanes of one road: lane changes, not crossings
+                if (boxes[a, :2] > boxes[b, 2:] + CROSSING_DISTANCE).any() or \
+                        (boxes[b, :2] > boxes[a, 2:] + CROSSING_DISTANCE).any():
+                    continue
+                (sa, pa, ha), (sb, pb, hb) = lines[a], lines[b]
+                if self._same_place(pa[-1], pb[0]) or self._same_place(pb[-1], pa[0]) or \
+                        self._same_place(pa[0], pb[0]):
+                    continue  # one follows the other, or both fork from one place
+                dist = np.linalg.norm(pa[:, None] - pb[None], axis=-1)
+                angle = np.abs((ha[:, None] - hb[None] + np.pi) % (2 * np.pi) - np.pi)
+                crossing = (angle > CROSSING_ANGLE) & (angle < np.pi - CROSSING_ANGLE)
+                close = (dist < CONFLICT_DISTANCE) | ((dist < CROSSING_DISTANCE) & crossing)
+                # not where one lane's end meets the start of the other beside it (adjacent lanes
+                # of consecutive roads): that is no crossing
+                end_a, start_a = sa >= sa[-1] - CROSSING_DISTANCE, sa <= CROSSING_DISTANCE
+                end_b, start_b = sb >= sb[-1] - CROSSING_DISTANCE, sb <= CROSSING_DISTANCE
+                close &= ~((end_a[:, None] & start_b[None]) | (start_a[:, None] & end_b[None]))
+                if not close.any():
+                    continue
+                rows, cols = close.any(1).nonzero()[0], close.any(0).nonzero()[0]
+                self.zones.setdefault(la.index, []).append((lb.index, float(sa[rows[0]]), float(sa[rows[-1]])))
+                self.zones.setdefault(lb.index, []).append((la.index, float(sb[cols[0]]), float(sb[cols[-1]])))
+        self.main = {lane.index: all(_marked(t) for t in getattr(lane, "line_types", ()) or ("",)) for lane in lanes}
+        self.keys: dict[str, float] = {}  # vehicle id -> priority key
+        self.yields: dict[str, tuple] = {}
+
+    @staticmethod
+    def _same_place(p, q) -> bool:
+        return float(np.hypot(*(p - q))) < SAME_PLACE
+
+    def reset(self) -> None:
+        self.keys, self.yields = {}, {}
+
+    def stop_lines(self, ids: list[str], paths: list[list[tuple[Any, float]]], p: np.ndarray, v: np.ndarray,
+                   step: int, body_length: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(stop [n], key [n])`` for ``n`` vehicles: the distance ahead to each one's stop line
+        [m] (``inf``: it need not yield; ``≤ 0``: stop now) and its priority key (``inf``: it
+        sees no zone).
+
+        Args:
+            ids: the vehicles' MetaDrive ids (the keys persist by id).
+            paths: each vehicle's route ahead, ``[(lane, offset)]`` with ``offset`` the arc
+                length of the lane's start from the start of the vehicle's current lane
+                (:meth:`~.route.RouteProfiles.path`).
+            p, v: arc length on the current lane [m] and speed [m/s].
+            step: the env step (the keys' clock); body_length: vehicle length [m].
+        """
+        n = len(ids)
+        stop, key = np.full(n, math.inf), np.full(n, math.inf)
+        # every vehicle's zones ahead: (i, lane, other lane) -> (to enter, to leave) [m]
+        seen: dict[tuple, list[tuple[int, float, float]]] = {}
+        near = np.full(n, math.inf)
+        for i in range(n):
+            for lane, offset in paths[i]:
+                if offset - p[i] > HORIZON:
+                    break
+                for other, enter, leave in self.zones.get(lane.index, ()):
+                    s_in = offset + enter - p[i]
+                    s_out = offset + leave - p[i] + 0.5 * body_length
+                    if s_out < 0.0 or s_in > HORIZON:
+                        continue
+                    seen.setdefault((lane.index, other), []).append((i, s_in, s_out))
+                    near[i] = min(near[i], max(s_in, 0.0))
+        for i in range(n):
+            if ids[i] not in self.keys and near[i] <= KEY_DISTANCE:
+                self.keys[ids[i]] = step + 10.0 * near[i] / max(v[i], ETA_SPEED)
+            if math.isfinite(near[i]) and ids[i] in self.keys:
+                key[i] = self.keys[ids[i]]
+        self.keys = {ids[i]: key[i] for i in range(n) if math.isfinite(key[i])}
+        def committed(i, s_in):  # the front in the zone, or it cannot stop short of it
+            return v[i] * max(v[i], 0.0) >= 2.0 * COMMIT_BRAKE * (s_in - 0.5 * body_length)
+
+        # committed to one zone, committed to all: a vehicle never stops inside the junction
+        first = np.full(n, math.inf)  # the nearest zone entry ahead
+        commit = np.zeros(n, bool)
+        for mine in seen.values():
+            for i, s_i, _ in mine:
+                first[i] = min(first[i], s_i)
+                commit[i] |= committed(i, s_i)
+        self.yields = {}  # vehicle id -> (its lane, the other lane, the vehicle it gives way to)
+        for (lane, other), mine in seen.items():
+            theirs = seen.get((other, lane), ())
+            rank = self.main.get(lane, False), self.main.get(other, False)  # main lanes go first
+            for i, _, _ in mine:
+                if commit[i] or not math.isfinite(key[i]) or (rank[0] and not rank[1]):
+                    continue
+                for j, _, _ in theirs:
+                    if i != j and math.isfinite(key[j]) and (commit[j] or rank[1] > rank[0]
+                                                             or (key[j], j) < (key[i], i)):
+                        stop[i] = first[i] - STOP_MARGIN  # it yields: before its first zone
+                        self.yields[ids[i]] = (lane, other, ids[j])
+                        break
+        return stop, key

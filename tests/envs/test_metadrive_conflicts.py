@@ -1,0 +1,121 @@
+"""Right of way on the real MetaDrive intersection: the conflict zones of its lanes, and who
+gives way where (:mod:`hmarl_cbf.envs.metadrive.conflicts`)."""
+
+import math
+
+import numpy as np
+import pytest
+
+from hmarl_cbf.envs.metadrive.conflicts import (
+    COMMIT_BRAKE,
+    CROSSING_DISTANCE,
+    KEY_DISTANCE,
+    SAME_PLACE,
+    STOP_MARGIN,
+    ConflictZones,
+)
+from hmarl_cbf.envs.metadrive.route import RouteProfiles
+from hmarl_cbf.envs.metadrive.worker import VEHICLE_LENGTH, SlotWorker
+
+
+@pytest.fixture(scope="module")
+def intersection():
+    w = SlotWorker("intersection", 2)
+    w.reset(0)
+    net = w.env.current_map.road_network
+    w.close()
+    routes = RouteProfiles(net, lateral_accel=1.5, brake=3.0)
+    return net, routes, ConflictZones(net, routes.followable)
+
+
+def _lanes(net):
+    return {lane.index: lane for ends in net.graph.values() for group in ends.values() for lane in group}
+
+
+def _crossing_pair(net, zones):
+    """Two straight-on junction lanes from perpendicular approaches, and their zone."""
+    lanes = _lanes(net)
+    for a, partners in zones.zones.items():
+        la = lanes[a]
+        if getattr(la, "radius", 0.0):
+            continue
+        for b, enter, leave in partners:
+            lb = lanes[b]
+            if getattr(lb, "radius", 0.0):
+                continue
+            turn = abs((la.heading_theta_at(0.0) - lb.heading_theta_at(0.0) + math.pi) % (2 * math.pi) - math.pi)
+            if abs(turn - math.pi / 2) < 0.1:
+                return la, lb, enter, leave
+    raise AssertionError("no perpendicular straight crossing found")
+
+
+def test_zones_are_symmetric_and_never_between_lanes_that_follow_or_fork(intersection):
+    net, routes, zones = intersection
+    lanes = _lanes(net)
+    assert zones.zones, "a four-way junction has crossings"
+    for a, partners in zones.zones.items():
+        for b, enter, leave in partners:
+            assert any(o == a for o, _, _ in zones.zones[b])  # symmetric
+            la, lb = routes.followable(lanes[a]), routes.followable(lanes[b])
+            assert a[:2] != b[:2]  # not two lanes of one road
+            ends = [np.asarray(la.position(x, 0.0)) for x in (0.0, la.length)]
+            other = [np.asarray(lb.position(x, 0.0)) for x in (0.0, lb.length)]
+            assert np.linalg.norm(ends[0] - other[0]) >= SAME_PLACE  # not a fork from one place
+            assert 0.0 <= enter <= leave <= la.length + 1e-9
+            # the zone's stretch is close to the other lane (within the crossing distance, sampled)
+            mid = np.asarray(la.position(0.5 * (enter + leave), 0.0))
+            s = np.linspace(0.0, lb.length, 400)
+            gap = min(np.linalg.norm(mid - np.asarray(lb.position(x, 0.0))) for x in s)
+            assert gap < CROSSING_DISTANCE + 0.5
+
+
+def test_opposite_lanes_of_a_two_way_road_do_not_conflict(intersection):
+    """The inner lanes of the two directions of an approach road, 3.5 m apart and antiparallel."""
+    net, _, zones = intersection
+    inbound, outbound = net.graph[">>"][">>>"][0], net.graph["->>>"]["->>"][0]
+    gap = np.linalg.norm(np.asarray(inbound.position(10.0, 0.0)) - np.asarray(outbound.position(
+        outbound.length - 10.0, 0.0)))
+    assert gap < CROSSING_DISTANCE  # closer than a crossing's distance, yet no crossing
+    assert all(o != outbound.index for o, _, _ in zones.zones.get(inbound.index, ()))
+
+
+def test_a_perpendicular_crossing_is_a_zone_where_the_lanes_meet(intersection):
+    net, _, zones = intersection
+    la, lb, enter, leave = _crossing_pair(net, zones)
+    # the crossing point of two perpendicular straight lines lies inside both stretches
+    pa, pb = np.asarray(la.position(0.0, 0.0)), np.asarray(lb.position(0.0, 0.0))
+    da, db = (np.array([math.cos(h), math.sin(h)]) for h in (la.heading_theta_at(0.0), lb.heading_theta_at(0.0)))
+    t = np.linalg.solve(np.stack([da, -db], 1), pb - pa)
+    assert enter < t[0] < leave
+    assert leave - enter == pytest.approx(2 * CROSSING_DISTANCE, abs=1.1)  # ± one sample at each end
+
+
+def test_the_first_to_key_goes_first_and_the_other_stops_before_its_first_zone(intersection):
+    net, _, zones = intersection
+    la, lb, _, _ = _crossing_pair(net, zones)
+    first_a, first_b = (min(e for _, e, _ in zones.zones[lane.index]) for lane in (la, lb))
+    zones.reset()
+    paths = [[(la, 0.0)], [(lb, 0.0)]]
+    # both at rest, a 5 m before its first zone and b 15 m before its own: a keys first
+    p = np.array([first_a - 5.0, first_b - 15.0])
+    stop, key = zones.stop_lines(["a", "b"], paths, p, np.zeros(2), 0, VEHICLE_LENGTH)
+    assert key[0] < key[1] and math.isinf(stop[0])
+    assert stop[1] == pytest.approx(first_b - STOP_MARGIN - p[1])  # before its first zone
+    # keys stay: later, b nearer than a, the order holds
+    p = np.array([first_a - 10.0, first_b - 4.0])
+    stop, key2 = zones.stop_lines(["a", "b"], paths, p, np.zeros(2), 50, VEHICLE_LENGTH)
+    assert (key2 == key).all() and math.isinf(stop[0]) and math.isfinite(stop[1])
+    # b now too fast to stop short of its zone: committed, a gives way instead
+    v_commit = math.sqrt(2 * COMMIT_BRAKE * (4.0 - VEHICLE_LENGTH / 2)) + 0.1
+    stop, _ = zones.stop_lines(["a", "b"], paths, p, np.array([0.0, v_commit]), 51, VEHICLE_LENGTH)
+    assert math.isinf(stop[1]) and stop[0] == pytest.approx(first_a - STOP_MARGIN - p[0])
+    # a vehicle farther than the key distance from every zone makes nobody wait
+    zones.reset()
+    p = np.array([first_a - 5.0, first_b - KEY_DISTANCE - 5.0])
+    stop, key = zones.stop_lines(["a", "b"], paths, p, np.zeros(2), 60, VEHICLE_LENGTH)
+    assert math.isinf(key[1]) and np.isinf(stop).all()
+    # once a has left its zone with b (its rear past the exit), b has nobody to wait for
+    leave_a = next(x for o, _, x in zones.zones[la.index] if o == lb.index)
+    p = np.array([leave_a + VEHICLE_LENGTH, first_b - 5.0])
+    stop, _ = zones.stop_lines(["a", "b"], paths, p, np.zeros(2), 70, VEHICLE_LENGTH)
+    assert math.isinf(stop[1])
