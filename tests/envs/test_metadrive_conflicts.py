@@ -119,3 +119,52 @@ def test_the_first_to_key_goes_first_and_the_other_stops_before_its_first_zone(i
     p = np.array([leave_a + VEHICLE_LENGTH, first_b - 5.0])
     stop, _ = zones.stop_lines(["a", "b"], paths, p, np.zeros(2), 70, VEHICLE_LENGTH)
     assert math.isinf(stop[1])
+
+
+def test_on_a_roundabout_the_ring_goes_first_whatever_the_keys():
+    """A vehicle on the ring (main lanes all the way to the zone) goes before one on an entry
+    curve, even when the entering one keyed first; a vehicle whose path only later reaches a
+    main lane has no such rank."""
+    w = SlotWorker("roundabout", 2)
+    w.reset(0)
+    net = w.env.current_map.road_network
+    w.close()
+    routes = RouteProfiles(net, lateral_accel=1.5, brake=3.0)
+    zones = ConflictZones(net, routes.followable)
+    entry, ring = net.graph[">>>"]["1O0_0_"][0], net.graph["1O3_1_"]["1O0_0_"][0]
+    assert zones.main[ring.index] and not zones.main[entry.index]
+    first_entry, first_ring = (min(e for _, e, _ in zones.zones[lane.index]) for lane in (entry, ring))
+    # both at rest 4 m before their first zones; the entering one keyed first, yet it gives way
+    zones.keys = {"in": 0.0, "ring": 100.0}
+    p = np.array([first_entry - 4.0, first_ring - 4.0])
+    stop, key = zones.stop_lines(["in", "ring"], [[(entry, 0.0)], [(ring, 0.0)]], p, np.zeros(2), 0, VEHICLE_LENGTH)
+    assert key[0] < key[1]
+    assert math.isinf(stop[1]) and stop[0] == pytest.approx(first_entry - STOP_MARGIN - p[0])
+    assert zones.yields == {"in": (entry.index, ring.index, "ring")}
+
+
+def test_a_main_lane_reached_through_a_connector_gives_no_rank(intersection):
+    """A zone between an exit road's lane (main) and a junction connector: a vehicle already on
+    the exit lane goes first whatever the keys; one that will reach it through another
+    connector has no such rank, and the keys decide."""
+    net, _, zones = intersection
+    lanes = _lanes(net)
+    pair = next((e, j) for e, partners in zones.zones.items() for j, _, _ in partners
+                if zones.main[e] and not zones.main[j])
+    exit_lane, conn = lanes[pair[0]], lanes[pair[1]]
+    feeder = next(lane for lane in lanes.values() if not zones.main[lane.index] and lane.index != conn.index
+                  and np.linalg.norm(np.asarray(lane.position(lane.length, 0.0))
+                                     - np.asarray(exit_lane.position(0.0, 0.0))) < 1.0)
+    first = lambda path: min(off + e for lane, off in path for _, e, _ in zones.zones.get(lane.index, ()))  # noqa: E731
+    on_conn, on_exit, via_feeder = [(conn, 0.0)], [(exit_lane, 0.0)], [(feeder, 0.0), (exit_lane, feeder.length)]
+    # both at rest 4 m before their first zones, the connector's vehicle keyed first; the
+    # other is on the exit lane itself: it goes first
+    zones.keys = {"c": 0.0, "e": 100.0}
+    p = np.array([first(on_conn) - 4.0, first(on_exit) - 4.0])
+    stop, _ = zones.stop_lines(["c", "e"], [on_conn, on_exit], p, np.zeros(2), 0, VEHICLE_LENGTH)
+    assert math.isinf(stop[1]) and zones.yields.get("c", (None,) * 3)[2] == "e"
+    # now it comes through the feeder connector: the keys decide, the connector's vehicle goes first
+    zones.keys = {"c": 0.0, "e": 100.0}
+    p = np.array([first(on_conn) - 4.0, first(via_feeder) - 4.0])
+    stop, _ = zones.stop_lines(["c", "e"], [on_conn, via_feeder], p, np.zeros(2), 0, VEHICLE_LENGTH)
+    assert math.isinf(stop[0]) and zones.yields.get("e", (None,) * 3)[2] == "c"

@@ -20,9 +20,9 @@ Two vehicles whose paths reach the two sides of one zone are in conflict; one of
 - a vehicle whose front is already in its zone, or that can no longer stop its front before
   the zone braking at :data:`COMMIT_BRAKE`, is *committed*: it never yields to one that is
   not (both committed: neither yields, their vehicle barriers keep them apart);
-- a vehicle on a *main lane* (a line of its own on both sides: a roundabout's ring, a road
-  beside a junction's connector) goes before one on a lane without (an entry curve, a
-  junction connector): the roundabout's rule, and no waiting round the ring;
+- a vehicle on a *main road* (every lane from where it is to the zone has a line of its own
+  on both sides: a roundabout's ring) goes before one whose path runs on a lane without (an
+  entry curve, a junction connector): the roundabout's rule, and no waiting round the ring;
 - otherwise the vehicle with the lower *priority key* goes first. A vehicle's key is fixed
   the first time it comes within :data:`KEY_DISTANCE` of any zone: the env step plus its
   time to reach that zone (at no less than :data:`ETA_SPEED`), in steps; it is dropped once
@@ -152,19 +152,22 @@ class ConflictZones:
         """
         n = len(ids)
         stop, key = np.full(n, math.inf), np.full(n, math.inf)
-        # every vehicle's zones ahead: (i, lane, other lane) -> (to enter, to leave) [m]
-        seen: dict[tuple, list[tuple[int, float, float]]] = {}
+        # every vehicle's zones ahead: (lane, other lane) -> [(i, to enter, to leave [m], on a main road)],
+        # on a main road: every lane of its path from where it is up to this one is a main lane
+        seen: dict[tuple, list[tuple[int, float, float, bool]]] = {}
         near = np.full(n, math.inf)
         for i in range(n):
+            main = True
             for lane, offset in paths[i]:
                 if offset - p[i] > HORIZON:
                     break
+                main = main and self.main.get(lane.index, False)
                 for other, enter, leave in self.zones.get(lane.index, ()):
                     s_in = offset + enter - p[i]
                     s_out = offset + leave - p[i] + 0.5 * body_length
                     if s_out < 0.0 or s_in > HORIZON:
                         continue
-                    seen.setdefault((lane.index, other), []).append((i, s_in, s_out))
+                    seen.setdefault((lane.index, other), []).append((i, s_in, s_out, main))
                     near[i] = min(near[i], max(s_in, 0.0))
         for i in range(n):
             if ids[i] not in self.keys and near[i] <= KEY_DISTANCE:
@@ -179,19 +182,18 @@ class ConflictZones:
         first = np.full(n, math.inf)  # the nearest zone entry ahead
         commit = np.zeros(n, bool)
         for mine in seen.values():
-            for i, s_i, _ in mine:
+            for i, s_i, _, _ in mine:
                 first[i] = min(first[i], s_i)
                 commit[i] |= committed(i, s_i)
         self.yields = {}  # vehicle id -> (its lane, the other lane, the vehicle it gives way to)
         for (lane, other), mine in seen.items():
             theirs = seen.get((other, lane), ())
-            rank = self.main.get(lane, False), self.main.get(other, False)  # main lanes go first
-            for i, _, _ in mine:
-                if commit[i] or not math.isfinite(key[i]) or (rank[0] and not rank[1]):
+            for i, _, _, main_i in mine:
+                if commit[i] or not math.isfinite(key[i]):
                     continue
-                for j, _, _ in theirs:
-                    if i != j and math.isfinite(key[j]) and (commit[j] or rank[1] > rank[0]
-                                                             or (key[j], j) < (key[i], i)):
+                for j, _, _, main_j in theirs:  # committed, then the main road, then the keys
+                    first_j = (main_j, -key[j], -j) > (main_i, -key[i], -i)
+                    if i != j and math.isfinite(key[j]) and (commit[j] or first_j):
                         stop[i] = first[i] - STOP_MARGIN  # it yields: before its first zone
                         self.yields[ids[i]] = (lane, other, ids[j])
                         break
