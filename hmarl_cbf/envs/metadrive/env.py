@@ -359,9 +359,7 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
             # the road and the route's speed limit stay hard when an infeasible QP is relaxed
             frenet_path_corridor("road", alpha_default=c.road_gain, relaxable=False),
             speed_limit("speed_limit", alpha_default=c.speed_gain, relaxable=False),
-            # the heading limit is relaxed with the vehicle rows where no steering meets it (a
-            # vehicle inside a tight turn, at an offset that makes it tighter than it can turn)
-            frenet_heading_limit("heading_limit", c.heading_limit, alpha_default=c.heading_gain),
+            frenet_heading_limit("heading_limit", c.heading_limit, alpha_default=c.heading_gain, relaxable=False),
         ]
         clfs = [state_tracking("speed", (3,), rate_default=3.0, slack_weight_default=8.0),
                 lateral_heading_tracking("heading", HEADING_GAIN, HEADING_MAX, rate_default=2.0,
