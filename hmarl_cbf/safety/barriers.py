@@ -366,6 +366,13 @@ def _frenet_rates(x, dyn):
     return v * torch.cos(psi) / (1.0 - d * kappa), v * torch.sin(psi)
 
 
+def _require_frenet_linear(name: str, family: str, dyn, class_k: str) -> None:
+    """The configuration error of a family that exists for the Frenet bicycle with a linear class-K only."""
+    if not _is_frenet(dyn) or class_k != "linear":
+        raise ValueError(f"barrier {name!r}: {family} needs FrenetBicycle dynamics and a linear class-K function, "
+                         f"got {type(dyn).__name__} and {class_k!r}")
+
+
 def _is_frenet(dyn) -> bool:
     from .dynamics import FrenetBicycle
 
@@ -550,9 +557,7 @@ def frenet_path_corridor(name: str, recovery: float = 0.1, **kw) -> Barrier:
     class_k = kw.get("class_k", "linear")
 
     def analytic(x, y, shape, dyn, gains):
-        if not _is_frenet(dyn) or class_k != "linear":
-            raise ValueError(f"barrier {name!r}: frenet_path_corridor needs FrenetBicycle dynamics and a linear "
-                             f"class-K function, got {type(dyn).__name__} and {class_k!r}")
+        _require_frenet_linear(name, "frenet_path_corridor", dyn, class_k)
         b = fn(x, y, shape)
         d, psi, kappa = x[..., 1], x[..., 2], x[..., 4]
         m, cos, tan = 1.0 - d * kappa, torch.cos(psi), torch.tan(psi)
@@ -668,9 +673,7 @@ def frenet_heading_limit(name: str, limit: float, recovery: float = 0.05, **kw) 
     class_k = kw.get("class_k", "linear")
 
     def analytic(x, y, shape, dyn, gains):
-        if not _is_frenet(dyn) or class_k != "linear":
-            raise ValueError(f"barrier {name!r}: frenet_heading_limit needs FrenetBicycle dynamics and a linear "
-                             f"class-K function, got {type(dyn).__name__} and {class_k!r}")
+        _require_frenet_linear(name, "frenet_heading_limit", dyn, class_k)
         b = fn(x, y, shape)
         v, kappa = x[..., 3], x[..., 4]
         p_dot, _ = _frenet_rates(x, dyn)

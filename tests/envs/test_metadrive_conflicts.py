@@ -168,3 +168,34 @@ def test_a_main_lane_reached_through_a_connector_gives_no_rank(intersection):
     p = np.array([first(on_conn) - 4.0, first(via_feeder) - 4.0])
     stop, _ = zones.stop_lines(["c", "e"], [on_conn, via_feeder], p, np.zeros(2), 0, VEHICLE_LENGTH)
     assert math.isinf(stop[0]) and zones.yields.get("e", (None,) * 3)[2] == "c"
+
+
+def test_the_worker_turns_stop_lines_into_the_speed_limit_on_real_traffic():
+    """Real MetaDrive traffic at the intersection: vehicles get stop lines, each stop line caps
+    the speed limit by its braking envelope (with the envelope's slope), the vehicles given
+    way to are alive vehicles other than the one that waits, and the planning heading is the
+    body's at rest."""
+    from hmarl_cbf.envs.metadrive.conflicts import STOP_BRAKE
+    from hmarl_cbf.envs.metadrive.worker import COURSE_SPEEDS
+
+    w = SlotWorker("intersection", 16)
+    try:
+        out = w.reset(5)
+        controls = np.tile([0.0, 1.0], (16, 1))
+        waited = 0
+        for _ in range(120):
+            out = w.step(controls)
+            alive = out["alive"]
+            stop = out["stop_line"][alive]
+            limited = np.isfinite(stop)
+            waited += int(limited.sum())
+            envelope = np.sqrt(2 * STOP_BRAKE * np.maximum(stop[limited], 0.0))
+            assert (out["speed_limit"][alive][limited] <= envelope + 1e-9).all()
+            assert (out["speed_limit_slope"][alive] <= 0).all()
+            for aid, (_, _, other) in w.conflicts.yields.items():
+                assert other != aid and other in w.slot_of
+            slow = alive & (out["speed"] < COURSE_SPEEDS[0])
+            assert (out["heading_offset"][slow] == 0).all()
+        assert waited > 0  # someone gave way
+    finally:
+        w.close()
