@@ -128,13 +128,14 @@ class ConflictZones:
         self.main = {lane.index: all(_marked(t) for t in getattr(lane, "line_types", ()) or ("",)) for lane in lanes}
         self.keys: dict[str, float] = {}  # vehicle id -> priority key
         self.yields: dict[str, tuple] = {}
+        self._paths: dict[int, tuple] = {}  # id(path) -> (path, its zone entries)
 
     @staticmethod
     def _same_place(p, q) -> bool:
         return float(np.hypot(*(p - q))) < SAME_PLACE
 
     def reset(self) -> None:
-        self.keys, self.yields = {}, {}
+        self.keys, self.yields, self._paths = {}, {}, {}
 
     def stop_lines(self, ids: list[str], paths: list[list[tuple[Any, float]]], p: np.ndarray, v: np.ndarray,
                    step: int, body_length: float) -> tuple[np.ndarray, np.ndarray]:
@@ -152,49 +153,62 @@ class ConflictZones:
         """
         n = len(ids)
         stop, key = np.full(n, math.inf), np.full(n, math.inf)
-        # every vehicle's zones ahead: (lane, other lane) -> [(i, to enter, to leave [m], on a main road)],
-        # on a main road: every lane of its path from where it is up to this one is a main lane
-        seen: dict[tuple, list[tuple[int, float, float, bool]]] = {}
-        near = np.full(n, math.inf)
-        for i in range(n):
-            main = True
-            for lane, offset in paths[i]:
-                if offset - p[i] > HORIZON:
-                    break
-                main = main and self.main.get(lane.index, False)
-                for other, enter, leave in self.zones.get(lane.index, ()):
-                    s_in = offset + enter - p[i]
-                    s_out = offset + leave - p[i] + 0.5 * body_length
-                    if s_out < 0.0 or s_in > HORIZON:
-                        continue
-                    seen.setdefault((lane.index, other), []).append((i, s_in, s_out, main))
-                    near[i] = min(near[i], max(s_in, 0.0))
+        # every vehicle's zones ahead: (lane, other lane) -> [(i, on a main road)]; on a main
+        # road: every lane of its path from where it is up to this one is a main lane
+        seen: dict[tuple, list[tuple[int, bool]]] = {}
+        first = np.full(n, math.inf)  # the nearest zone entry ahead
+        entries = [self._entries(path) for path in paths]
+        counts = [len(e[0]) for e in entries]
+        if sum(counts):  # one vectorised pass over every vehicle's entries
+            owner = np.repeat(np.arange(n), counts)
+            s_in = np.concatenate([e[2] for e in entries]) - p[owner]
+            s_out = np.concatenate([e[3] for e in entries]) - p[owner] + 0.5 * body_length
+            flat = [(lane, other, main) for e in entries for lane, other, main in zip(e[0], e[1], e[4], strict=True)]
+            for k in np.flatnonzero((s_out >= 0.0) & (s_in <= HORIZON)):
+                i = owner[k]
+                first[i] = min(first[i], s_in[k])
+                lane, other, main = flat[k]
+                seen.setdefault((lane, other), []).append((int(i), main))
+        near = np.maximum(first, 0.0)
         for i in range(n):
             if ids[i] not in self.keys and near[i] <= KEY_DISTANCE:
                 self.keys[ids[i]] = step + 10.0 * near[i] / max(v[i], ETA_SPEED)
             if math.isfinite(near[i]) and ids[i] in self.keys:
                 key[i] = self.keys[ids[i]]
         self.keys = {ids[i]: key[i] for i in range(n) if math.isfinite(key[i])}
-        def committed(i, s_in):  # the front in the zone, or it cannot stop short of it
-            return v[i] * max(v[i], 0.0) >= 2.0 * COMMIT_BRAKE * (s_in - 0.5 * body_length)
-
-        # committed to one zone, committed to all: a vehicle never stops inside the junction
-        first = np.full(n, math.inf)  # the nearest zone entry ahead
-        commit = np.zeros(n, bool)
-        for mine in seen.values():
-            for i, s_i, _, _ in mine:
-                first[i] = min(first[i], s_i)
-                commit[i] |= committed(i, s_i)
+        # committed (its front in a zone, or unable to stop short of it) to its nearest zone is
+        # committed to all of them: a vehicle never stops inside the junction
+        commit = v * np.maximum(v, 0.0) >= 2.0 * COMMIT_BRAKE * (first - 0.5 * body_length)
         self.yields = {}  # vehicle id -> (its lane, the other lane, the vehicle it gives way to)
         for (lane, other), mine in seen.items():
             theirs = seen.get((other, lane), ())
-            for i, _, _, main_i in mine:
+            for i, main_i in mine:
                 if commit[i] or not math.isfinite(key[i]):
                     continue
-                for j, _, _, main_j in theirs:  # committed, then the main road, then the keys
+                for j, main_j in theirs:  # committed, then the main road, then the keys
                     first_j = (main_j, -key[j], -j) > (main_i, -key[i], -i)
                     if i != j and math.isfinite(key[j]) and (commit[j] or first_j):
                         stop[i] = first[i] - STOP_MARGIN  # it yields: before its first zone
                         self.yields[ids[i]] = (lane, other, ids[j])
                         break
         return stop, key
+
+    def _entries(self, path: list[tuple[Any, float]]):
+        """The zones along ``path`` (cached per path object until :meth:`reset`): lane and other
+        lane indices, ``enter`` / ``leave`` in arc length from the path's start [m], and whether
+        the path runs on main lanes up to there."""
+        hit = self._paths.get(id(path))
+        if hit is not None and hit[0] is path:
+            return hit[1]
+        lanes, others, enter, leave, main, on_main = [], [], [], [], [], True
+        for lane, offset in path:
+            on_main = on_main and self.main.get(lane.index, False)
+            for other, a, b in self.zones.get(lane.index, ()):
+                lanes.append(lane.index)
+                others.append(other)
+                enter.append(offset + a)
+                leave.append(offset + b)
+                main.append(on_main)
+        out = (lanes, others, np.array(enter), np.array(leave), main)
+        self._paths[id(path)] = (path, out)  # the path is held, so its id is not reused
+        return out
