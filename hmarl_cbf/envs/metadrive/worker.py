@@ -36,9 +36,12 @@ Per step it returns (``N`` slots, ``K`` neighbours, ``O`` obstacles):
   [N, O, 6]`` + mask: the same for tollgate booths;
 - ``clearance_*  [N]``: true clearances from the simulator's geometry [m] (``< 0`` unsafe):
   rectangle distance to the nearest vehicle / booth, margin of the body to the road edges;
-- ``speed_limit [N]`` [m/s], ``lane_end [N]`` [m], ``lane_escape [N]``: the route's speed
-  limit, the distance to the end of the path ahead (``inf``: none) and the side to change lanes
-  to out of it (``-1`` left, ``+1`` right), see :mod:`.route`;
+- ``speed_limit [N]`` [m/s], ``speed_limit_slope [N]`` [1/s], ``lane_end [N]`` [m],
+  ``lane_escape [N]``: the route's speed limit (with the stop line of the right of way) and its
+  slope along the lane, the distance to the end of the path ahead (``inf``: none) and the side
+  to change lanes to out of it (``-1`` left, ``+1`` right), see :mod:`.route`;
+- ``stop_line [N]`` [m]: the distance to the stop line of a vehicle that gives way at a
+  conflict zone (``inf``: none), see :mod:`.conflicts`;
 - ``reward``, ``done`` (the slot's vehicle terminated on this step), ``position``,
   ``heading``, ``speed``, ``odometer``, ``episode_over``, and ``timing`` (seconds inside
   MetaDrive's ``step`` and in the whole worker step, for the overhead benchmark).
