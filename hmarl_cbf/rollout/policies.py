@@ -64,7 +64,7 @@ class RuleBasedDrivingPolicy(UniformSkillPolicy):
       crosses the ego's path inside a junction is closer than ``conflict_gap``;
     - **left / right lane change** out of a lane whose path ends within ``lane_end_distance``
       m (towards the lane beside it that goes on: out of the merging scenario's acceleration
-      lane, out of the intersection's inner lane before a U-turn), when that lane is free next
+      lane, out of a lane that leads into a tollgate booth), when that lane is free next
       to the ego;
     - **accelerate** below the cruise speed ``min(v_cruise, route speed limit)``;
     - **cruise** otherwise.
