@@ -626,10 +626,11 @@ def speed_limit(name: str, index: int = 3, position_index: int = 0, **kw) -> Bar
             b = (y[:, 0] - x[:, index])[:, None]
             G = np.zeros((A, 1, 2))
             G[:, 0, 1] = 1.0
-            h = gains[:, :, 0] * b
-            if y.shape[1] >= 3:
+            if y.shape[1] >= 3:  # with the slope s: b += s (p − p₀), and ḃ gains s ṗ
                 b = b + (y[:, 1] * (x[:, 0] - y[:, 2]))[:, None]
                 h = gains[:, :, 0] * b + (y[:, 1] * x[:, 3] * np.cos(x[:, 2]) / (1.0 - x[:, 1] * x[:, 4]))[:, None]
+            else:
+                h = gains[:, :, 0] * b
             G[~mask] = 0.0
             h, b = np.where(mask, h, np.inf), np.where(mask, b, np.inf)
             return G, h, b

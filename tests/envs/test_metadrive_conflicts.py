@@ -199,3 +199,11 @@ def test_the_worker_turns_stop_lines_into_the_speed_limit_on_real_traffic():
         assert waited > 0  # someone gave way
     finally:
         w.close()
+    off = SlotWorker("intersection", 16, right_of_way=False)  # off: no stop lines at all
+    try:
+        off.reset(5)
+        for _ in range(40):
+            out = off.step(np.tile([0.0, 1.0], (16, 1)))
+            assert np.isinf(out["stop_line"]).all()
+    finally:
+        off.close()

@@ -63,6 +63,16 @@ def _curve_speed(lane, lateral_accel: float) -> float:
     return min(curve, TOLL_SPEED) if _is_toll(lane) else curve
 
 
+def braking_envelope(speed_at, ahead, brake: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(v, dv/dp)`` of the braking envelope ``v = sqrt(V² + 2 a max(Δs, 0))`` to a point ``Δs``
+    ahead that must be reached at ``V`` (arrays, broadcast): the fastest a vehicle braking at
+    ``a`` may go now, and its slope along the lane (``−a / v``; 0 at or past the point)."""
+    ahead = np.asarray(ahead, dtype=float)
+    v = np.sqrt(np.asarray(speed_at, dtype=float) ** 2 + 2.0 * brake * np.maximum(ahead, 0.0))
+    slope = np.where((ahead > 0.0) & (v > 0.0), -brake / np.where(v > 0.0, v, 1.0), 0.0)
+    return v, slope
+
+
 def closed_lanes(network, boxes: np.ndarray) -> frozenset:
     """Indices of the lanes of ``network`` with an obstacle's centre on them (``boxes [O, ≥2]``,
     centres first: the tollgate's booths stand in every other booth lane)."""
@@ -226,12 +236,10 @@ class RouteProfiles:
             S, V, own, end_at = self.profile(lane, route)
             lim = own
             if len(S):
-                ahead = S - p[i]
-                envelope = np.sqrt(V * V + 2.0 * self.brake * np.maximum(ahead, 0.0))
+                envelope, rate = braking_envelope(V, S - p[i], self.brake)
                 m = int(np.argmin(envelope))
                 if envelope[m] < lim:
-                    lim = float(envelope[m])
-                    slope[i] = -self.brake / lim if ahead[m] > 0.0 and lim > 0.0 else 0.0
+                    lim, slope[i] = float(envelope[m]), float(rate[m])
             v_lim[i] = lim
             lane_end[i] = end_at - p[i]
             if math.isfinite(end_at):

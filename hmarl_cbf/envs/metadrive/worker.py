@@ -59,7 +59,7 @@ from . import frenet
 from .action_map import ActionMap
 from .conflicts import STOP_BRAKE, ConflictZones
 from .observation import OBSERVATIONS, feature_observation, features_dim
-from .route import RouteProfiles, closed_lanes
+from .route import RouteProfiles, braking_envelope, closed_lanes
 from .scenarios import SCENARIOS, scenario_class
 
 #: MetaDrive's per-vehicle termination flags, in the order of ``finished[...]["flags"]``.
@@ -197,7 +197,7 @@ class SlotWorker:
         net = self.env.current_map.road_network
         self.routes = RouteProfiles(net, *self.route_params, closed=closed_lanes(net, self.booths))
         if self.conflicts is None:  # the same map every episode (zones by lane index)
-            self.conflicts = ConflictZones(self.env.current_map.road_network, self.routes.followable)
+            self.conflicts = ConflictZones(net, self.routes.followable)
         self.conflicts.reset()
         new = self._assign(obs)
         out = self._features(obs, new)
@@ -415,28 +415,35 @@ class SlotWorker:
         routes = [self.route_of.get(aid, ()) for _, aid, _ in slots]
         limit, slope, out["lane_end"][idx], out["lane_escape"][idx] = self.routes.limits(lanes_now, routes, x[:, 0])
         paths = [self.routes.path(lane, route) for lane, route in zip(lanes_now, routes, strict=True)]
-        ids = [aid for _, aid, _ in slots]
-        stop, self._keys = self.conflicts.stop_lines(ids, paths, x[:, 0], x[:, 3], int(self.env.episode_step),
-                                                     VEHICLE_LENGTH)
-        row = {aid: r for r, aid in enumerate(ids)}  # who gives way to whom, as rows of idx
-        self._gives_way = np.array([row.get(self.conflicts.yields.get(aid, (None, None, None))[2], -1) if
-                                    self.right_of_way else -1 for aid in ids], np.int64)
-        if self.right_of_way:  # a vehicle that gives way brakes to its stop line (the braking envelope)
+        # right of way: the keys order the vehicle barriers' right of way too (lower goes first;
+        # a vehicle that sees no zone: 10⁶ plus the distance to its lane's end)
+        keys, gives_way = np.full(len(idx), np.inf), np.full(len(idx), -1, np.int64)
+        if self.right_of_way:
+            ids = [aid for _, aid, _ in slots]
+            paths = [self.routes.path(lane, route) for lane, route in zip(lanes_now, routes, strict=True)]
+            stop, keys = self.conflicts.stop_lines(ids, paths, x[:, 0], x[:, 3], int(self.env.episode_step),
+                                                   VEHICLE_LENGTH)
+            row = {aid: r for r, aid in enumerate(ids)}  # who gives way to whom, as rows of idx
+            for aid, (_, _, other) in self.conflicts.yields.items():
+                gives_way[row[aid]] = row[other]
+            # a vehicle that gives way brakes to its stop line (the braking envelope)
             out["stop_line"][idx] = stop
-            v_stop = np.sqrt(2.0 * STOP_BRAKE * np.maximum(stop, 0.0))
+            v_stop, rate = braking_envelope(0.0, stop, STOP_BRAKE)
             stopping = v_stop < limit
-            limit = np.where(stopping, v_stop, limit)
-            slope = np.where(stopping, np.where(stop > 0.0, -STOP_BRAKE / np.maximum(v_stop, 1e-9), 0.0), slope)
+            limit, slope = np.where(stopping, v_stop, limit), np.where(stopping, rate, slope)
         out["speed_limit"][idx], out["speed_limit_slope"][idx] = limit, slope
+        priority = np.where(np.isfinite(keys), keys, 1e6 + self.lane_left[idx])
         # road margin of the body: lateral half-extent of the rotated rectangle
         half = 0.5 * (VEHICLE_WIDTH * np.abs(np.cos(x[:, 2])) + VEHICLE_LENGTH * np.abs(np.sin(x[:, 2])))
         out["clearance_road"][idx] = np.minimum(out["edges"][idx, 1] - x[:, 1], x[:, 1] - out["edges"][idx, 0]) - half
         self._fill_objects(out, "others", "clearance_vehicles", idx, frames, x, ego, ego_head, self_index,
-                           pos, vel, head, np.full(len(pos), VEHICLE_LENGTH), np.full(len(pos), VEHICLE_WIDTH))
+                           pos, vel, head, np.full(len(pos), VEHICLE_LENGTH), np.full(len(pos), VEHICLE_WIDTH),
+                           priority, gives_way)
         if len(self.booths):
             b = self.booths
             self._fill_objects(out, "obstacles", "clearance_obstacles", idx, frames, x, ego, ego_head,
-                               np.full(len(idx), -1), b[:, :2], np.zeros_like(b[:, :2]), b[:, 2], b[:, 3], b[:, 4])
+                               np.full(len(idx), -1), b[:, :2], np.zeros_like(b[:, :2]), b[:, 2], b[:, 3], b[:, 4],
+                               priority, gives_way)
         self._track_standing(out, idx, x)
         # the planning model's ψ is the course (direction of travel) relative to the lane: the
         # centre of the vehicle moves at the kinematic bicycle's side-slip angle from its body
@@ -473,7 +480,7 @@ class SlotWorker:
         self.blocked[idx] = standing & (ahead & still).any(-1)
 
     def _fill_objects(self, out, key, clear_key, idx, frames, x, ego, ego_head, self_index, pos, vel, head, length,
-                      width):
+                      width, priority, gives_way):
         """Objects the ego is responsible for into ``out[key]`` (+ mask): within the sensing
         radius and not behind it (an object whose body is wholly behind the ego's, along the
         lane, is the follower's to keep clear of — the rule of the road, and without it a
@@ -486,8 +493,10 @@ class SlotWorker:
         lane frame (a crossing or merging conflict: in a junction, at a merge), would each hold
         a barrier to the other and could wait for each other for ever. The one with priority
         leaves that barrier to the other while the other is not yet on its path (bodies apart
-        across the lane) and can still stop a car length short of it braking at 4 m/s². Priority:
-        the conflict zones' order (:mod:`.conflicts`, :meth:`_priority`), ties by slot."""
+        across the lane) and can still stop a car length short of it braking at 4 m/s².
+        ``priority [n]``: lower goes first (the conflict zones' keys, :mod:`.conflicts`), ties by
+        slot; ``gives_way [n]``: the row each ego gives way to at a conflict zone (``−1``: none),
+        which leaves it out however near."""
         cap, n, M = out[key].shape[1], len(idx), len(pos)
         if M == 0 or cap == 0:
             return
@@ -499,15 +508,8 @@ class SlotWorker:
         frenet.object_features(f64(frames), f64(ego), f64(ego_head), f64(x), f64(pos), f64(vel), f64(head),
                                f64(length), f64(width), np.ascontiguousarray(self_index, dtype=np.int64),
                                float(self.sensing_radius), VEHICLE_LENGTH, VEHICLE_WIDTH, NEAREST_CHECKED, feats,
-                               mask, clearance, object_ego, f64(out["lane"][idx, 3]), f64(self._priority(idx)),
-                               self._gives_way)
+                               mask, clearance, object_ego, f64(out["lane"][idx, 3]), f64(priority), gives_way)
         out[key][idx], out[key + "_mask"][idx], out[clear_key][idx] = feats, mask, clearance
-
-    def _priority(self, idx: np.ndarray) -> np.ndarray:
-        """``[n]`` right-of-way keys of the slots ``idx`` (lower goes first): the conflict zones'
-        key (:mod:`.conflicts`) of a vehicle that sees a zone ahead, else ``10⁶`` plus the
-        distance to its lane's end [m]."""
-        return np.where(np.isfinite(self._keys), self._keys, 1e6 + self.lane_left[idx])
 
     def _lane_geometry(self, lane, lanes, position) -> tuple[np.ndarray, tuple]:
         """``(frame, (d_lo, d_hi, lo_marked, hi_marked))`` of ``lane`` at ``position``, cached per
