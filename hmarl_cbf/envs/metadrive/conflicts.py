@@ -70,7 +70,7 @@ COMMIT_BRAKE = 5.0
 ETA_SPEED = 2.0
 
 
-def _marked(line_type) -> bool:
+def marked_line(line_type) -> bool:
     """A real line (not MetaDrive's ``UNKNOWN`` / ``NONE`` placeholder of junction sides)."""
     kind = str(line_type).upper()
     return bool(kind) and "UNKNOWN" not in kind and "NONE" not in kind
@@ -125,7 +125,9 @@ class ConflictZones:
                 rows, cols = close.any(1).nonzero()[0], close.any(0).nonzero()[0]
                 self.zones.setdefault(la.index, []).append((lb.index, float(sa[rows[0]]), float(sa[rows[-1]])))
                 self.zones.setdefault(lb.index, []).append((la.index, float(sb[cols[0]]), float(sb[cols[-1]])))
-        self.main = {lane.index: all(_marked(t) for t in getattr(lane, "line_types", ()) or ("",)) for lane in lanes}
+        # main lanes: a line of their own on both sides
+        self.main = {lane.index: all(marked_line(t) for t in getattr(lane, "line_types", ()) or ("",))
+                     for lane in lanes}
         self.keys: dict[str, float] = {}  # vehicle id -> priority key
         self.yields: dict[str, tuple] = {}
         self._paths: dict[int, tuple] = {}  # id(path) -> (path, its zone entries)

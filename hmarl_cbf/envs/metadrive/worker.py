@@ -57,7 +57,7 @@ import numpy as np
 
 from . import frenet
 from .action_map import ActionMap
-from .conflicts import STOP_BRAKE, ConflictZones
+from .conflicts import STOP_BRAKE, ConflictZones, marked_line
 from .observation import OBSERVATIONS, feature_observation, features_dim
 from .route import RouteProfiles, braking_envelope, closed_lanes
 from .scenarios import SCENARIOS, scenario_class
@@ -540,7 +540,7 @@ class SlotWorker:
 
         def offset(other, side):
             kind = line(other, side)
-            marked = bool(kind) and "UNKNOWN" not in kind and "NONE" not in kind.upper()
+            marked = marked_line(kind)
             long_o, _ = other.local_coordinates(position)
             point = other.position(long_o, -side * other.width_at(long_o) / 2)  # MetaDrive lateral: right-positive
             return -lane.local_coordinates(point)[1], marked
