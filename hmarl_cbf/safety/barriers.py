@@ -641,7 +641,8 @@ def speed_limit(name: str, index: int = 3, position_index: int = 0, **kw) -> Bar
     return Barrier(name, fn, 1, False, 1, None, analytic=analytic, compiled=compiled, **kw)
 
 
-def frenet_heading_limit(name: str, limit: float, recovery: float = 0.05, **kw) -> Barrier:
+def frenet_heading_limit(name: str, limit: float, recovery: float = 0.05, steer_share: float = 0.8,
+                         **kw) -> Barrier:
     """Keep the Frenet bicycle's body heading relative to its lane within ``±limit`` [rad]:
     ``b = [limit − θ, θ + limit]`` with ``θ = ψ − o``, where ``o`` is the family's context
     ``y = [o]`` (optional, held over the step): how far the planning heading ``ψ`` (the course,
@@ -663,9 +664,18 @@ def frenet_heading_limit(name: str, limit: float, recovery: float = 0.05, **kw) 
     that the return asks for a curvature the steering has). Forward invariance of ``b ≥ 0``
     holds for any bounded gain ``α |v| ≥ 0`` (comparison lemma: ``b(t) ≥ b(0) exp(−∫ α |v|
     dt)``). Needs the Frenet bicycle.
+
+    **A return the steering has.** With a second context column ``y = [o, w]`` (the vehicle's
+    steering bound ``|ω| ≤ w``), a row beyond its limit (``b < 0``) asks for no more than
+    ``steer_share · w`` of steering: near the inside of a curve tighter than the vehicle can
+    turn, the lane's own rotation ``κ ṗ`` can exceed any return, and a row that asks for the
+    impossible sends the QP to its fallback, which brakes and leaves the vehicle standing for
+    good. Capped, the vehicle steers hard and moves out to where the lane turns less. Rows at or
+    inside their limit are never capped.
     """
-    if limit <= 0 or recovery <= 0:
-        raise ValueError(f"barrier {name!r}: limit and recovery must be > 0, got {limit}, {recovery}")
+    if limit <= 0 or recovery <= 0 or not 0 < steer_share <= 1:
+        raise ValueError(f"barrier {name!r}: limit and recovery must be > 0 and steer_share in (0, 1], "
+                         f"got {limit}, {recovery}, {steer_share}")
 
     def fn(x, y, shape):
         theta = x[..., 2] if y is None else x[..., 2] - y[..., 0]
@@ -682,7 +692,11 @@ def frenet_heading_limit(name: str, limit: float, recovery: float = 0.05, **kw) 
         G = torch.zeros(*b.shape, 2, dtype=x.dtype, device=x.device)
         G[..., 0] = sign * (v / dyn.wheelbase).unsqueeze(-1)
         rate = gains[..., 0] * v.abs().unsqueeze(-1) * b.clamp(min=-recovery)
-        return G, rate + sign * (kappa * p_dot).unsqueeze(-1), b
+        h = rate + sign * (kappa * p_dot).unsqueeze(-1)
+        if y is not None and y.shape[-1] > 1:  # beyond the limit, ask for at most steer_share of the steering
+            floor = (-steer_share * v.abs() / dyn.wheelbase * y[..., 1]).unsqueeze(-1)
+            h = torch.where(b < 0, torch.maximum(h, floor), h)
+        return G, h, b
 
     def compiled(dyn):
         if not _is_frenet(dyn) or class_k != "linear":
@@ -691,7 +705,8 @@ def frenet_heading_limit(name: str, limit: float, recovery: float = 0.05, **kw) 
 
         def rows(x, y, shape, gains, mask):
             offset = np.zeros(x.shape[0]) if y is None else np.ascontiguousarray(y[:, 0])
-            return kernels.frenet_heading_rows(x, offset, gains, mask, limit, recovery, wheelbase)
+            steer = np.full(x.shape[0], np.inf) if y is None or y.shape[1] < 2 else np.ascontiguousarray(y[:, 1])
+            return kernels.frenet_heading_rows(x, offset, steer, gains, mask, limit, recovery, steer_share, wheelbase)
         return rows
 
     kw.setdefault("learned_orders", ())

@@ -127,16 +127,18 @@ def frenet_path_corridor_rows(x, bounds, gains, mask, recovery, wheelbase):
 
 
 @_jit
-def frenet_heading_rows(x, offset, gains, mask, limit, recovery, wheelbase):
+def frenet_heading_rows(x, offset, steer, gains, mask, limit, recovery, steer_share, wheelbase):
     """Rows of :func:`~.barriers.frenet_heading_limit` (relative degree 1, linear class-K per
     metre, saturated): ``θ = ψ − offset``, ``b = [limit − θ, θ + limit]``,
-    ``±(v/L) ω ≤ α |v| max(b, −recovery) ± κ ṗ``."""
+    ``±(v/L) ω ≤ α |v| max(b, −recovery) ± κ ṗ``; a row with ``b < 0`` asks for at most
+    ``steer_share · steer`` of steering (``steer = inf``: uncapped)."""
     A, K = mask.shape
     G, h, b = _empty_rows(A, K)
     for a in range(A):
         d, psi, v, kappa = x[a, 1], x[a, 2], x[a, 3], x[a, 4]
         theta = psi - offset[a]
         p_dot = v * math.cos(psi) / (1.0 - d * kappa)
+        floor = -steer_share * abs(v) / wheelbase * steer[a]
         for k in range(2):
             if not mask[a, k]:
                 continue
@@ -144,6 +146,8 @@ def frenet_heading_rows(x, offset, gains, mask, limit, recovery, wheelbase):
             bk = limit - theta if k == 0 else theta + limit
             G[a, k, 0] = sign * v / wheelbase
             h[a, k] = gains[a, k, 0] * abs(v) * max(bk, -recovery) + sign * kappa * p_dot
+            if bk < 0.0 and h[a, k] < floor:
+                h[a, k] = floor
             b[a, k] = bk
     return G, h, b
 

@@ -175,11 +175,16 @@ class FrenetBicycle(ControlAffineDynamics):
         w = torch.tan(torch.tensor(self.max_steer)).item()
         return torch.tensor([-w, -self.max_brake]), torch.tensor([w, self.max_accel])
 
-    def fallback_control(self, x):
-        """Brake as hard as allowed while following the lane: ``ω = L κ cos ψ / (1 − dκ)`` keeps
-        ``ψ̇ = 0``, so a vehicle braking in a curve does not run straight off it."""
+    def lane_following_steer(self, x):
+        """``[...]`` the steering ``ω = L κ cos ψ / (1 − dκ)`` that keeps ``ψ̇ = 0``: it turns
+        with the lane, at the vehicle's offset from it."""
         d, psi, kappa = x[..., 1], x[..., 2], x[..., 4]
-        omega = self.wheelbase * kappa * torch.cos(psi) / (1.0 - d * kappa)
+        return self.wheelbase * kappa * torch.cos(psi) / (1.0 - d * kappa)
+
+    def fallback_control(self, x):
+        """Brake as hard as allowed while following the lane (:meth:`lane_following_steer`), so
+        a vehicle braking in a curve does not run straight off it."""
+        omega = self.lane_following_steer(x)
         return torch.stack([omega, torch.full_like(omega, -self.max_brake)], dim=-1)
 
     @staticmethod

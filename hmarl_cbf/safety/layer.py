@@ -3,13 +3,15 @@
 For every agent it builds and solves the QP of paper eq. ``QP_CBF`` over ``[u, e]``
 (controls and one slack per CLF):
 
-    min  ½ uᵀ diag(φ_H) u + (φ_F − φ_max/2)ᵀ u + ½ Σ_j φ_e,j e_j²
+    min  ½ (u − u_ref)ᵀ diag(φ_H) (u − u_ref) + (φ_F − φ_max/2)ᵀ u + ½ Σ_j φ_e,j e_j²
     s.t. CBF / HOCBF rows of every barrier family        (hard)
          L_f V_j + L_g V_j u + φ_v,j V_j ≤ e_j            (soft, one per CLF)
          u_lb ≤ u ≤ u_ub                                 (hard)
 
 ``F`` is centred (``φ_F − φ_max/2``) so that, with every parameter in ``(0, φ_max]``, the linear
-cost can still point either way; the slack penalty is quadratic (the paper writes it linear)
+cost can still point either way; ``u_ref`` (:attr:`SafetyInputs.u_ref`, default 0) is the
+env's nominal control, e.g. the steering that follows the lane (the same QP as the paper's,
+with ``F = φ_F − φ_max/2 − diag(φ_H) u_ref``); the slack penalty is quadratic (the paper writes it linear)
 to keep the QP strictly convex, which its KKT gradient needs.
 
 **Infeasibility policy** (measured, never NaN): when the hard rows conflict, the agent's QP is
@@ -74,6 +76,9 @@ class SafetyInputs:
         context: per state family that needs it, per-agent data ``[B, N, ny]``.
         targets: per CLF, its target ``[B, N, target_dim]`` (set by the active skill).
         u_lb, u_ub: control bounds ``[B, N, nu]`` or ``[nu]``; default: the dynamics model's.
+        u_ref: ``[B, N, nu]`` the control the QP's quadratic cost is centred on (the env's
+            nominal control); default: 0. :meth:`SafetyLayer.certify` centres on its
+            ``u_nominal`` instead.
     """
 
     x: torch.Tensor
@@ -83,6 +88,7 @@ class SafetyInputs:
     targets: dict[str, torch.Tensor] = field(default_factory=dict)
     u_lb: torch.Tensor | None = None
     u_ub: torch.Tensor | None = None
+    u_ref: torch.Tensor | None = None
 
 
 @dataclass
@@ -324,10 +330,15 @@ class SafetyLayer(torch.nn.Module):
         plan = self._rollout_plan(inputs, self.clfs, phi)
         if plan is not None:
             pn = self._split_np(phi, inputs.x)
-            return self._solve_compiled_rows(inputs, pn, pn["H"], pn["F"] - self.phi_max / 2, self.clfs, plan)
+            F_u = pn["F"] - self.phi_max / 2
+            if inputs.u_ref is not None:
+                F_u = F_u - pn["H"] * _flat_np(inputs.u_ref, F_u.shape[0])
+            return self._solve_compiled_rows(inputs, pn, pn["H"], F_u, self.clfs, plan)
         p = self.spec.split(phi.to(inputs.x.dtype).expand(*inputs.x.shape[:2], -1))
         H_u = torch.diag_embed(p["H"])
         F_u = p["F"] - self.phi_max / 2
+        if inputs.u_ref is not None:
+            F_u = F_u - p["H"] * inputs.u_ref.to(F_u.dtype)
         return self._solve(inputs, p, H_u, F_u, use_clfs=True)
 
     def certify(self, inputs: SafetyInputs, u_nominal: torch.Tensor, phi: torch.Tensor | None = None):
@@ -427,7 +438,7 @@ class SafetyLayer(torch.nn.Module):
         plan = self._plans[key]
         if plan is None:
             return None
-        every = [inputs.x, inputs.u_lb, inputs.u_ub, *tensors, *inputs.others.values(), *inputs.context.values(),
+        every = [inputs.x, inputs.u_lb, inputs.u_ub, inputs.u_ref, *tensors, *inputs.others.values(), *inputs.context.values(),
                  *inputs.targets.values()]
         return plan if uses_active_set(self.method, *every) and not needs_grad(*every) else None
 

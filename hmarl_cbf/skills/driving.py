@@ -1,18 +1,24 @@
 """The five driving skills of the MetaDrive suite (paper appendix "Skills description").
 
 Every skill's target, fixed at initiation, is ``[v_des, lane, odometer_end]``: the desired
-speed [m/s] (velocity CLF, eq. ``vclf``), the index of the lane to drive in (its centre is the
-heading CLF's lateral target, eq. ``vpsi``) and, for cruising, the odometer reading [m] at
-which it ends. With ``v₀`` the speed and ``ℓ₀`` the lane at initiation:
+speed [m/s] (velocity CLF, eq. ``vclf``), the lane to drive in (its centre is the heading
+CLF's lateral target, eq. ``vpsi``) and, for cruising, the odometer reading [m] at which it
+ends. The lane is :data:`KEEP_LANE` (``−1``) for the three skills that keep their lane: the
+lane the vehicle is in, whichever it is, step by step (an index fixed at initiation names
+another lane once the vehicle enters the next road: a junction's U-turn connector has its
+own lanes 0 and 1, and a vehicle from lane 0 of the approach would swerve across the U-turn
+into the inner one). A lane change's lane is an index of the road it started on. With ``v₀``
+the speed and ``ℓ₀`` the lane at initiation:
 
 - cruise:      ``v_des = max(v₀, v_min)`` (keep the speed, or drive off at ``v_min`` from
-  rest), lane ``ℓ₀``, ends after ``cruise_distance`` m (the paper writes ``v_des = 0`` for a
+  rest), its lane, ends after ``cruise_distance`` m (the paper writes ``v_des = 0`` for a
   *change* of zero: it keeps the speed);
 - accelerate:  ``v_des = min(max(v₀, v_min) + Δv, v_max)``, ends when ``v ≥ v_des − tol``;
 - yield:       ``v_des = max(v₀ − Δv, 0)``, ends when ``v ≤ v_des + tol`` (only available
   above ``tol``: it slows down, it never holds a vehicle at rest);
 - left / right lane change: lane ``ℓ₀ ∓ 1`` (lane 0 is the leftmost), ``v_des = max(v₀, v_min)``;
-  ends when the vehicle is in the target lane within ``lane_tolerance`` of its centre; only
+  ends when the vehicle is in the target lane within ``lane_tolerance`` of its centre, or
+  when it leaves the marked road (its lane indices mean nothing on the next one); only
   available when that lane exists, no continuous line lies between (``env.lane_change_room``),
   and not inside junctions (the mask).
 
@@ -28,6 +34,9 @@ from dataclasses import dataclass
 import torch
 
 from .base import Skill, SkillSet
+
+#: The lane target of the skills that keep their lane: the lane the vehicle is in, at every step.
+KEEP_LANE = -1.0
 
 
 @dataclass
@@ -60,7 +69,8 @@ def driving_skills(config: DrivingSkillConfig | None = None) -> SkillSet:
     def target(v_des, lane_shift, distance):
         def fn(env):
             v, lane, odo = env.speed(), env.lane_index().to(env.dtype), env.odometer()
-            return torch.stack([v_des(v).clamp(0.0, c.v_max), lane + lane_shift, odo + distance], -1)
+            lane = lane + lane_shift if lane_shift else torch.full_like(lane, KEEP_LANE)
+            return torch.stack([v_des(v).clamp(0.0, c.v_max), lane, odo + distance], -1)
         return fn
 
     def moving(v):
@@ -73,7 +83,7 @@ def driving_skills(config: DrivingSkillConfig | None = None) -> SkillSet:
 
     def lane_reached(env, tgt):
         in_lane = env.lane_index().to(env.dtype) == tgt[..., 1]
-        return in_lane & (env.states[..., 1].abs() <= c.lane_tolerance)
+        return (in_lane & (env.states[..., 1].abs() <= c.lane_tolerance)) | ~env.on_marked_road()
 
     always = lambda env: env.alive  # noqa: E731
     skills = [

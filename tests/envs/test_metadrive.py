@@ -245,6 +245,35 @@ def test_driving_skills_terminate_on_their_sets():
         env.close()
 
 
+def test_lane_keeping_skills_follow_the_lane_they_are_in_and_lane_changes_one_lane_over():
+    """Cruise, accelerate and yield aim at the lane the vehicle is in at every step (lateral
+    target 0, whatever the lane index: an index fixed at initiation names another lane on the
+    next road); a lane change aims one lane over on its road, and ends off a marked road."""
+    from hmarl_cbf.skills.driving import KEEP_LANE
+
+    env = make_env("metadrive-bottleneck", processes=False, n_agents=8, max_steps=200)
+    try:
+        skills = env.make_skills()
+        names, lane = skills.names, env.lane_index()
+        for name in ("cruise", "accelerate", "yield"):
+            skills.start(env, torch.full_like(lane, names.index(name)))
+            assert (skills.target[..., 1] == KEEP_LANE).all()
+            assert (env.lateral_target(skills.target[..., 1])[env.alive] == 0).all()
+        avail = skills.availability(env)[..., names.index("left_lane_change")]
+        assert avail.any()
+        skills.start(env, torch.full_like(lane, names.index("left_lane_change")))
+        on = avail & env.alive
+        assert torch.equal(skills.target[..., 1][on], (lane - 1).to(env.dtype)[on])
+        width = env._np["lane"][..., 2]
+        assert np.allclose(env.lateral_target(skills.target[..., 1])[on].numpy(), width[on.numpy()])
+        left = skills.skills[names.index("left_lane_change")]
+        env._np["marked"][...] = False  # as in a junction: no lane change goes on
+        env._t.clear()
+        assert left.reached(env, skills.target)[env.alive].all()
+    finally:
+        env.close()
+
+
 def test_driving_rates_match_hand_counts():
     def rec(flags, length, energy):
         return {"flags": [f in flags for f in DONE_FLAGS], "episode_length": length, "episode_energy": energy,

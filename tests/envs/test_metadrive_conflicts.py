@@ -121,6 +121,28 @@ def test_the_first_to_key_goes_first_and_the_other_stops_before_its_first_zone(i
     assert math.isinf(stop[1])
 
 
+def test_a_vehicle_never_goes_before_the_one_queued_ahead_of_it(intersection):
+    """a keys first on its lane, then falls back behind c, which keyed later on the same lane,
+    while b crosses: with raw keys c would wait for b and b for a, which cannot pass c. Keys
+    follow the queue: a's is raised above c's, so b goes first, then c, then a."""
+    net, _, zones = intersection
+    la, lb, _, _ = _crossing_pair(net, zones)
+    first_a, first_b = (min(e for _, e, _ in zones.zones[lane.index]) for lane in (la, lb))
+    zones.reset()
+    paths = [[(la, 0.0)], [(lb, 0.0)], [(la, 0.0)]]
+    v = np.zeros(3)
+    _, key = zones.stop_lines(["a", "b"], paths[:2], np.array([first_a - 6.0, first_b - 10.0]), v[:2], 0,
+                              VEHICLE_LENGTH)
+    assert key[0] < key[1]
+    # later: c (new, so keyed last) stands 5 m before the zone, a 12 m behind it on the same lane
+    p = np.array([first_a - 17.0, first_b - 10.0, first_a - 5.0])
+    stop, key = zones.stop_lines(["a", "b", "c"], paths, p, v, 40, VEHICLE_LENGTH)
+    assert zones.keys["a"] < zones.keys["b"] < zones.keys["c"]  # the raw keys persist
+    assert key[2] < key[0] and key[1] < key[0]  # a is queued behind c
+    assert math.isinf(stop[1]) and zones.yields["c"][2] == "b"  # b waits for nobody, c for b
+    assert math.isfinite(stop[0])  # a waits (behind c, and for b)
+
+
 def test_on_a_roundabout_the_ring_goes_first_whatever_the_keys():
     """A vehicle on the ring (main lanes all the way to the zone) goes before one on an entry
     curve, even when the entering one keyed first; a vehicle whose path only later reaches a

@@ -160,6 +160,53 @@ def test_heading_limit_lets_a_vehicle_beyond_it_start_and_steers_it_back_per_met
     assert float(x[..., 2]) <= limit + 1e-6 and 0.0 < travelled < 5.0
 
 
+def test_heading_limit_asks_beyond_its_limit_only_for_steering_the_vehicle_has():
+    """A vehicle 1.9 m inside a 5.3 m left curve, heading out of it beyond the limit: there
+    the lane turns faster (``κ/(1 − dκ)``) than full steering turns the car, so an uncapped
+    return row asks for more than the steering bound and the QP falls back (brake: it would
+    stand for good). With the steering bound in the context the row asks for
+    ``steer_share`` of it; the vehicle drives on, moves out to where the lane turns less and
+    comes back inside the limit, the QP feasible throughout. Compiled rows equal the closed
+    form with the cap; rows inside their limit are never capped."""
+    limit, w = 0.25, 0.7
+    bar = frenet_heading_limit("heading", limit, alpha_default=1.0)
+    x0 = torch.tensor([[[0.0, 1.9, -0.35, 1.0, 0.19]]], dtype=D64)
+    lb, ub = torch.tensor([[[-w, -8.0]]], dtype=D64), torch.tensor([[[w, 3.0]]], dtype=D64)
+    steer = torch.tensor([[[0.0, w]]], dtype=D64)
+    outcomes = {}
+    for capped in (False, True):
+        layer = SafetyLayer(DYN, [bar], warm_start=False)
+        x, back = x0.clone(), False
+        for _ in range(300):
+            ctx = {"heading": steer} if capped else {}
+            inputs = SafetyInputs(x, {}, {}, context=ctx, u_lb=lb, u_ub=ub)
+            u, info = layer.certify(inputs, torch.tensor([[[0.0, 1.0]]], dtype=D64))
+            if bool(info.infeasible.any()):
+                break
+            x = x + 0.05 * (DYN.f(x) + (DYN.g(x) @ u.unsqueeze(-1)).squeeze(-1))
+            x[..., 3] = x[..., 3].clamp(max=2.0)
+            if abs(float(x[..., 2])) <= limit + 1e-3:
+                back = True
+                break
+        outcomes[capped] = back
+    assert outcomes == {False: False, True: True}
+    # compiled = closed form with the cap, on random states with random steering bounds
+    xs = _states(7)
+    A = xs.shape[0]
+    g = torch.Generator().manual_seed(8)
+    xs[:, 2] = 1.2 * torch.rand(A, generator=g, dtype=D64) - 0.6  # many rows beyond the limit
+    y = torch.stack([0.4 * torch.rand(A, generator=g, dtype=D64) - 0.2, 0.3 * torch.rand(A, generator=g, dtype=D64)], -1)
+    gains = 0.5 + torch.rand(A, 2, 1, generator=g, dtype=D64)
+    G_a, h_a, b_a = bar.analytic(xs, y, xs.new_zeros(A, 0), DYN, gains)
+    G_u, h_u, _ = bar.analytic(xs, y[:, :1], xs.new_zeros(A, 0), DYN, gains)
+    floor = -0.8 * xs[:, 3:4].abs() / DYN.wheelbase * y[:, 1:]
+    assert torch.equal(h_a[b_a >= 0], h_u[b_a >= 0]) and bool((h_a[b_a < 0] >= floor.expand_as(h_a)[b_a < 0] - 1e-12).all())
+    assert bool((h_a != h_u).any())  # some rows beyond the limit were capped
+    mask = np.ones((A, 2), dtype=bool)
+    G_c, h_c, b_c = bar.compiled(DYN)(xs.numpy(), y.numpy(), None, gains.numpy(), mask)
+    assert np.allclose(G_c, G_a.numpy()) and np.allclose(h_c, h_a.numpy()) and np.allclose(b_c, b_a.numpy())
+
+
 def test_the_speed_limits_slope_stops_a_vehicle_at_its_stop_line():
     """A braking envelope ``v_lim(p) = sqrt(2 a (S − p))`` to a stop at ``S``: with its slope in
     the context the vehicle, braking as the limit falls, stops at ``S``; held constant over

@@ -530,6 +530,31 @@ def test_rollout_path_gives_the_same_controls_as_the_differentiable_path():
     assert all((i0.barrier_values[k] - i1.barrier_values[k]).abs().nan_to_num().max() < 1e-9 for k in i0.barrier_values)
 
 
+def test_the_objective_is_centred_on_the_nominal_control_u_ref():
+    """``u_ref`` shifts the quadratic cost's centre (``F − H u_ref``): with nothing binding the
+    QP returns ``u_ref`` itself, with the default (no ``u_ref``) zero controls; the compiled
+    rollout path and the differentiable path agree, with and without constraints binding."""
+    layer, inputs, phi = _driving_layer_and_inputs(seed=5, B=2, N=6, warm_start=False)
+    bare = SafetyLayer(layer.dynamics, [], [], warm_start=False)
+    g = torch.Generator().manual_seed(6)
+    u_ref = torch.stack([0.4 * torch.rand(2, 6, generator=g, dtype=D64) - 0.2,
+                         2 * torch.rand(2, 6, generator=g, dtype=D64) - 1], -1)
+    phi_bare = bare.spec.default(D64)
+    with torch.no_grad():
+        u, _ = bare(SafetyInputs(inputs.x, u_ref=u_ref), phi_bare)
+        u0, _ = bare(SafetyInputs(inputs.x), phi_bare)
+    assert torch.allclose(u, u_ref, atol=1e-9) and torch.allclose(u0, torch.zeros_like(u0), atol=1e-9)
+    inputs.u_ref = u_ref
+    torch_path = SafetyLayer(layer.dynamics, layer.barriers, layer.clfs, method="enumerate", warm_start=False)
+    with torch.no_grad():
+        u_torch, _ = torch_path(inputs, phi)
+        u_rollout, _ = layer(inputs, phi)
+        inputs.u_ref = None
+        u_centred, _ = layer(inputs, phi)
+    assert (u_torch - u_rollout).abs().max() < 1e-7
+    assert (u_rollout - u_centred).abs().max() > 1e-3  # u_ref moved the solution
+
+
 def _frenet_pairs(seed, A=7, K=5, ny=6):
     g = torch.Generator().manual_seed(seed)
     u = lambda *s: torch.rand(*s, generator=g, dtype=D64)  # noqa: E731

@@ -37,6 +37,10 @@ class ActionMap:
         max_brake: strongest planned deceleration [m/s²] (inside the linear range).
         max_lateral_accel: the planning model's validity limit [m/s²].
         speed_cap: MetaDrive cuts the engine above this speed [m/s].
+        rear_axle: ``l_r``, the rear axle's distance behind the body's centre [m]: in a steady
+            turn of path curvature ``κ`` the centre moves at the side slip ``β`` from the body,
+            ``sin β = l_r κ`` (the kinematic bicycle's; measured on MetaDrive 0.4.3 at 2–8 m/s
+            and normalized steering 0.1–1.0: ``l_r`` = 1.43–1.57 m).
     """
 
     max_steer: float = 0.6981
@@ -47,12 +51,18 @@ class ActionMap:
     max_brake: float = 8.0
     max_lateral_accel: float = 3.0
     speed_cap: float = 22.2
+    rear_axle: float = 1.48
 
     def to_metadrive(self, controls: np.ndarray, speed: np.ndarray) -> np.ndarray:
         """``[N, 2]`` normalized actions of controls ``[N, 2]`` at forward speeds ``[N]`` [m/s]."""
         u = np.ascontiguousarray(controls, dtype=np.float64)
         v = np.ascontiguousarray(speed, dtype=np.float64)
         return _normalized(u, v, self.wheelbase, self.understeer, self.max_steer, self.accel_gain, self.brake_gain)
+
+    def follow_slip(self, curvature):
+        """Side slip ``β`` [rad] (course minus body) of a steady turn of path curvature
+        ``curvature`` [1/m] (numpy): ``asin(l_r κ)``, clipped below 90°."""
+        return np.arcsin(np.clip(self.rear_axle * np.asarray(curvature), -0.95, 0.95))
 
     def steer_limit(self, speed):
         """Largest ``|ω|`` at forward speed ``speed`` [m/s] (array or tensor): the steering range,

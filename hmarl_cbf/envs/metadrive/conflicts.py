@@ -29,7 +29,9 @@ Two vehicles whose paths reach the two sides of one zone are in conflict; one of
   the vehicle sees no zone. One fixed key per vehicle orders all of them at once, so waiting
   never goes round in a circle (with keys per pair, A may wait for B, B for C and C for A).
   A vehicle without a key (farther out, or queued far back) makes nobody wait, and waits
-  for nobody: it can still stop before its zone once it has one.
+  for nobody: it can still stop before its zone once it has one;
+- keys follow the queues: a vehicle's key is raised to just above that of the vehicle ahead
+  of it on its own path (it cannot pass it), so no vehicle waits for one stuck behind it.
 
 A vehicle committed to one of its zones is committed to all of them (it never stops inside
 a junction to give way). A yielding vehicle gets a *stop line*: its centre :data:`STOP_MARGIN`
@@ -178,6 +180,7 @@ class ConflictZones:
             if math.isfinite(near[i]) and ids[i] in self.keys:
                 key[i] = self.keys[ids[i]]
         self.keys = {ids[i]: key[i] for i in range(n) if math.isfinite(key[i])}
+        key = self._queued(key, paths, p)
         # committed (its front in a zone, or unable to stop short of it) to its nearest zone is
         # committed to all of them: a vehicle never stops inside the junction
         commit = v * np.maximum(v, 0.0) >= 2.0 * COMMIT_BRAKE * (first - 0.5 * body_length)
@@ -194,6 +197,46 @@ class ConflictZones:
                         self.yields[ids[i]] = (lane, other, ids[j])
                         break
         return stop, key
+
+    @staticmethod
+    def _queued(key: np.ndarray, paths: list[list[tuple[Any, float]]], p: np.ndarray) -> np.ndarray:
+        """Keys that respect the queues: a vehicle never goes before the vehicle ahead of it on
+        its own path (its *leader*, within :data:`HORIZON`), which it cannot pass; its key is
+        raised to just above its leader's (``max(k_j, k_leader + ε)``, down each queue). With
+        the raw keys a vehicle that took its key early, queued behind one that took it late,
+        could make its leader yield to it: the leader waits at its stop line, the follower
+        behind the leader, for good."""
+        n = len(key)
+        on_lane: dict[tuple, list[int]] = {}
+        for i in range(n):
+            if paths[i]:
+                on_lane.setdefault(paths[i][0][0].index, []).append(i)
+        leader = np.full(n, -1)
+        for j in range(n):
+            if not math.isfinite(key[j]):
+                continue
+            for lane, offset in paths[j]:
+                if offset - p[j] > HORIZON:
+                    break
+                ahead = [(offset + p[i] - p[j], i) for i in on_lane.get(lane.index, ()) if i != j]
+                ahead = [(s, i) for s, i in ahead if 0.0 < s <= HORIZON]
+                if ahead:
+                    leader[j] = min(ahead)[1]
+                    break
+        out = key.copy()
+        done = np.zeros(n, dtype=bool)
+        for j in range(n):
+            chain, i = [], j
+            while i >= 0 and not done[i] and i not in chain:  # walk up to a settled vehicle (a ring: stop)
+                chain.append(i)
+                i = leader[i]
+            above = out[i] if i >= 0 and done[i] else -math.inf
+            for i in reversed(chain):  # settle down the queue, from its head
+                if math.isfinite(out[i]) and math.isfinite(above):
+                    out[i] = max(out[i], above + 1e-3)
+                above = out[i] if math.isfinite(out[i]) else above
+                done[i] = True
+        return out
 
     def _entries(self, path: list[tuple[Any, float]]):
         """The zones along ``path`` (cached per path object until :meth:`reset`): lane and other

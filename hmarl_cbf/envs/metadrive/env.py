@@ -376,7 +376,8 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
 
     def lateral_target(self, target_lane: torch.Tensor) -> torch.Tensor:
         """``[B, N]`` lateral offset [m] (left-positive, current lane frame) of the centre of lane
-        ``target_lane`` of the current road (clipped to the road's lanes)."""
+        ``target_lane`` of the current road (clipped to the road's lanes); a negative index
+        (:data:`~hmarl_cbf.skills.driving.KEEP_LANE`) is the lane the vehicle is in (offset 0)."""
         offset = self._lateral_offset(target_lane.detach().cpu().numpy())
         return torch.from_numpy(offset).to(self.device)
 
@@ -385,6 +386,7 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         a = self._np
         index, count = _DERIVED["lane_index"](a), _DERIVED["lane_count"](a)
         tgt = np.minimum(np.maximum(np.rint(target_lane), 0), np.maximum(count - 1, 0))
+        tgt = np.where(target_lane < 0, index, tgt)
         return ((index - tgt) * a["lane"][..., 2]).astype(a["x"].dtype)
 
     def safety_inputs(self, targets: dict[str, torch.Tensor] | None = None) -> SafetyInputs:
@@ -423,12 +425,19 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         else:
             clf_targets = {"speed": speed[..., None], "heading": np.zeros_like(speed)[..., None]}
         lb, ub = self._control_bounds_np()
+        # the heading limit's context: the planning heading's offset from the body's, and the steering bound
+        heading_ctx = np.stack([a["heading_offset"], ub[..., 0]], -1).astype(float_type)
         t = lambda v: torch.from_numpy(np.ascontiguousarray(v)).to(self.device)  # noqa: E731
+        # the QP's cost is centred on steering with the lane (not on driving straight, which in a
+        # curve pulls against the heading CLF: lateral errors of metres in junction turns)
+        x = a["x"]
+        follow = self.model.wheelbase * x[..., 4] * np.cos(x[..., 2]) / (1.0 - x[..., 1] * x[..., 4])
+        u_ref = np.stack([np.clip(follow, lb[..., 0], ub[..., 0]), np.zeros_like(follow)], -1).astype(float_type)
         return SafetyInputs(self.states, {k: t(v) for k, v in others.items()}, {k: t(v) for k, v in masks.items()},
                             context={"road": t(edges), "speed_limit": t(limit_ctx),
-                                     "heading_limit": t(a["heading_offset"][..., None].astype(float_type))},
+                                     "heading_limit": t(heading_ctx)},
                             targets={k: t(v) for k, v in clf_targets.items()},
-                            u_lb=t(lb), u_ub=t(ub))
+                            u_lb=t(lb), u_ub=t(ub), u_ref=t(u_ref))
 
 
 class _Tensors(dict):

@@ -24,7 +24,8 @@ Per step it returns (``N`` slots, ``K`` neighbours, ``O`` obstacles):
   MetaDrive's ``LidarStateObservation``); zeros for empty slots;
 - ``x [N, 5]``: Frenet state ``(p, d, ψ, v, κ)`` on the current lane (:mod:`.frenet`); ``ψ`` is
   the direction of travel (course) relative to the lane when moving, the body's at rest, blended
-  in between (:data:`COURSE_SPEEDS`); ``heading_offset [N]`` = ``ψ`` minus the body's heading;
+  in between (:data:`COURSE_SPEEDS`); ``heading_offset [N]`` = ``ψ`` minus the body's heading
+  turned by the side slip of a steady turn along the lane (the heading limit's context);
 - ``lane [N, 4]``: lane index (0 = leftmost), lanes of the road, lane width [m], road id
   (a checksum of the road's name: the same in every process, unlike ``hash``);
 - ``edges [N, 2]``: lateral offsets ``(d_lo, d_hi)`` of the drivable road's right and left edges,
@@ -457,7 +458,11 @@ class SlotWorker:
         course = np.arctan2(ego_vel[:, 1], ego_vel[:, 0])
         offset = blend * frenet.wrap_angle(course - ego_head)
         out["x"][idx, 2] = frenet.wrap_angle(x[:, 2] + offset)
-        out["heading_offset"][idx] = offset
+        # the heading limit bounds the body's deviation from the attitude of lane following,
+        # turned by the slip of a steady turn along the lane (ψ − heading_offset = body + β_follow):
+        # in a 5 m turn the body points ~0.3 rad out of the lane's direction to move along it
+        follow = self.action_map.follow_slip(x[:, 4] / (1.0 - x[:, 1] * x[:, 4]))
+        out["heading_offset"][idx] = offset - follow
         x = out["x"][idx]
         if self.observation == "features":
             state = out["obs"][idx]
