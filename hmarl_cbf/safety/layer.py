@@ -438,8 +438,8 @@ class SafetyLayer(torch.nn.Module):
         plan = self._plans[key]
         if plan is None:
             return None
-        every = [inputs.x, inputs.u_lb, inputs.u_ub, inputs.u_ref, *tensors, *inputs.others.values(), *inputs.context.values(),
-                 *inputs.targets.values()]
+        every = [inputs.x, inputs.u_lb, inputs.u_ub, inputs.u_ref, *tensors, *inputs.others.values(),
+                 *inputs.context.values(), *inputs.targets.values()]
         return plan if uses_active_set(self.method, *every) and not needs_grad(*every) else None
 
     def _split_np(self, phi: torch.Tensor, x: torch.Tensor) -> dict[str, np.ndarray]:

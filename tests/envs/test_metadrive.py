@@ -124,10 +124,15 @@ def test_frenet_features_match_metadrive_lane_geometry(scenario):
             assert out["x"][s, 0] == pytest.approx(p, abs=1e-6)
             assert out["x"][s, 1] == pytest.approx(-lat, abs=1e-6)  # left-positive
             speed = float(np.dot(v.velocity, [math.cos(v.heading_theta), math.sin(v.heading_theta)]))
-            # ψ: the direction of travel relative to the lane when moving (the vehicle slips), the body's at rest
-            travel = math.atan2(v.velocity[1], v.velocity[0]) if speed > 1.0 else v.heading_theta
-            assert out["x"][s, 2] == pytest.approx(float(wrap_angle(travel - lane.heading_theta_at(p))), abs=1e-5)
+            # ψ: the direction of travel relative to the lane when moving (the vehicle slips); at rest
+            # the course of lane following (the body turned by the slip of a steady turn), blended between
             kappa = lane.direction / lane.radius if type(lane).__name__ == "CircularLane" else 0.0
+            blend = min(max((speed - 0.5) / 1.0, 0.0), 1.0)
+            course = float(wrap_angle(math.atan2(v.velocity[1], v.velocity[0]) - v.heading_theta))
+            follow = float(w.action_map.follow_slip(kappa / (1.0 + lat * kappa)))
+            travel = v.heading_theta + blend * course + (1.0 - blend) * follow
+            assert out["x"][s, 2] == pytest.approx(float(wrap_angle(travel - lane.heading_theta_at(p))), abs=1e-5)
+            assert out["heading_offset"][s] == pytest.approx(blend * course + (1.0 - blend) * follow - follow, abs=1e-9)
             assert out["x"][s, 4] == pytest.approx(kappa, abs=1e-9)
             # neighbours: positions in the ego's lane frame as MetaDrive computes them (near the ego)
             by_pos = {tuple(np.round(o.position, 6)): o for o in w.env.engine.get_objects().values()
@@ -270,6 +275,31 @@ def test_lane_keeping_skills_follow_the_lane_they_are_in_and_lane_changes_one_la
         env._np["marked"][...] = False  # as in a junction: no lane change goes on
         env._t.clear()
         assert left.reached(env, skills.target)[env.alive].all()
+    finally:
+        env.close()
+
+
+def test_a_vehicle_alongside_is_a_corridor_edge_not_a_vehicle_barrier():
+    """On real traffic (the bottleneck's four lanes, spawned side by side): every neighbour the
+    worker flags *beside* is out of the vehicle barrier's mask and bounds the ego's road
+    corridor at the barrier's lateral half axis from it (``2^{1/4} c + lateral margin``)."""
+    env = make_env("metadrive-bottleneck", processes=False, n_agents=20, max_steps=100)
+    try:
+        _uniform_steps(env, 10)
+        a = env._np
+        inputs = env.safety_inputs()
+        beside = a["others_beside"] & a["others_mask"] & a["alive"][..., None]
+        assert beside.any(), "side-by-side vehicles at the bottleneck's spawn"
+        assert not (inputs.masks["vehicles"].numpy() & beside).any()
+        c = env.cfg
+        for b, i, k in zip(*np.nonzero(beside), strict=True):
+            d_j, d = a["others"][b, i, k, 1], a["x"][b, i, 1]
+            reach = 2.0 ** 0.25 * a["others"][b, i, k, 5] + c.lateral_margin
+            lo, hi = inputs.context["road"][b, i].numpy()
+            if d_j > d:
+                assert hi <= d_j - reach + 1e-5
+            else:
+                assert lo >= d_j + reach - 1e-5
     finally:
         env.close()
 

@@ -25,7 +25,7 @@ def intersection():
     net = w.env.current_map.road_network
     w.close()
     routes = RouteProfiles(net, lateral_accel=1.5, brake=3.0)
-    return net, routes, ConflictZones(net, routes.followable)
+    return net, routes, ConflictZones(net, routes.closed)
 
 
 def _lanes(net):
@@ -56,7 +56,7 @@ def test_zones_are_symmetric_and_never_between_lanes_that_follow_or_fork(interse
     for a, partners in zones.zones.items():
         for b, enter, leave in partners:
             assert any(o == a for o, _, _ in zones.zones[b])  # symmetric
-            la, lb = routes.followable(lanes[a]), routes.followable(lanes[b])
+            la, lb = lanes[a], lanes[b]
             assert a[:2] != b[:2]  # not two lanes of one road
             ends = [np.asarray(la.position(x, 0.0)) for x in (0.0, la.length)]
             other = [np.asarray(lb.position(x, 0.0)) for x in (0.0, lb.length)]
@@ -152,7 +152,7 @@ def test_on_a_roundabout_the_ring_goes_first_whatever_the_keys():
     net = w.env.current_map.road_network
     w.close()
     routes = RouteProfiles(net, lateral_accel=1.5, brake=3.0)
-    zones = ConflictZones(net, routes.followable)
+    zones = ConflictZones(net, routes.closed)
     entry, ring = net.graph[">>>"]["1O0_0_"][0], net.graph["1O3_1_"]["1O0_0_"][0]
     assert zones.main[ring.index] and not zones.main[entry.index]
     first_entry, first_ring = (min(e for _, e, _ in zones.zones[lane.index]) for lane in (entry, ring))
@@ -165,18 +165,23 @@ def test_on_a_roundabout_the_ring_goes_first_whatever_the_keys():
     assert zones.yields == {"in": (entry.index, ring.index, "ring")}
 
 
-def test_a_main_lane_reached_through_a_connector_gives_no_rank(intersection):
-    """A zone between an exit road's lane (main) and a junction connector: a vehicle already on
-    the exit lane goes first whatever the keys; one that will reach it through another
-    connector has no such rank, and the keys decide."""
-    net, _, zones = intersection
+def test_a_main_lane_reached_through_a_connector_gives_no_rank():
+    """A zone between a roundabout's ring lane (main) and an entry curve: a vehicle already on
+    the ring lane goes first whatever the keys; one whose path reaches it through another
+    unmarked lane (the nearest one ending by the ring lane's start) has no such rank, and the
+    keys decide."""
+    w = SlotWorker("roundabout", 2)
+    w.reset(0)
+    net = w.env.current_map.road_network
+    w.close()
+    zones = ConflictZones(net, RouteProfiles(net, lateral_accel=1.5, brake=3.0).closed)
     lanes = _lanes(net)
     pair = next((e, j) for e, partners in zones.zones.items() for j, _, _ in partners
                 if zones.main[e] and not zones.main[j])
     exit_lane, conn = lanes[pair[0]], lanes[pair[1]]
-    feeder = next(lane for lane in lanes.values() if not zones.main[lane.index] and lane.index != conn.index
-                  and np.linalg.norm(np.asarray(lane.position(lane.length, 0.0))
-                                     - np.asarray(exit_lane.position(0.0, 0.0))) < 1.0)
+    start = np.asarray(exit_lane.position(0.0, 0.0))
+    feeder = min((lane for lane in lanes.values() if not zones.main[lane.index] and lane.index != conn.index),
+                 key=lambda lane: float(np.linalg.norm(np.asarray(lane.position(lane.length, 0.0)) - start)))
     first = lambda path: min(off + e for lane, off in path for _, e, _ in zones.zones.get(lane.index, ()))  # noqa: E731
     on_conn, on_exit, via_feeder = [(conn, 0.0)], [(exit_lane, 0.0)], [(feeder, 0.0), (exit_lane, feeder.length)]
     # both at rest 4 m before their first zones, the connector's vehicle keyed first; the

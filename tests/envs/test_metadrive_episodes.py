@@ -225,12 +225,12 @@ def test_rules_and_idm_policies_drive_whole_episodes_with_outcomes(policy, tmp_p
         assert d["config"]["env_args"]["driver"] == "idm"
 
 
-def test_the_inner_u_turn_is_too_tight_so_the_path_takes_a_wider_half_circle(maps):
+def test_the_inner_u_turn_is_too_tight_so_its_lane_ends_before_it_and_escapes_to_the_outer_one(maps):
     """The intersection's inner U-turn lane (radius 1.75 m) is tighter than MetaDrive's vehicle
-    can turn (2.94 m): its followable stand-in starts where and as it does, turns through a
-    half circle of 3.5 m, and ends at the start of the exit road's second lane, so the route's
-    path goes on there; nothing ends, so nothing escapes, and the curve speed is the wider one's."""
-    from hmarl_cbf.envs.metadrive.route import MIN_TURN_RADIUS
+    can turn (its centre turns no tighter than about 3.5 m): it is closed, so a U-turner's path
+    from the approach's inner lane ends at the junction (stop before it, escape to the right)
+    and the outer lane's path goes on through the outer U-turn (5.25 m) at its curve speed."""
+    from hmarl_cbf.envs.metadrive.route import MIN_TURN_RADIUS, STOP_MARGIN, tight_lanes
 
     net = maps["intersection"]
     routes = RouteProfiles(net, lateral_accel=2.5, brake=3.0)
@@ -238,22 +238,17 @@ def test_the_inner_u_turn_is_too_tight_so_the_path_takes_a_wider_half_circle(map
     u_turn = (">", ">>", ">>>", "->>>", "->>", "->")
     tight, wide_turn = net.graph[">>>"]["->>>"]
     assert tight.radius < MIN_TURN_RADIUS < wide_turn.radius
-    half = routes.followable(tight)
-    assert half is routes.followable(tight) and routes.followable(wide_turn) is wide_turn
-    assert routes.followable(inner) is inner  # straight lanes stay
-    assert MIN_TURN_RADIUS < half.radius == pytest.approx(tight.radius + tight.width / 2) and half.index == tight.index
-    assert np.allclose(half.position(0.0, 0.0), tight.position(0.0, 0.0), atol=1e-9)
-    assert half.heading_theta_at(0.0) == pytest.approx(tight.heading_theta_at(0.0))
-    exits = net.graph["->>>"]["->>"]
-    assert np.allclose(half.position(half.length, 0.0), exits[1].position(0.0, 0.0), atol=1e-6)
-    for lane in (inner, outer):
-        path = routes.path(lane, u_turn)
-        turn = path[1][0]
-        assert path[0] == (lane, 0.0) and path[1][1] == pytest.approx(lane.length)
-        assert turn is (half if lane is inner else wide_turn) and path[2][0] is exits[1]
-        assert math.isinf(routes.profile(lane, u_turn)[3]) and routes.escape(lane, u_turn) == 0
-        v_lim = routes.limits([lane], [u_turn], np.array([lane.length]))[0][0]
-        assert v_lim == pytest.approx(math.sqrt(2.5 * turn.radius))
+    closed = tight_lanes(net)
+    assert tight.index in closed and wide_turn.index not in closed and len(closed) == 4  # one per approach
+    assert tight.index in routes.closed
+    S, V, _, end_at = routes.profile(inner, u_turn)
+    assert end_at == pytest.approx(inner.length) and routes.escape(inner, u_turn) == 1
+    assert V[-1] == 0.0 and S[-1] == pytest.approx(inner.length - STOP_MARGIN)
+    path = routes.path(outer, u_turn)
+    assert path[1][0] is wide_turn and path[1][1] == pytest.approx(outer.length)
+    assert math.isinf(routes.profile(outer, u_turn)[3]) and routes.escape(outer, u_turn) == 0
+    v_lim = routes.limits([outer], [u_turn], np.array([outer.length]))[0][0]
+    assert v_lim == pytest.approx(math.sqrt(2.5 * wide_turn.radius))
 
 
 def _crossing(priority, road, gap: float, speed: float = 5.0, gives_way=(-1, -1)):
@@ -272,8 +267,34 @@ def _crossing(priority, road, gap: float, speed: float = 5.0, gives_way=(-1, -1)
     frenet.object_features(frames, ego, head, x, ego, vel, head, np.full(2, VEHICLE_LENGTH),
                            np.full(2, VEHICLE_WIDTH), np.array([0, 1]), 30.0, VEHICLE_LENGTH, VEHICLE_WIDTH, 4,
                            feats, mask, clearance, np.array([0, 1]), np.asarray(road, float),
-                           np.asarray(priority, float), np.asarray(gives_way, np.int64))
+                           np.asarray(priority, float), np.asarray(gives_way, np.int64), np.empty((2, 3), np.bool_))
     return mask.any(-1)
+
+
+def test_a_vehicle_alongside_in_another_lane_of_the_road_is_flagged_beside():
+    """Two parallel cars 3.5 m apart across the lane, overlapping along it: each is *beside*
+    the other on one road (the env turns that into a corridor edge), not on different roads,
+    not once one is a body length ahead, and not when they are not parallel."""
+    from hmarl_cbf.envs.metadrive import frenet
+    from hmarl_cbf.envs.metadrive.worker import VEHICLE_LENGTH, VEHICLE_WIDTH
+
+    def flags(dp, road, turn=0.0):
+        frames = np.array([[frenet.STRAIGHT, -50.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]] * 2)
+        ego = np.array([[0.0, 0.0], [dp, 3.5]])
+        head = np.array([0.0, turn])
+        x = np.array([[50.0, 0.0, 0.0, 3.0, 0.0], [50.0 + dp, 3.5, turn, 3.0, 0.0]])
+        vel = np.array([[3.0, 0.0], [3.0 * math.cos(turn), 3.0 * math.sin(turn)]])
+        feats, mask, beside = np.empty((2, 3, 6)), np.empty((2, 3), np.bool_), np.empty((2, 3), np.bool_)
+        frenet.object_features(frames, ego, head, x, ego, vel, head, np.full(2, VEHICLE_LENGTH),
+                               np.full(2, VEHICLE_WIDTH), np.array([0, 1]), 30.0, VEHICLE_LENGTH, VEHICLE_WIDTH, 4,
+                               feats, mask, np.empty(2), np.array([0, 1]), np.asarray(road, float),
+                               np.zeros(2), np.full(2, -1, np.int64), beside)
+        return [bool((beside[i] & mask[i]).any()) for i in range(2)], mask.any(-1).tolist()
+
+    assert flags(0.3, [1, 1]) == ([True, True], [True, True])
+    assert flags(0.3, [1, 2])[0] == [False, False]
+    assert flags(VEHICLE_LENGTH + 0.5, [1, 1])[0] == [False, False]
+    assert flags(0.3, [1, 1], turn=0.6)[0] == [False, False]
 
 
 def test_right_of_way_leaves_a_crossing_conflict_to_the_vehicle_that_yields():

@@ -195,12 +195,14 @@ def test_heading_limit_asks_beyond_its_limit_only_for_steering_the_vehicle_has()
     A = xs.shape[0]
     g = torch.Generator().manual_seed(8)
     xs[:, 2] = 1.2 * torch.rand(A, generator=g, dtype=D64) - 0.6  # many rows beyond the limit
-    y = torch.stack([0.4 * torch.rand(A, generator=g, dtype=D64) - 0.2, 0.3 * torch.rand(A, generator=g, dtype=D64)], -1)
+    rand = lambda: torch.rand(A, generator=g, dtype=D64)  # noqa: E731
+    y = torch.stack([0.4 * rand() - 0.2, 0.3 * rand()], -1)
     gains = 0.5 + torch.rand(A, 2, 1, generator=g, dtype=D64)
     G_a, h_a, b_a = bar.analytic(xs, y, xs.new_zeros(A, 0), DYN, gains)
     G_u, h_u, _ = bar.analytic(xs, y[:, :1], xs.new_zeros(A, 0), DYN, gains)
     floor = -0.8 * xs[:, 3:4].abs() / DYN.wheelbase * y[:, 1:]
-    assert torch.equal(h_a[b_a >= 0], h_u[b_a >= 0]) and bool((h_a[b_a < 0] >= floor.expand_as(h_a)[b_a < 0] - 1e-12).all())
+    beyond = b_a < 0
+    assert torch.equal(h_a[~beyond], h_u[~beyond]) and bool((h_a[beyond] >= floor.expand_as(h_a)[beyond] - 1e-12).all())
     assert bool((h_a != h_u).any())  # some rows beyond the limit were capped
     mask = np.ones((A, 2), dtype=bool)
     G_c, h_c, b_c = bar.compiled(DYN)(xs.numpy(), y.numpy(), None, gains.numpy(), mask)

@@ -90,14 +90,15 @@ class ConflictZones:
 
     Args:
         network: MetaDrive's ``road_network``.
-        followable: the lane a vehicle drives by on each lane (:meth:`~.route.RouteProfiles.followable`).
+        closed: indices of lanes no vehicle drives (:attr:`~.route.RouteProfiles.closed`): no zones.
 
     ``zones[lane_index]`` is a list of ``(other_lane_index, enter, exit)``: the other lane, and
     this lane's stretch ``[enter, exit]`` [m] in conflict with it.
     """
 
-    def __init__(self, network, followable=lambda lane: lane):
-        lanes = [followable(lane) for ends in network.graph.values() for group in ends.values() for lane in group]
+    def __init__(self, network, closed: frozenset = frozenset()):
+        lanes = [lane for ends in network.graph.values() for group in ends.values() for lane in group
+                 if lane.index not in closed]
         lines = [_centreline(lane) for lane in lanes]
         boxes = np.array([[*pts.min(0), *pts.max(0)] for _, pts, _ in lines])
         self.zones: dict[tuple, list[tuple[tuple, float, float]]] = {}

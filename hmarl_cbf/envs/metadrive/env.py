@@ -401,6 +401,18 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         # the body's extent across the lane at the heading limit (the heading barrier keeps |ψ| below it)
         body = np.full_like(psi, body_extent(c.heading_limit) + c.road_margin)
         edges = np.stack([a["edges"][..., 0] + body, a["edges"][..., 1] - body], -1)
+        # a vehicle alongside in another lane of the road is an edge of the corridor, at the vehicle
+        # barrier's lateral half axis from it (so that b ≥ 0 holds where it takes over again, once
+        # the bodies no longer overlap along the lane); the vehicle barrier leaves it out: with it,
+        # two cars side by side, one slightly ahead and heading towards the other, could neither
+        # drive on (the rear one would come more alongside, the front one nearer) and stood for good
+        beside = a["others_beside"] & a["others_mask"] & alive[..., None]
+        d_rel = a["others"][..., 1] - a["x"][..., 1:2]
+        reach = np.where(beside, 2.0 ** (1.0 / 4) * a["others"][..., 5] + c.lateral_margin, np.inf)
+        left, right = beside & (d_rel > 0), beside & (d_rel < 0)
+        upper = np.min(np.where(left, a["others"][..., 1] - reach, np.inf), -1, initial=np.inf)
+        lower = np.max(np.where(right, a["others"][..., 1] + reach, -np.inf), -1, initial=-np.inf)
+        edges = np.stack([np.maximum(edges[..., 0], lower), np.minimum(edges[..., 1], upper)], -1)
         bounded = np.isfinite(edges) & alive[..., None]
         edges = np.where(bounded, edges, 0.0).astype(float_type)
         headway = (c.headway * np.maximum(speed, 0.0))[..., None]
@@ -416,7 +428,8 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         # the limit, its slope along the lane and where it was taken (see safety.speed_limit)
         limit_ctx = np.where(limited, np.concatenate([limit, a["speed_limit_slope"][..., None],
                                                       a["x"][..., :1]], -1), 0.0).astype(float_type)
-        masks = {"vehicles": a["others_mask"] & alive[..., None], "obstacles": a["obstacles_mask"] & alive[..., None],
+        masks = {"vehicles": a["others_mask"] & ~beside & alive[..., None],
+                 "obstacles": a["obstacles_mask"] & alive[..., None],
                  "road": np.ascontiguousarray(bounded[..., ::-1]),  # corridor rows are (upper, lower)
                  "speed_limit": limited}
         if targets and "drive" in targets:

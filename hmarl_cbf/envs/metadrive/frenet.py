@@ -22,6 +22,8 @@ from numba import njit
 STRAIGHT, CIRCULAR = 0.0, 1.0
 #: A vehicle is on the ego's path when its body overlaps the ego's lane band widened by this [m].
 PATH_MARGIN = 0.5
+#: Two vehicles of one road whose headings differ by less than this drive side by side [rad].
+PARALLEL_HEADING = 0.35
 #: The deceleration a yielding vehicle is counted on for stopping short of a conflict [m/s²].
 YIELD_BRAKE = 4.0
 
@@ -86,7 +88,8 @@ def _behind(frames, ego, ego_head, x, r, px, py, head_j, ego_length, ego_width) 
 
 @njit(cache=True)
 def object_features(frames, ego, ego_head, x, pos, vel, head, length, width, self_index, radius, ego_length,
-                    ego_width, n_near, feats, mask, clearance, object_ego, road, priority, gives_way) -> None:
+                    ego_width, n_near, feats, mask, clearance, object_ego, road, priority, gives_way,
+                    beside) -> None:
     """The objects each ego is responsible for, and its true clearance to the nearest ones
     (one compiled pass; the worker's ``_fill_objects`` documents the rules).
 
@@ -100,7 +103,9 @@ def object_features(frames, ego, ego_head, x, pos, vel, head, length, width, sel
         (lower goes first); gives_way ``[n]`` the ego each ego gives way to at a conflict zone
         (:mod:`.conflicts`; ``−1``: none), whatever the roads.
     Writes ``feats [n, K, 6]`` (``(p_j, d_j, ṗ_j, ḋ_j, ℓ, w)``, zero where unmasked), ``mask
-    [n, K]`` (nearest eligible first) and ``clearance [n]``.
+    [n, K]`` (nearest eligible first), ``beside [n, K]`` (a vehicle alongside in another lane of
+    the ego's road: bodies overlapping along the lane, apart across it, headings within
+    :data:`PARALLEL_HEADING`) and ``clearance [n]``.
     """
     n, M, K = frames.shape[0], pos.shape[0], feats.shape[1]
     dist, key = np.empty(M), np.empty(M)
@@ -134,6 +139,7 @@ def object_features(frames, ego, ego_head, x, pos, vel, head, length, width, sel
         order = np.argsort(key)
         for k in range(K):
             mask[i, k] = k < M and key[order[k]] < math.inf
+            beside[i, k] = False
             for c in range(6):
                 feats[i, k, c] = 0.0
             if mask[i, k]:
@@ -141,6 +147,10 @@ def object_features(frames, ego, ego_head, x, pos, vel, head, length, width, sel
                 feats[i, k, 0] = x[i, 0] + rel[j, 0]
                 for c in range(1, 6):
                     feats[i, k, c] = rel[j, c]
+                r = object_ego[j]
+                turn = abs((head[j] - ego_head[i] + math.pi) % (2.0 * math.pi) - math.pi)
+                beside[i, k] = (r >= 0 and road[r] == road[i] and abs(rel[j, 0]) < rel[j, 4]
+                                and abs(rel[j, 1] - x[i, 1]) >= rel[j, 5] and turn < PARALLEL_HEADING)
         near = np.argsort(dist)
         best = math.inf
         for k in range(min(n_near, M)):

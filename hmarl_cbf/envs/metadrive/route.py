@@ -4,13 +4,10 @@
 A vehicle on lane ``L`` follows its route (MetaDrive's ``navigation.checkpoints``): the next
 lane is the lane of the route's next road that starts where ``L`` ends (within
 :data:`CONTINUATION_GAP`); where none does, ``L`` *ends* (the merging scenario's acceleration
-lane; a lane that leads into one of the tollgate's booths, :func:`closed_lanes`): the vehicle must
-change to the lane beside it that goes on (the *escape* side). A U-turn
-lane tighter than the vehicle can turn (radius below :data:`MIN_TURN_RADIUS`: the
-intersection's inner U-turn, 1.75 m) is replaced by a wider half circle that the vehicle can
-follow (:meth:`RouteProfiles.followable`): from the same start, ending one lane further out
-(radius 1.75 + 1.75 = 3.5 m, into the exit road's second lane), inside the junction's drivable
-area; on the path, and as the lane a vehicle on the tight one drives by. The route's path from ``L``'s start is
+lane; a lane that leads into one of the tollgate's booths, :func:`closed_lanes`; a lane tighter
+than the vehicle can turn, :func:`tight_lanes`: the intersection's inner U-turn, radius 1.75 m):
+the vehicle must change to the lane beside it that goes on (the *escape* side; for a U-turn, the
+outer U-turn's lane, radius 5.25 m). The route's path from ``L``'s start is
 summarised once per (lane, route) as a *profile*: points ``S_m`` [m, arc length from ``L``'s
 start] with the speed allowed there,
 
@@ -38,8 +35,9 @@ CONTINUATION_GAP = 1.5
 STOP_MARGIN = 3.0
 #: How far ahead the profile reaches past the current lane's start [m].
 LOOKAHEAD = 120.0
-#: The tightest lane a vehicle can follow [m]: MetaDrive's wheelbase 2.47 m over tan 40°, 2.94 m.
-MIN_TURN_RADIUS = 2.94
+#: The tightest lane a vehicle can follow [m]: at full steering MetaDrive's vehicle turns its centre on a
+#: path of curvature ≤ 0.285 /m (measured at 0.4–2.5 m/s: radius 3.5 m), plus half a metre.
+MIN_TURN_RADIUS = 4.0
 
 
 #: The speed through the tollgate's booth lanes [m/s] (10 m in at least 30 steps: ≤ 3.3 m/s).
@@ -85,6 +83,12 @@ def closed_lanes(network, boxes: np.ndarray) -> frozenset:
     return frozenset(out)
 
 
+def tight_lanes(network) -> frozenset:
+    """Indices of the lanes tighter than :data:`MIN_TURN_RADIUS` (no vehicle can follow them)."""
+    return frozenset(lane.index for ends in network.graph.values() for group in ends.values() for lane in group
+                     if 0.0 < _radius(lane) < MIN_TURN_RADIUS)
+
+
 def _start(lane) -> np.ndarray:
     return np.asarray(lane.position(0.0, 0.0), dtype=float)
 
@@ -100,32 +104,16 @@ class RouteProfiles:
         network: MetaDrive's ``road_network`` (``graph[start][end] -> lanes``).
         lateral_accel: ``a_lat`` [m/s²]; brake: ``a_brake`` [m/s²] (see the module docstring).
         closed: indices of lanes no vehicle can drive through (the tollgate's lanes with a booth
-            in them, :func:`closed_lanes`): no path continues into one, so the path before it ends.
+            in them, :func:`closed_lanes`), besides the :func:`tight_lanes`, always closed: no
+            path continues into one, so the path before it ends.
     """
 
     def __init__(self, network, lateral_accel: float, brake: float, closed: frozenset = frozenset()):
-        self.net, self.lateral_accel, self.brake, self.closed = network, lateral_accel, brake, closed
+        self.net, self.lateral_accel, self.brake = network, lateral_accel, brake
+        self.closed = frozenset(closed) | tight_lanes(network)
         self._cache: dict[tuple, tuple[np.ndarray, np.ndarray, float, float]] = {}
         self._paths: dict[tuple, list[tuple[object, float]]] = {}
         self._escape: dict[tuple, int] = {}
-        self._wide: dict[tuple, object] = {}
-
-    def followable(self, lane):
-        """``lane``, or for a U-turn lane tighter than :data:`MIN_TURN_RADIUS` the half circle
-        of the module docstring (a MetaDrive ``CircularLane`` with ``lane``'s index and width;
-        the same object for the same lane)."""
-        radius = _radius(lane)
-        if not 0.0 < radius < MIN_TURN_RADIUS or abs(lane.angle - math.pi) > 0.1:
-            return lane
-        if lane.index not in self._wide:
-            from metadrive.component.lane.circular_lane import CircularLane
-
-            w, phase = float(lane.width), float(lane.start_phase)
-            centre = np.asarray(lane.center, dtype=float) - 0.5 * w * np.array([math.cos(phase), math.sin(phase)])
-            wide = CircularLane(centre, radius + 0.5 * w, phase, math.pi, lane.is_clockwise(), w, lane.line_types)
-            wide.index = lane.index
-            self._wide[lane.index] = wide
-        return self._wide[lane.index]
 
     def _continuation(self, lane, road: tuple[str, str]):
         lanes = [c for c in self.net.graph.get(road[0], {}).get(road[1], []) if c.index not in self.closed]
@@ -182,7 +170,6 @@ class RouteProfiles:
                 if self.net.graph.get(cur.index[1]):  # a dead end inside the map
                     end_at = offset + cur.length
                 break
-            lanes = [self.followable(n) for n in lanes]
             for nxt in lanes:
                 offset += cur.length
                 v = _curve_speed(nxt, self.lateral_accel)

@@ -23,9 +23,10 @@ Per step it returns (``N`` slots, ``K`` neighbours, ``O`` obstacles):
   features over MetaDrive's ego and navigation state, MetaDrive's lidar off; ``"lidar"``:
   MetaDrive's ``LidarStateObservation``); zeros for empty slots;
 - ``x [N, 5]``: Frenet state ``(p, d, ψ, v, κ)`` on the current lane (:mod:`.frenet`); ``ψ`` is
-  the direction of travel (course) relative to the lane when moving, the body's at rest, blended
-  in between (:data:`COURSE_SPEEDS`); ``heading_offset [N]`` = ``ψ`` minus the body's heading
-  turned by the side slip of a steady turn along the lane (the heading limit's context);
+  the direction of travel (course) relative to the lane when moving; at rest the course of
+  lane following (the body's heading turned by the side slip of a steady turn along the lane),
+  blended in between (:data:`COURSE_SPEEDS`); ``heading_offset [N]`` = ``ψ`` minus that
+  attitude of lane following (the heading limit's context);
 - ``lane [N, 4]``: lane index (0 = leftmost), lanes of the road, lane width [m], road id
   (a checksum of the road's name: the same in every process, unlike ``hash``);
 - ``edges [N, 2]``: lateral offsets ``(d_lo, d_hi)`` of the drivable road's right and left edges,
@@ -33,7 +34,8 @@ Per step it returns (``N`` slots, ``K`` neighbours, ``O`` obstacles):
 - ``others [N, K, 6]`` + ``others_mask``: vehicles within ``sensing_radius`` and not wholly
   behind the ego (crashed ones still standing included), ``(p_j, d_j, ṗ_j, ḋ_j, ℓ, w)`` in
   the ego's lane frame, with ``ℓ, w`` both bodies' summed half extents along and across the
-  lane (each rectangle projected with its heading relative to the lane); ``obstacles
+  lane (each rectangle projected with its heading relative to the lane), ``others_beside``
+  those alongside in another lane of the ego's road (:func:`~.frenet.object_features`); ``obstacles
   [N, O, 6]`` + mask: the same for tollgate booths;
 - ``clearance_*  [N]``: true clearances from the simulator's geometry [m] (``< 0`` unsafe):
   rectangle distance to the nearest vehicle / booth, margin of the body to the road edges;
@@ -170,6 +172,7 @@ class SlotWorker:
         self.slot_of: dict[str, int] = {}
         self.vehicle_in: list[str | None] = [None] * n_slots
         self.odometer = np.zeros(n_slots)
+        self.lane_of: list = [None] * n_slots  # the lane each slot's vehicle drives by (_driven_lane)
         self.spawned_at = np.zeros(n_slots, np.int64)
         self.still_steps = np.zeros(n_slots, np.int64)  # consecutive steps below STANDING_SPEED
         self.blocked = np.zeros(n_slots, bool)  # a standing vehicle right ahead, at the last step
@@ -190,6 +193,7 @@ class SlotWorker:
         obs, info = self.env.reset(seed=int(seed))
         self.slot_of, self.vehicle_in, self.route_of = {}, [None] * self.n_slots, {}
         self.odometer[:] = 0.0
+        self.lane_of = [None] * self.n_slots
         self.still_steps[:], self.blocked[:] = 0, False
         self.spawned, self.over = 0, False
         self.env.end_states = {}
@@ -198,7 +202,7 @@ class SlotWorker:
         net = self.env.current_map.road_network
         self.routes = RouteProfiles(net, *self.route_params, closed=closed_lanes(net, self.booths))
         if self.conflicts is None:  # the same map every episode (zones by lane index)
-            self.conflicts = ConflictZones(net, self.routes.followable)
+            self.conflicts = ConflictZones(net, self.routes.closed)
         self.conflicts.reset()
         new = self._assign(obs)
         out = self._features(obs, new)
@@ -301,6 +305,7 @@ class SlotWorker:
             self.slot_of[aid], self.vehicle_in[s] = s, aid
             self.route_of[aid] = tuple(agents[aid].navigation.checkpoints)
             self.odometer[s], self.still_steps[s], self.blocked[s] = 0.0, 0, False
+            self.lane_of[s] = None
             self.spawned_at[s] = int(self.env.episode_step)
             self.spawned += 1
             new[s] = True
@@ -360,6 +365,19 @@ class SlotWorker:
         head = np.array([v.heading_theta for v in vehicles], dtype=float)
         return vehicles, pos, vel, head
 
+    def _driven_lane(self, slot: int, lane):
+        """The lane slot ``slot``'s vehicle drives by: MetaDrive's ``vehicle.lane``, except that
+        inside a junction (a road without lines of its own) a vehicle keeps the lane it entered
+        by. There MetaDrive's lanes overlap (the two U-turns, turns fanning out of one lane) and
+        it localises a vehicle off its lane's centre on whichever lane is nearest; the frame,
+        the path and the right of way would jump to a lane the vehicle does not drive."""
+        held = self.lane_of[slot]
+        if held is not None and held.index != lane.index and held.index[:2] == lane.index[:2] and \
+                not any(marked_line(t) for t in getattr(lane, "line_types", ()) or ("",)):
+            return held
+        self.lane_of[slot] = lane
+        return lane
+
     def _features(self, obs: dict, new: np.ndarray) -> dict[str, Any]:
         N, K, O = self.n_slots, self.K, self.O
         net = self.env.current_map.road_network
@@ -373,6 +391,7 @@ class SlotWorker:
             "marked": np.zeros((N, 2), bool),
             "position": np.zeros((N, 2)), "heading": np.zeros(N), "speed": np.zeros(N),
             "others": np.zeros((N, K, 6)), "others_mask": np.zeros((N, K), bool),
+            "others_beside": np.zeros((N, K), bool),
             "obstacles": np.zeros((N, O, 6)), "obstacles_mask": np.zeros((N, O), bool),
             "clearance_vehicles": np.full(N, np.inf), "clearance_road": np.full(N, np.inf),
             "clearance_obstacles": np.full(N, np.inf), "odometer": self.odometer.copy(),
@@ -392,9 +411,9 @@ class SlotWorker:
         frames = np.zeros((len(slots), 8))
         lanes_now = []
         for r, (s, aid, veh) in enumerate(slots):
-            start, end = veh.lane.index[:2]
-            lanes = net.graph[start][end] if start in net.graph and end in net.graph[start] else [veh.lane]
-            lane = self.routes.followable(veh.lane)  # the inner U-turn: a wider half circle
+            lane = self._driven_lane(s, veh.lane)
+            start, end = lane.index[:2]
+            lanes = net.graph[start][end] if start in net.graph and end in net.graph[start] else [lane]
             lanes_now.append(lane)
             where = ego[r]
             p, lat = lane.local_coordinates(where)
@@ -448,20 +467,21 @@ class SlotWorker:
         self._track_standing(out, idx, x)
         # the planning model's ψ is the course (direction of travel) relative to the lane: the
         # centre of the vehicle moves at the kinematic bicycle's side-slip angle from its body
-        # (atan(l_r tan δ / L): ~0.1 rad in a 10 m turn, ~0.25 rad in a 5 m one), and ḋ = v sin ψ
-        # holds for the course exactly (the action map was identified on the path's curvature);
-        # at rest the course is undefined: the body heading stands in, blended into the course
-        # between COURSE_SPEEDS so that ψ never jumps; the heading limit bounds the body's heading
+        # (sin β = l_r κ: ~0.15 rad in a 10 m turn, ~0.3 rad in a 5 m one), and ḋ = v sin ψ holds
+        # for the course exactly (the action map was identified on the path's curvature). At rest
+        # the course is undefined: the course the vehicle takes when it drives off following its
+        # lane stands in (the body turned by the slip β_f of a steady turn along the lane: the
+        # steering sets the slip at once, so the body's own heading would mislead the road
+        # corridor by β_f in a tight turn), blended into the measured course between
+        # COURSE_SPEEDS so that ψ never jumps. The heading limit bounds the body's deviation from
+        # the attitude of lane following, body + β_f: its context is ψ − (body + β_f).
         ego_vel = vel[self_index]
         lo, hi = COURSE_SPEEDS
         blend = np.clip((ego_speed - lo) / (hi - lo), 0.0, 1.0)
         course = np.arctan2(ego_vel[:, 1], ego_vel[:, 0])
-        offset = blend * frenet.wrap_angle(course - ego_head)
-        out["x"][idx, 2] = frenet.wrap_angle(x[:, 2] + offset)
-        # the heading limit bounds the body's deviation from the attitude of lane following,
-        # turned by the slip of a steady turn along the lane (ψ − heading_offset = body + β_follow):
-        # in a 5 m turn the body points ~0.3 rad out of the lane's direction to move along it
         follow = self.action_map.follow_slip(x[:, 4] / (1.0 - x[:, 1] * x[:, 4]))
+        offset = blend * frenet.wrap_angle(course - ego_head) + (1.0 - blend) * follow
+        out["x"][idx, 2] = frenet.wrap_angle(x[:, 2] + offset)
         out["heading_offset"][idx] = offset - follow
         x = out["x"][idx]
         if self.observation == "features":
@@ -506,6 +526,7 @@ class SlotWorker:
         if M == 0 or cap == 0:
             return
         feats, mask, clearance = np.empty((n, cap, 6)), np.empty((n, cap), np.bool_), np.empty(n)
+        beside = np.empty((n, cap), np.bool_)
         f64 = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
         object_ego = np.full(M, -1, np.int64)
         if (self_index >= 0).any():
@@ -513,8 +534,11 @@ class SlotWorker:
         frenet.object_features(f64(frames), f64(ego), f64(ego_head), f64(x), f64(pos), f64(vel), f64(head),
                                f64(length), f64(width), np.ascontiguousarray(self_index, dtype=np.int64),
                                float(self.sensing_radius), VEHICLE_LENGTH, VEHICLE_WIDTH, NEAREST_CHECKED, feats,
-                               mask, clearance, object_ego, f64(out["lane"][idx, 3]), f64(priority), gives_way)
+                               mask, clearance, object_ego, f64(out["lane"][idx, 3]), f64(priority), gives_way,
+                               beside)
         out[key][idx], out[key + "_mask"][idx], out[clear_key][idx] = feats, mask, clearance
+        if key + "_beside" in out:
+            out[key + "_beside"][idx] = beside
 
     def _lane_geometry(self, lane, lanes, position) -> tuple[np.ndarray, tuple]:
         """``(frame, (d_lo, d_hi, lo_marked, hi_marked))`` of ``lane`` at ``position``, cached per
