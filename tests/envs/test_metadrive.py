@@ -304,6 +304,27 @@ def test_a_vehicle_alongside_is_a_corridor_edge_not_a_vehicle_barrier():
         env.close()
 
 
+def test_a_vehicle_changing_lanes_out_of_an_ending_lane_gets_the_later_stop():
+    """The speed limit's context is the worker's ``change_limit`` for a vehicle whose skill
+    changes lanes towards its lane's escape side, ``speed_limit`` (the earlier stop) for one
+    that keeps its lane or changes lanes the other way."""
+    from hmarl_cbf.skills.driving import KEEP_LANE
+
+    env = make_env("metadrive-merging", processes=False, n_agents=4, max_steps=50)
+    try:
+        a = env._np
+        s = int(np.nonzero(a["alive"][0])[0][0])
+        lane = int(env.lane_index()[0, s])
+        a["lane_escape"][0, s], a["speed_limit"][0, s], a["change_limit"][0, s] = 1.0, 2.0, 7.0
+        drive = torch.zeros(1, env.n_agents, 3, dtype=env.dtype)
+        for target, expected in ((lane + 1, 7.0), (KEEP_LANE, 2.0), (lane - 1, 2.0)):
+            drive[0, s, 1] = target
+            ctx = env.safety_inputs({"drive": drive}).context["speed_limit"]
+            assert float(ctx[0, s, 0]) == pytest.approx(expected)
+    finally:
+        env.close()
+
+
 def test_driving_rates_match_hand_counts():
     def rec(flags, length, energy):
         return {"flags": [f in flags for f in DONE_FLAGS], "episode_length": length, "episode_energy": energy,

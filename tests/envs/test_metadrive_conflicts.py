@@ -143,6 +143,47 @@ def test_a_vehicle_never_goes_before_the_one_queued_ahead_of_it(intersection):
     assert math.isfinite(stop[0])  # a waits (behind c, and for b)
 
 
+def test_a_vehicle_that_waits_itself_makes_nobody_wait(intersection):
+    """b (first key) gives way to c, committed in the zone of their lanes; a (key after b)
+    conflicts with b only: b waits anyway, so a goes, instead of waiting for a vehicle that
+    is not going."""
+    net, _, zones = intersection
+    lanes = _lanes(net)
+    partners = lambda idx: {o for o, _, _ in zones.zones.get(idx, ())}  # noqa: E731
+    lb, la, lc = next((lanes[b], lanes[a], lanes[c]) for b in zones.zones for a in partners(b) for c in partners(b)
+                      if a != c and c not in partners(a) and a[:2] != c[:2])
+    enter = lambda lane, other: next(e for o, e, _ in zones.zones[lane.index] if o == other.index)  # noqa: E731
+    first = lambda lane: min(e for _, e, _ in zones.zones[lane.index])  # noqa: E731
+    zones.reset()
+    zones.keys = {"b": 0.0, "c": 1.0, "a": 2.0}
+    p = np.array([first(la) - 6.0, first(lb) - 6.0, enter(lc, lb) + 0.5])  # c's front in its zone with b
+    v = np.array([0.0, 0.0, 3.0])
+    stop, _ = zones.stop_lines(["a", "b", "c"], [[(la, 0.0)], [(lb, 0.0)], [(lc, 0.0)]], p, v, 0, VEHICLE_LENGTH)
+    assert zones.yields["b"][2] == "c" and math.isfinite(stop[1])
+    assert "a" not in zones.yields and math.isinf(stop[0])
+
+
+def test_nobody_waits_for_a_vehicle_held_behind_one_that_stands_without_a_key(intersection):
+    """f (first key) and b cross at a zone of their connectors, but f is queued behind h, which
+    stands at the end of the approach lane they share with no zone on its path (a U-turner
+    waiting to change lanes, say): b goes instead of waiting for f; once h drives on, f goes
+    first again."""
+    net, _, zones = intersection
+    lanes = _lanes(net)
+    la, lb, _, _ = _crossing_pair(net, zones)
+    approach = next(lane for lane in lanes.values() if lane.index not in zones.zones and np.linalg.norm(
+        np.asarray(lane.position(lane.length, 0.0)) - np.asarray(la.position(0.0, 0.0))) < 0.5)
+    first_a, first_b = (min(e for _, e, _ in zones.zones[lane.index]) for lane in (la, lb))
+    paths = [[(approach, 0.0), (la, approach.length)], [(lb, 0.0)], [(approach, 0.0)]]
+    p = np.array([approach.length - 12.0, first_b - 6.0, approach.length - 3.0])
+    for h_speed, f_first in ((0.0, False), (3.0, True)):
+        zones.reset()
+        zones.keys = {"f": 0.0, "b": 1.0}
+        stop, key = zones.stop_lines(["f", "b", "h"], paths, p, np.array([0.0, 0.0, h_speed]), 0, VEHICLE_LENGTH)
+        assert math.isinf(key[2]) and key[0] < key[1]
+        assert ("b" in zones.yields) == f_first and math.isinf(stop[1]) != f_first
+
+
 def test_on_a_roundabout_the_ring_goes_first_whatever_the_keys():
     """A vehicle on the ring (main lanes all the way to the zone) goes before one on an entry
     curve, even when the entering one keyed first; a vehicle whose path only later reaches a

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from hmarl_cbf.envs import EnvArgumentError, make_env
-from hmarl_cbf.envs.metadrive.route import STOP_MARGIN, RouteProfiles
+from hmarl_cbf.envs.metadrive.route import CHANGE_ROOM, STOP_MARGIN, RouteProfiles
 from hmarl_cbf.envs.metadrive.worker import (
     DONE_FLAGS,
     OUT_OF_ROAD_CAUSES,
@@ -118,17 +118,24 @@ def test_the_merging_acceleration_lane_ends_and_a_vehicle_stops_before_its_end(m
     S, V, own, end_at = routes.profile(acc, route)
     assert end_at == pytest.approx(acc.length) and V[-1] == 0.0 and S[-1] == pytest.approx(acc.length - STOP_MARGIN)
     assert math.isinf(routes.profile(main, route)[3])  # the main lane goes on
-    p = np.array([0.0, acc.length - 20.0, acc.length - STOP_MARGIN])
-    v_lim, slope, lane_end, escape = routes.limits([acc] * 3, [route] * 3, p)
+    p = np.array([0.0, acc.length - 30.0, acc.length - STOP_MARGIN])
+    v_keep, slope_keep, lane_end, escape, v_lim, slope = routes.limits([acc] * 3, [route] * 3, p)
     assert (escape == -1).all()  # out of it to the left, into the lane that goes on
-    # braking at 3 m/s² from v_lim stops exactly STOP_MARGIN before the lane's end
+    # changing lanes: braking at 3 m/s² from v_lim stops exactly STOP_MARGIN before the lane's end
     assert v_lim == pytest.approx(np.sqrt(2 * 3.0 * (acc.length - STOP_MARGIN - p)))
+    # keeping the lane: it stops CHANGE_ROOM earlier, with room left to change lanes from there
+    early = acc.length - STOP_MARGIN - CHANGE_ROOM - p
+    assert v_keep == pytest.approx(np.sqrt(2 * 3.0 * np.maximum(early, 0.0)))
+    assert slope_keep[:2] == pytest.approx(-3.0 / v_keep[:2]) and slope_keep[2] == 0.0
     # the envelope's slope dv/dp = −a / v on it (finite differences), flat once at the stop
     h = 1e-4
-    ahead, _, _, _ = routes.limits([acc] * 2, [route] * 2, p[:2] + h)
+    ahead = routes.limits([acc] * 2, [route] * 2, p[:2] + h)[4]
     assert slope[:2] == pytest.approx((ahead - v_lim[:2]) / h, rel=1e-3)
     assert slope[:2] == pytest.approx(-3.0 / v_lim[:2]) and slope[2] == 0.0
     assert lane_end == pytest.approx(acc.length - p)
+    # the main lane goes on: both limits are the same there
+    keep, _, _, _, change, _ = routes.limits([main], [route], np.array([10.0]))
+    assert keep == pytest.approx(change)
 
 
 def test_the_intersection_speed_limit_is_the_curve_speed_within_braking_distance(maps):
@@ -140,12 +147,12 @@ def test_the_intersection_speed_limit_is_the_curve_speed_within_braking_distance
     assert routes._continuation(entry, (">>>", "1X0_0_")) is turn
     radius = turn.radius
     for p in (0.0, entry.length - 30.0, entry.length):
-        v_lim, slope, lane_end, _ = routes.limits([entry], [route], np.array([p]))
+        v_lim, slope, lane_end, *_ = routes.limits([entry], [route], np.array([p]))
         ahead = entry.length - p  # the arc begins where the entry lane ends
         assert v_lim[0] == pytest.approx(math.sqrt(2.5 * radius + 2 * 3.0 * ahead))
         assert math.isinf(lane_end[0])
         assert slope[0] == (pytest.approx(-3.0 / v_lim[0]) if ahead > 0 else 0.0)  # on the envelope, or at its point
-    inside, slope, _, _ = routes.limits([turn], [route], np.array([3.0]))
+    inside, slope, *_ = routes.limits([turn], [route], np.array([3.0]))
     assert slope[0] == 0.0
     assert inside[0] == pytest.approx(math.sqrt(2.5 * radius))  # on the arc: its own curve speed
     # lateral acceleration v²/R at the limit is the configured 2.5 m/s²

@@ -33,9 +33,14 @@ Two vehicles whose paths reach the two sides of one zone are in conflict; one of
 - keys follow the queues: a vehicle's key is raised to just above that of the vehicle ahead
   of it on its own path (it cannot pass it), so no vehicle waits for one stuck behind it.
 
-A vehicle committed to one of its zones is committed to all of them (it never stops inside
-a junction to give way). A yielding vehicle gets a *stop line*: its centre :data:`STOP_MARGIN`
-short of the ``enter`` of its first zone ahead, whichever zone it yields at. The worker turns
+The vehicles are decided in key order, and a vehicle gives way only to one that goes: one
+that itself waits makes nobody wait (a waiting chain would let a junction pass its vehicles
+one at a time), and neither does one held in a queue behind a vehicle that waits or stands
+without a key (at the end of its lane, for a lane change: the vehicle giving way to its
+queue could be the one it waits to merge beside). A vehicle committed to one of its zones
+is committed to all of them (it never stops inside a junction to give way). A yielding
+vehicle gets a *stop line*: its centre :data:`STOP_MARGIN` short of the ``enter`` of its
+first zone ahead, whichever zone it yields at. The worker turns
 the stop line into the route's speed limit (the braking envelope ``sqrt(2 a s)``), so the
 speed-limit CBF holds it there, and the vehicle it gives way to leaves it out of its vehicle
 barrier while it is off its path (:func:`~.frenet.object_features`).
@@ -68,6 +73,8 @@ KEY_DISTANCE = 25.0
 STOP_BRAKE = 3.0
 #: The hardest braking a vehicle that must yield is counted on for (MetaDrive's brake: 6 m/s², less a margin) [m/s²].
 COMMIT_BRAKE = 5.0
+#: A vehicle slower than this without a key (stopped before a lane end, a lane change) holds its queue [m/s].
+HELD_SPEED = 0.5
 #: The speed floor of the time to a zone in the priority key [m/s].
 ETA_SPEED = 2.0
 
@@ -181,32 +188,45 @@ class ConflictZones:
             if math.isfinite(near[i]) and ids[i] in self.keys:
                 key[i] = self.keys[ids[i]]
         self.keys = {ids[i]: key[i] for i in range(n) if math.isfinite(key[i])}
-        key = self._queued(key, paths, p)
+        key, leader = self._queued(key, paths, p)
         # committed (its front in a zone, or unable to stop short of it) to its nearest zone is
         # committed to all of them: a vehicle never stops inside the junction
         commit = v * np.maximum(v, 0.0) >= 2.0 * COMMIT_BRAKE * (first - 0.5 * body_length)
-        self.yields = {}  # vehicle id -> (its lane, the other lane, the vehicle it gives way to)
+        conflicts: dict[int, list] = {}  # i -> [(j, i's lane, j's lane, main_i, main_j)]
         for (lane, other), mine in seen.items():
             theirs = seen.get((other, lane), ())
             for i, main_i in mine:
-                if commit[i] or not math.isfinite(key[i]):
-                    continue
-                for j, main_j in theirs:  # committed, then the main road, then the keys
-                    first_j = (main_j, -key[j], -j) > (main_i, -key[i], -i)
-                    if i != j and math.isfinite(key[j]) and (commit[j] or first_j):
-                        stop[i] = first[i] - STOP_MARGIN  # it yields: before its first zone
-                        self.yields[ids[i]] = (lane, other, ids[j])
-                        break
+                for j, main_j in theirs:
+                    if i != j and math.isfinite(key[j]):
+                        conflicts.setdefault(i, []).append((j, lane, other, main_i, main_j))
+        # decided in key order: a vehicle goes unless a conflicting one that goes before it
+        # (committed, then the main road, then the keys) goes too; one that itself waits makes
+        # nobody wait (with every vehicle waiting for every lower key, a junction passed its
+        # vehicles one at a time)
+        self.yields = {}  # vehicle id -> (its lane, the other lane, the vehicle it gives way to)
+        waiting: set[int] = set()
+        for i in sorted((i for i in range(n) if not commit[i] and math.isfinite(key[i])), key=lambda i: (key[i], i)):
+            ahead = leader[i]
+            if ahead >= 0 and (ahead in waiting or (v[ahead] < HELD_SPEED and not math.isfinite(key[ahead]))):
+                waiting.add(i)  # held behind a vehicle that waits (or stands for its own reasons)
+            for j, lane, other, main_i, main_j in conflicts.get(i, ()):
+                first_j = commit[j] or (main_j, -key[j], -j) > (main_i, -key[i], -i)
+                if first_j and j not in waiting:  # j goes, or is not decided yet and goes before i
+                    stop[i] = first[i] - STOP_MARGIN  # it yields: before its first zone
+                    self.yields[ids[i]] = (lane, other, ids[j])
+                    waiting.add(i)
+                    break
         return stop, key
 
     @staticmethod
-    def _queued(key: np.ndarray, paths: list[list[tuple[Any, float]]], p: np.ndarray) -> np.ndarray:
+    def _queued(key: np.ndarray, paths: list[list[tuple[Any, float]]],
+                p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Keys that respect the queues: a vehicle never goes before the vehicle ahead of it on
         its own path (its *leader*, within :data:`HORIZON`), which it cannot pass; its key is
         raised to just above its leader's (``max(k_j, k_leader + ε)``, down each queue). With
         the raw keys a vehicle that took its key early, queued behind one that took it late,
         could make its leader yield to it: the leader waits at its stop line, the follower
-        behind the leader, for good."""
+        behind the leader, for good. Returns the keys and each vehicle's leader (``−1``: none)."""
         n = len(key)
         on_lane: dict[tuple, list[int]] = {}
         for i in range(n):
@@ -224,7 +244,7 @@ class ConflictZones:
                 if ahead:
                     leader[j] = min(ahead)[1]
                     break
-        out = key.copy()
+        out = key.copy()  # (leaders decided first: keys rise down each queue)
         done = np.zeros(n, dtype=bool)
         for j in range(n):
             chain, i = [], j
@@ -237,7 +257,7 @@ class ConflictZones:
                     out[i] = max(out[i], above + 1e-3)
                 above = out[i] if math.isfinite(out[i]) else above
                 done[i] = True
-        return out
+        return out, leader
 
     def _entries(self, path: list[tuple[Any, float]]):
         """The zones along ``path`` (cached per path object until :meth:`reset`): lane and other

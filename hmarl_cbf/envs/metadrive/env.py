@@ -423,17 +423,24 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
             return y
 
         others = {"vehicles": with_radius(a["others"]), "obstacles": with_radius(a["obstacles"])}
-        limit = a["speed_limit"][..., None]
+        if targets and "drive" in targets:
+            drive = targets["drive"].detach().cpu().numpy()
+            # changing lanes towards the side an ending lane escapes to: it may drive on to the lane's end
+            shift = np.where(drive[..., 1] < 0, 0.0, drive[..., 1] - _DERIVED["lane_index"](a))
+            changing = (a["lane_escape"] != 0) & (np.sign(shift) == a["lane_escape"])
+        else:
+            drive, changing = None, np.zeros_like(alive)
+        limit = np.where(changing, a["change_limit"], a["speed_limit"])[..., None]
+        limit_slope = np.where(changing, a["change_limit_slope"], a["speed_limit_slope"])[..., None]
         limited = np.isfinite(limit) & alive[..., None]
         # the limit, its slope along the lane and where it was taken (see safety.speed_limit)
-        limit_ctx = np.where(limited, np.concatenate([limit, a["speed_limit_slope"][..., None],
-                                                      a["x"][..., :1]], -1), 0.0).astype(float_type)
+        limit_ctx = np.where(limited, np.concatenate([limit, limit_slope, a["x"][..., :1]], -1),
+                             0.0).astype(float_type)
         masks = {"vehicles": a["others_mask"] & ~beside & alive[..., None],
                  "obstacles": a["obstacles_mask"] & alive[..., None],
                  "road": np.ascontiguousarray(bounded[..., ::-1]),  # corridor rows are (upper, lower)
                  "speed_limit": limited}
-        if targets and "drive" in targets:
-            drive = targets["drive"].detach().cpu().numpy()
+        if drive is not None:
             clf_targets = {"speed": drive[..., :1], "heading": self._lateral_offset(drive[..., 1])[..., None]}
         else:
             clf_targets = {"speed": speed[..., None], "heading": np.zeros_like(speed)[..., None]}

@@ -33,6 +33,10 @@ import numpy as np
 CONTINUATION_GAP = 1.5
 #: Where a vehicle must have stopped before the end of an ending lane (its centre) [m].
 STOP_MARGIN = 3.0
+#: A vehicle that keeps an ending lane with a lane beside it that goes on stops this much earlier [m],
+#: so that it still has room to change lanes from there (at the heading CLF's 0.15 rad, a 3.5 m lane
+#: change takes about 23 m): only while it changes lanes towards that side may it drive on to the end.
+CHANGE_ROOM = 20.0
 #: How far ahead the profile reaches past the current lane's start [m].
 LOOKAHEAD = 120.0
 #: The tightest lane a vehicle can follow [m]: at full steering MetaDrive's vehicle turns its centre on a
@@ -212,11 +216,14 @@ class RouteProfiles:
         return self._escape[key]
 
     def limits(self, lanes: list, routes: list[tuple[str, ...]], p: np.ndarray) -> tuple[np.ndarray, ...]:
-        """``(v_lim [n], slope [n], lane_end [n], escape [n])`` of ``n`` vehicles at arc lengths
-        ``p [n]`` on ``lanes``: the speed limit of the module docstring [m/s] and its slope
-        ``dv_lim/dp`` there [1/s] (``−a_brake / v_lim`` on a braking envelope, else 0), the
-        distance to the end of the path ahead [m] (``inf`` for both where there is none) and
-        :meth:`escape`."""
+        """``(v_lim, slope, lane_end, escape, v_change, slope_change)``, each ``[n]``, of ``n``
+        vehicles at arc lengths ``p [n]`` on ``lanes``: the speed limit of the module docstring
+        [m/s] and its slope ``dv_lim/dp`` there [1/s] (``−a_brake / v_lim`` on a braking
+        envelope, else 0), the distance to the end of the path ahead [m] (``inf`` for both where
+        there is none), :meth:`escape`, and the limit of a vehicle changing lanes towards the
+        escape side. Where an ending lane has an escape, a vehicle that keeps its lane stops
+        :data:`CHANGE_ROOM` before the ending lane's stop point (``v_lim``); one that changes
+        lanes may drive on to it (``v_change``: the two are the same elsewhere)."""
         n = len(lanes)
         v_lim, slope, lane_end, side = np.full(n, math.inf), np.zeros(n), np.full(n, math.inf), np.zeros(n)
         for i, (lane, route) in enumerate(zip(lanes, routes, strict=True)):
@@ -231,4 +238,8 @@ class RouteProfiles:
             lane_end[i] = end_at - p[i]
             if math.isfinite(end_at):
                 side[i] = self.escape(lane, route)
-        return v_lim, slope, lane_end, side
+        v_change, slope_change = v_lim.copy(), slope.copy()
+        early, rate = braking_envelope(0.0, lane_end - STOP_MARGIN - CHANGE_ROOM, self.brake)
+        keep = (side != 0) & (early < v_lim)
+        v_lim, slope = np.where(keep, early, v_lim), np.where(keep, rate, slope)
+        return v_lim, slope, lane_end, side, v_change, slope_change

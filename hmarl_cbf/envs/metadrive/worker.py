@@ -43,6 +43,8 @@ Per step it returns (``N`` slots, ``K`` neighbours, ``O`` obstacles):
   ``lane_escape [N]``: the route's speed limit (with the stop line of the right of way) and its
   slope along the lane, the distance to the end of the path ahead (``inf``: none) and the side
   to change lanes to out of it (``-1`` left, ``+1`` right), see :mod:`.route`;
+  ``change_limit [N]``, ``change_limit_slope [N]``: the limit of a vehicle changing lanes
+  towards that side (it may drive on to the lane's end; the others stop earlier);
 - ``stop_line [N]`` [m]: the distance to the stop line of a vehicle that gives way at a
   conflict zone (``inf``: none), see :mod:`.conflicts`;
 - ``reward``, ``done`` (the slot's vehicle terminated on this step), ``position``,
@@ -396,6 +398,7 @@ class SlotWorker:
             "clearance_vehicles": np.full(N, np.inf), "clearance_road": np.full(N, np.inf),
             "clearance_obstacles": np.full(N, np.inf), "odometer": self.odometer.copy(),
             "speed_limit": np.full(N, np.inf), "lane_end": np.full(N, np.inf), "lane_escape": np.zeros(N),
+            "change_limit": np.full(N, np.inf), "change_limit_slope": np.zeros(N),
             "speed_limit_slope": np.zeros(N), "heading_offset": np.zeros(N), "stop_line": np.full(N, np.inf),
         }
         agents = self.env.agents
@@ -433,7 +436,8 @@ class SlotWorker:
         self.speed = out["speed"].copy()
         x = out["x"][idx]
         routes = [self.route_of.get(aid, ()) for _, aid, _ in slots]
-        limit, slope, out["lane_end"][idx], out["lane_escape"][idx] = self.routes.limits(lanes_now, routes, x[:, 0])
+        limit, slope, out["lane_end"][idx], out["lane_escape"][idx], change, change_slope = self.routes.limits(
+            lanes_now, routes, x[:, 0])
         paths = [self.routes.path(lane, route) for lane, route in zip(lanes_now, routes, strict=True)]
         # right of way: the keys order the vehicle barriers' right of way too (lower goes first;
         # a vehicle that sees no zone: 10⁶ plus the distance to its lane's end)
@@ -451,7 +455,10 @@ class SlotWorker:
             v_stop, rate = braking_envelope(0.0, stop, STOP_BRAKE)
             stopping = v_stop < limit
             limit, slope = np.where(stopping, v_stop, limit), np.where(stopping, rate, slope)
+            stopping = v_stop < change
+            change, change_slope = np.where(stopping, v_stop, change), np.where(stopping, rate, change_slope)
         out["speed_limit"][idx], out["speed_limit_slope"][idx] = limit, slope
+        out["change_limit"][idx], out["change_limit_slope"][idx] = change, change_slope
         priority = np.where(np.isfinite(keys), keys, 1e6 + self.lane_left[idx])
         # road margin of the body: lateral half-extent of the rotated rectangle
         half = 0.5 * (VEHICLE_WIDTH * np.abs(np.cos(x[:, 2])) + VEHICLE_LENGTH * np.abs(np.sin(x[:, 2])))
