@@ -64,8 +64,9 @@ class RuleBasedDrivingPolicy(UniformSkillPolicy):
       crosses the ego's path inside a junction is closer than ``conflict_gap``;
     - **left / right lane change** out of a lane whose path ends within ``lane_end_distance``
       m (towards the lane beside it that goes on: out of the merging scenario's acceleration
-      lane, out of a lane that leads into a tollgate booth), when that lane is free next
-      to the ego;
+      lane, out of a lane that leads into a tollgate booth, out of the intersection's inner
+      lane before a U-turn), when that lane is free next to the ego, or once the change is
+      under way (half a metre towards it);
     - **accelerate** below the cruise speed ``min(v_cruise, route speed limit)``;
     - **cruise** otherwise.
 
@@ -113,7 +114,10 @@ class RuleBasedDrivingPolicy(UniformSkillPolicy):
         toward = -side[..., None] * dd  # lateral offset towards the escape side (d is left-positive)
         beside = (mask & (np.abs(dp) < y[..., 4] + 3.0) & (toward > 0.5 * width[..., None])
                   & (toward < 1.5 * width[..., None])).any(-1)
-        skill = np.where(ending & ~beside, np.where(side < 0, self.LEFT, self.RIGHT), skill)
+        # a change under way goes on whatever is beside (the barriers keep it apart): stopped
+        # half-way at the lane's end it could never finish
+        under_way = -side * d > 0.5
+        skill = np.where(ending & (~beside | under_way), np.where(side < 0, self.LEFT, self.RIGHT), skill)
         skill = np.where(must_yield, self.YIELD, skill)
         skill = torch.from_numpy(skill).to(available.device)
         ok = available.gather(-1, skill.unsqueeze(-1)).squeeze(-1)

@@ -202,6 +202,34 @@ def test_unknown_policy_and_wrong_suite_fail_with_one_clear_line():
         run_episodes("lidar-target", policy="rules")
 
 
+def test_rules_change_lanes_out_of_an_ending_lane_when_free_or_once_under_way():
+    """Out of a lane that ends, towards its escape side: not while a vehicle is beside the ego
+    in that lane, unless the change is already under way (it could never finish, stopped
+    half-way at the lane's end); with nothing beside, at once."""
+    from hmarl_cbf.rollout.policies import RuleBasedDrivingPolicy
+
+    env = make_env("metadrive-merging", processes=False, n_agents=4, max_steps=50)
+    try:
+        skills, layer = env.make_skills(), env.make_safety_layer()
+        policy = RuleBasedDrivingPolicy(layer.spec.default(env.dtype), torch.Generator().manual_seed(0))
+        policy.bind(env)
+        a = env._np
+        s = int(np.nonzero(a["alive"][0])[0][0])
+        a["lane_end"][0, s], a["lane_escape"][0, s] = 30.0, -1.0
+        a["others_mask"][0, s] = False
+        a["others"][0, s, 0] = a["x"][0, s, 0] + 1.0, a["x"][0, s, 1] + 3.5, 8.0, 0.0, 4.5, 1.9  # beside, left
+        available = torch.ones(1, env.n_agents, 5, dtype=torch.bool)
+        picks = {}
+        for beside, d in ((False, 0.0), (True, 0.0), (True, 0.8)):
+            a["others_mask"][0, s, 0] = beside
+            a["x"][0, s, 1] = d
+            a["others"][0, s, 0, 1] = 3.5
+            picks[(beside, d)] = int(policy.select_skills(env.observation(), available)[0, s])
+        assert picks == {(False, 0.0): policy.LEFT, (True, 0.0): policy.ACCELERATE, (True, 0.8): policy.LEFT}
+    finally:
+        env.close()
+
+
 @pytest.mark.parametrize("policy", ["rules", "metadrive-idm"])
 def test_rules_and_idm_policies_drive_whole_episodes_with_outcomes(policy, tmp_path):
     from hmarl_cbf.cli import main
