@@ -210,7 +210,7 @@ def test_rules_change_lanes_out_of_an_ending_lane_when_free_or_once_under_way():
 
     env = make_env("metadrive-merging", processes=False, n_agents=4, max_steps=50)
     try:
-        skills, layer = env.make_skills(), env.make_safety_layer()
+        layer = env.make_safety_layer()
         policy = RuleBasedDrivingPolicy(layer.spec.default(env.dtype), torch.Generator().manual_seed(0))
         policy.bind(env)
         a = env._np
