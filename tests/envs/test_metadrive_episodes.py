@@ -202,6 +202,31 @@ def test_unknown_policy_and_wrong_suite_fail_with_one_clear_line():
         run_episodes("lidar-target", policy="rules")
 
 
+def test_the_lane_a_vehicle_drives_by_past_its_lanes_end_and_inside_a_junction():
+    """Past the end of a roundabout's right-hand entry curve, where MetaDrive still reports the
+    curve, the vehicle drives by the ring lane its route goes on to; inside a junction it keeps
+    the lane it entered by when MetaDrive reports the overlapping lane beside it."""
+    w = SlotWorker("roundabout", 2)
+    try:
+        w.reset(0)
+        net = w.env.current_map.road_network
+        w.routes = RouteProfiles(net, lateral_accel=2.5, brake=3.0)
+        entry, ring = net.graph[">>>"]["1O0_0_"][1], net.graph["1O0_0_"]["1O0_1_"][1]
+        route = (">", ">>", ">>>", "1O0_0_", "1O0_1_")
+        w.lane_of[0] = None
+        inside = np.asarray(entry.position(entry.length - 2.0, 0.0))
+        assert w._driven_lane(0, entry, inside, route) is entry
+        past = np.asarray(ring.position(1.5, 0.0))
+        assert entry.local_coordinates(past)[0] > entry.length
+        assert w._driven_lane(0, entry, past, route) is ring
+        # in the junction: the entry's other lane (no lines of its own) reported, the held one kept
+        w.lane_of[0] = entry
+        other = net.graph[">>>"]["1O0_0_"][0]
+        assert w._driven_lane(0, other, inside, route) is entry
+    finally:
+        w.close()
+
+
 def test_rules_change_lanes_out_of_an_ending_lane_when_free_or_once_under_way():
     """Out of a lane that ends, towards its escape side: not while a vehicle is beside the ego
     in that lane, unless the change is already under way (it could never finish, stopped

@@ -367,16 +367,26 @@ class SlotWorker:
         head = np.array([v.heading_theta for v in vehicles], dtype=float)
         return vehicles, pos, vel, head
 
-    def _driven_lane(self, slot: int, lane):
-        """The lane slot ``slot``'s vehicle drives by: MetaDrive's ``vehicle.lane``, except that
-        inside a junction (a road without lines of its own) a vehicle keeps the lane it entered
-        by. There MetaDrive's lanes overlap (the two U-turns, turns fanning out of one lane) and
-        it localises a vehicle off its lane's centre on whichever lane is nearest; the frame,
-        the path and the right of way would jump to a lane the vehicle does not drive."""
+    def _driven_lane(self, slot: int, lane, position: np.ndarray, route: tuple):
+        """The lane slot ``slot``'s vehicle drives by: MetaDrive's ``vehicle.lane``, except
+
+        - inside a junction (a road without lines of its own) a vehicle keeps the lane it
+          entered by. There MetaDrive's lanes overlap (the two U-turns, turns fanning out of one
+          lane) and it localises a vehicle off its lane's centre on whichever lane is nearest;
+          the frame, the path and the right of way would jump to a lane the vehicle does not
+          drive;
+        - past the end of its lane (MetaDrive moves a vehicle on up to metres late) it is on
+          the next lane of its route: the frame of a circular lane goes on round its circle,
+          and a vehicle leaving a right-hand entry curve for a roundabout's ring would steer on
+          to the right, out of the ring."""
         held = self.lane_of[slot]
         if held is not None and held.index != lane.index and held.index[:2] == lane.index[:2] and \
                 not any(marked_line(t) for t in getattr(lane, "line_types", ()) or ("",)):
-            return held
+            lane = held
+        if lane.local_coordinates(position)[0] > lane.length:
+            path = self.routes.path(lane, route)
+            if len(path) > 1:
+                lane = path[1][0]
         self.lane_of[slot] = lane
         return lane
 
@@ -414,7 +424,7 @@ class SlotWorker:
         frames = np.zeros((len(slots), 8))
         lanes_now = []
         for r, (s, aid, veh) in enumerate(slots):
-            lane = self._driven_lane(s, veh.lane)
+            lane = self._driven_lane(s, veh.lane, ego[r], self.route_of.get(aid, ()))
             start, end = lane.index[:2]
             lanes = net.graph[start][end] if start in net.graph and end in net.graph[start] else [lane]
             lanes_now.append(lane)
