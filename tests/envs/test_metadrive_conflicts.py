@@ -12,6 +12,7 @@ from hmarl_cbf.envs.metadrive.conflicts import (
     KEY_DISTANCE,
     SAME_PLACE,
     STOP_MARGIN,
+    STUCK_STEPS,
     ConflictZones,
 )
 from hmarl_cbf.envs.metadrive.route import RouteProfiles
@@ -182,6 +183,25 @@ def test_nobody_waits_for_a_vehicle_held_behind_one_that_stands_without_a_key(in
         stop, key = zones.stop_lines(["f", "b", "h"], paths, p, np.array([0.0, 0.0, h_speed]), 0, VEHICLE_LENGTH)
         assert math.isinf(key[2]) and key[0] < key[1]
         assert ("b" in zones.yields) == f_first and math.isinf(stop[1]) != f_first
+
+
+def test_nobody_waits_for_a_vehicle_that_has_stood_for_long(intersection):
+    """b has the first key but stands (held by whatever: a queue across lanes, a neighbour's
+    barrier): a gives way to it at first, and no longer once b has stood STUCK_STEPS steps;
+    as soon as b moves again, a gives way again."""
+    net, _, zones = intersection
+    la, lb, _, _ = _crossing_pair(net, zones)
+    first_a, first_b = (min(e for _, e, _ in zones.zones[lane.index]) for lane in (la, lb))
+    zones.reset()
+    zones.keys = {"b": 0.0, "a": 1.0}
+    paths, p = [[(la, 0.0)], [(lb, 0.0)]], np.array([first_a - 6.0, first_b - 6.0])
+    yields = []
+    for step in range(STUCK_STEPS + 1):
+        stop, _ = zones.stop_lines(["a", "b"], paths, p, np.zeros(2), step, VEHICLE_LENGTH)
+        yields.append(math.isfinite(stop[0]))
+    assert all(yields[:STUCK_STEPS - 1]) and not yields[-1]
+    stop, _ = zones.stop_lines(["a", "b"], paths, p, np.array([0.0, 2.0]), STUCK_STEPS + 1, VEHICLE_LENGTH)
+    assert math.isfinite(stop[0])
 
 
 def test_on_a_roundabout_the_ring_goes_first_whatever_the_keys():

@@ -37,11 +37,13 @@ The vehicles are decided in key order, and a vehicle gives way only to one that 
 that itself waits makes nobody wait (a waiting chain would let a junction pass its vehicles
 one at a time), and neither does one held in a queue behind a vehicle that waits or stands
 without a key (at the end of its lane, for a lane change: the vehicle giving way to its
-queue could be the one it waits to merge beside). A vehicle committed to one of its zones
-is committed to all of them (it never stops inside a junction to give way). A yielding
-vehicle gets a *stop line*: its centre :data:`STOP_MARGIN` short of the ``enter`` of its
-first zone ahead, whichever zone it yields at. The worker turns
-the stop line into the route's speed limit (the braking envelope ``sqrt(2 a s)``), so the
+queue could be the one it waits to merge beside), nor one that has stood for
+:data:`STUCK_STEPS` (whatever holds it: a queue across lanes, a neighbour's barrier, it is
+not going; once the other is committed, it gives way in turn). A vehicle committed to one
+of its zones is committed to all of them (it never stops inside a junction to give way). A
+yielding vehicle gets a *stop line*: its centre :data:`STOP_MARGIN` short of the ``enter``
+of its first zone ahead, whichever zone it yields at. The worker turns the stop line into
+the route's speed limit (the braking envelope ``sqrt(2 a s)``), so the
 speed-limit CBF holds it there, and the vehicle it gives way to leaves it out of its vehicle
 barrier while it is off its path (:func:`~.frenet.object_features`).
 """
@@ -75,6 +77,9 @@ STOP_BRAKE = 3.0
 COMMIT_BRAKE = 5.0
 #: A vehicle slower than this without a key (stopped before a lane end, a lane change) holds its queue [m/s].
 HELD_SPEED = 0.5
+#: A vehicle that has stood (below HELD_SPEED) this many steps makes nobody wait: whatever holds it
+#: (a queue across lanes, a neighbour's barrier), it is not going [env steps].
+STUCK_STEPS = 30
 #: The speed floor of the time to a zone in the priority key [m/s].
 ETA_SPEED = 2.0
 
@@ -139,6 +144,7 @@ class ConflictZones:
         self.main = {lane.index: all(marked_line(t) for t in getattr(lane, "line_types", ()) or ("",))
                      for lane in lanes}
         self.keys: dict[str, float] = {}  # vehicle id -> priority key
+        self.standing: dict[str, int] = {}  # vehicle id -> consecutive steps below HELD_SPEED
         self.yields: dict[str, tuple] = {}
         self._paths: dict[int, tuple] = {}  # id(path) -> (path, its zone entries)
 
@@ -147,7 +153,7 @@ class ConflictZones:
         return float(np.hypot(*(p - q))) < SAME_PLACE
 
     def reset(self) -> None:
-        self.keys, self.yields, self._paths = {}, {}, {}
+        self.keys, self.yields, self._paths, self.standing = {}, {}, {}, {}
 
     def stop_lines(self, ids: list[str], paths: list[list[tuple[Any, float]]], p: np.ndarray, v: np.ndarray,
                    step: int, body_length: float) -> tuple[np.ndarray, np.ndarray]:
@@ -189,6 +195,8 @@ class ConflictZones:
                 key[i] = self.keys[ids[i]]
         self.keys = {ids[i]: key[i] for i in range(n) if math.isfinite(key[i])}
         key, leader = self._queued(key, paths, p)
+        self.standing = {ids[i]: self.standing.get(ids[i], 0) + 1 if v[i] < HELD_SPEED else 0 for i in range(n)}
+        stuck = {i for i in range(n) if self.standing[ids[i]] >= STUCK_STEPS}
         # committed (its front in a zone, or unable to stop short of it) to its nearest zone is
         # committed to all of them: a vehicle never stops inside the junction
         commit = v * np.maximum(v, 0.0) >= 2.0 * COMMIT_BRAKE * (first - 0.5 * body_length)
@@ -211,7 +219,7 @@ class ConflictZones:
                 waiting.add(i)  # held behind a vehicle that waits (or stands for its own reasons)
             for j, lane, other, main_i, main_j in conflicts.get(i, ()):
                 first_j = commit[j] or (main_j, -key[j], -j) > (main_i, -key[i], -i)
-                if first_j and j not in waiting:  # j goes, or is not decided yet and goes before i
+                if first_j and j not in waiting and j not in stuck:  # j goes, or is undecided and goes first
                     stop[i] = first[i] - STOP_MARGIN  # it yields: before its first zone
                     self.yields[ids[i]] = (lane, other, ids[j])
                     waiting.add(i)
