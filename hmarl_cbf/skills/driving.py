@@ -20,7 +20,8 @@ the speed and ``ℓ₀`` the lane at initiation:
   ends when the vehicle is in the target lane within ``lane_tolerance`` of its centre, or
   when it leaves the marked road (its lane indices mean nothing on the next one); only
   available when that lane exists, no continuous line lies between (``env.lane_change_room``),
-  and not inside junctions (the mask).
+  and not inside junctions (the mask), except towards the side a lane that ends escapes to
+  (``env.lane_escape``: the tollgate's unmarked lanes into a closed booth).
 
 No skill keeps a vehicle at rest: whether it waits (behind a vehicle, before a curve or the
 end of its lane) is the barriers' decision, which the QP takes every step. Every skill also
@@ -83,7 +84,8 @@ def driving_skills(config: DrivingSkillConfig | None = None) -> SkillSet:
 
     def lane_reached(env, tgt):
         in_lane = env.lane_index().to(env.dtype) == tgt[..., 1]
-        return (in_lane & (env.states[..., 1].abs() <= c.lane_tolerance)) | ~env.on_marked_road()
+        off_road = ~env.on_marked_road() & (env.lane_escape() == 0)  # a junction, not a lane that ends
+        return (in_lane & (env.states[..., 1].abs() <= c.lane_tolerance)) | off_road
 
     always = lambda env: env.alive  # noqa: E731
     skills = [
@@ -92,9 +94,9 @@ def driving_skills(config: DrivingSkillConfig | None = None) -> SkillSet:
               lambda env, t: env.speed() >= t[..., 0] - c.tolerance),
         Skill("yield", lambda env: env.alive & (env.speed() > c.tolerance), slower,
               lambda env, t: env.speed() <= t[..., 0] + c.tolerance),
-        Skill("left_lane_change", lambda env: env.on_marked_road() & (env.lane_index() > 0)
+        Skill("left_lane_change", lambda env: (env.on_marked_road() | (env.lane_escape() < 0)) & (env.lane_index() > 0)
               & env.lane_change_room()[..., 0], left, lane_reached),
-        Skill("right_lane_change", lambda env: env.on_marked_road() & (env.lane_index() < env.lane_count() - 1)
-              & env.lane_change_room()[..., 1], right, lane_reached),
+        Skill("right_lane_change", lambda env: (env.on_marked_road() | (env.lane_escape() > 0))
+              & (env.lane_index() < env.lane_count() - 1) & env.lane_change_room()[..., 1], right, lane_reached),
     ]
     return SkillSet(skills, "drive", c.t_max)

@@ -272,9 +272,16 @@ def test_lane_keeping_skills_follow_the_lane_they_are_in_and_lane_changes_one_la
         width = env._np["lane"][..., 2]
         assert np.allclose(env.lateral_target(skills.target[..., 1])[on].numpy(), width[on.numpy()])
         left = skills.skills[names.index("left_lane_change")]
-        env._np["marked"][...] = False  # as in a junction: no lane change goes on
+        env._np["marked"][...] = False  # as in a junction: no lane change goes on, or starts
         env._t.clear()
         assert left.reached(env, skills.target)[env.alive].all()
+        assert not skills.availability(env)[..., names.index("left_lane_change")].any()
+        # ... except out of an unmarked lane that ends, towards its escape side (a tollgate's booth lanes)
+        env._np["lane_escape"][...] = -1.0
+        env._t.clear()
+        assert not left.reached(env, skills.target)[on].any()
+        assert torch.equal(skills.availability(env)[..., names.index("left_lane_change")], avail)
+        assert not skills.availability(env)[..., names.index("right_lane_change")].any()
     finally:
         env.close()
 

@@ -309,6 +309,11 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         """``[B, N]`` bool: both sides of the current road are marked (not inside a junction)."""
         return self._t["on_marked_road"]
 
+    def lane_escape(self) -> torch.Tensor:
+        """``[B, N]`` where to change lanes out of a lane whose path ends: ``−1`` left, ``+1``
+        right, ``0`` nowhere (the path goes on), see :meth:`~.route.RouteProfiles.escape`."""
+        return self._t["lane_escape"]
+
     def lane_change_room(self) -> torch.Tensor:
         """``[B, N, 2]`` bool: the drivable road goes on for a whole lane to the (left, right) of
         the current lane (no continuous line or road edge on that side)."""
