@@ -226,18 +226,22 @@ class RouteProfiles:
         lanes may drive on to it (``v_change``: the two are the same elsewhere)."""
         n = len(lanes)
         v_lim, slope, lane_end, side = np.full(n, math.inf), np.zeros(n), np.full(n, math.inf), np.zeros(n)
+        profiles = [self.profile(lane, route) for lane, route in zip(lanes, routes, strict=True)]
         for i, (lane, route) in enumerate(zip(lanes, routes, strict=True)):
-            S, V, own, end_at = self.profile(lane, route)
-            lim = own
-            if len(S):
-                envelope, rate = braking_envelope(V, S - p[i], self.brake)
-                m = int(np.argmin(envelope))
-                if envelope[m] < lim:
-                    lim, slope[i] = float(envelope[m]), float(rate[m])
-            v_lim[i] = lim
+            _, _, v_lim[i], end_at = profiles[i]
             lane_end[i] = end_at - p[i]
             if math.isfinite(end_at):
                 side[i] = self.escape(lane, route)
+        counts = np.array([len(S) for S, _, _, _ in profiles], dtype=np.int64)
+        if counts.sum():  # every vehicle's envelope in one pass; its lowest point is its limit
+            owner = np.repeat(np.arange(n), counts)
+            envelope, rate = braking_envelope(np.concatenate([V for _, V, _, _ in profiles]),
+                                              np.concatenate([S for S, _, _, _ in profiles]) - p[owner], self.brake)
+            order = np.lexsort((envelope, owner))  # by vehicle, lowest first
+            first = order[np.concatenate([[0], np.cumsum(counts[counts > 0])[:-1]])]
+            who = owner[first]
+            lower = envelope[first] < v_lim[who]
+            v_lim[who[lower]], slope[who[lower]] = envelope[first][lower], rate[first][lower]
         v_change, slope_change = v_lim.copy(), slope.copy()
         early, rate = braking_envelope(0.0, lane_end - STOP_MARGIN - CHANGE_ROOM, self.brake)
         keep = (side != 0) & (early < v_lim)
