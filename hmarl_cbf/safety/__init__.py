@@ -12,6 +12,7 @@ from .barriers import (
     frenet_path_corridor,
     halfspace,
     speed_limit,
+    superellipse_axes,
 )
 from .class_k import CLASS_K, get_class_k
 from .clf import CLF, lateral_heading_tracking, state_tracking, velocity_vector_tracking_bicycle
@@ -26,5 +27,5 @@ __all__ = [
     "agent_distance", "bicycle_agent_distance", "circle_obstacle", "corridor", "frenet_agent_distance",
     "frenet_ellipse_distance", "frenet_heading_limit", "frenet_path_corridor", "get_class_k", "halfspace",
     "lateral_heading_tracking",
-    "nearest_neighbors", "speed_limit", "state_tracking", "velocity_vector_tracking_bicycle",
+    "nearest_neighbors", "speed_limit", "state_tracking", "superellipse_axes", "velocity_vector_tracking_bicycle",
 ]

@@ -379,6 +379,14 @@ def _is_frenet(dyn) -> bool:
     return isinstance(dyn, FrenetBicycle)
 
 
+def superellipse_axes(along, across, longitudinal_margin: float, lateral_margin: float, power: int):
+    """Half axes ``(A, C)`` of :func:`frenet_ellipse_distance`'s safe set for summed half extents
+    ``along, across`` [m] (tensors or arrays): ``A = 2^{1/q} along + m_p``, ``C = 2^{1/q} across +
+    m_d``, so that the curve passes outside the rectangle's corners."""
+    corner = 2.0 ** (1.0 / power)
+    return corner * along + longitudinal_margin, corner * across + lateral_margin
+
+
 def frenet_ellipse_distance(name: str, longitudinal_margin: float = 1.0, lateral_margin: float = 0.3,
                             power: int = 4, **kw) -> Barrier:
     """Paper eq. ``road_boundary``'s inter-agent constraint with a super-elliptic safe set:
@@ -405,10 +413,10 @@ def frenet_ellipse_distance(name: str, longitudinal_margin: float = 1.0, lateral
     """
     if power < 2 or power % 2:
         raise ValueError(f"barrier {name!r}: power must be an even integer >= 2, got {power}")
-    q, corner = power, 2.0 ** (1.0 / power)
+    q = power
 
     def axes(y):
-        return corner * y[..., 4] + longitudinal_margin, corner * y[..., 5] + lateral_margin
+        return superellipse_axes(y[..., 4], y[..., 5], longitudinal_margin, lateral_margin, power)
 
     def fn(x, y, shape):
         a, c = axes(y)

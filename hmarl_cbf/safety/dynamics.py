@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from . import compiled as kernels
@@ -177,9 +178,10 @@ class FrenetBicycle(ControlAffineDynamics):
 
     def lane_following_steer(self, x):
         """``[...]`` the steering ``ω = L κ cos ψ / (1 − dκ)`` that keeps ``ψ̇ = 0``: it turns
-        with the lane, at the vehicle's offset from it."""
+        with the lane, at the vehicle's offset from it (``x`` a tensor or a numpy array)."""
         d, psi, kappa = x[..., 1], x[..., 2], x[..., 4]
-        return self.wheelbase * kappa * torch.cos(psi) / (1.0 - d * kappa)
+        cos = torch.cos if isinstance(x, torch.Tensor) else np.cos
+        return self.wheelbase * kappa * cos(psi) / (1.0 - d * kappa)
 
     def fallback_control(self, x):
         """Brake as hard as allowed while following the lane (:meth:`lane_following_steer`), so

@@ -177,18 +177,19 @@ def test_nobody_waits_for_a_vehicle_held_behind_one_that_stands_without_a_key(in
     first_a, first_b = (min(e for _, e, _ in zones.zones[lane.index]) for lane in (la, lb))
     paths = [[(approach, 0.0), (la, approach.length)], [(lb, 0.0)], [(approach, 0.0)]]
     p = np.array([approach.length - 12.0, first_b - 6.0, approach.length - 3.0])
-    for h_speed, f_first in ((0.0, False), (3.0, True)):
+    for h_speed, h_stood, f_first in ((0.0, 5, False), (3.0, 0, True)):
         zones.reset()
         zones.keys = {"f": 0.0, "b": 1.0}
-        stop, key = zones.stop_lines(["f", "b", "h"], paths, p, np.array([0.0, 0.0, h_speed]), 0, VEHICLE_LENGTH)
+        stop, key = zones.stop_lines(["f", "b", "h"], paths, p, np.array([0.0, 0.0, h_speed]), 0, VEHICLE_LENGTH,
+                                     standing=np.array([0, 0, h_stood]))
         assert math.isinf(key[2]) and key[0] < key[1]
         assert ("b" in zones.yields) == f_first and math.isinf(stop[1]) != f_first
 
 
 def test_nobody_waits_for_a_vehicle_that_has_stood_for_long(intersection):
     """b has the first key but stands (held by whatever: a queue across lanes, a neighbour's
-    barrier): a gives way to it at first, and no longer once b has stood STUCK_STEPS steps;
-    as soon as b moves again, a gives way again."""
+    barrier): a gives way to it at first, and no longer once b has stood STUCK_STEPS steps (the
+    worker's count of each vehicle's standing steps); as soon as b moves again, a gives way again."""
     net, _, zones = intersection
     la, lb, _, _ = _crossing_pair(net, zones)
     first_a, first_b = (min(e for _, e, _ in zones.zones[lane.index]) for lane in (la, lb))
@@ -196,11 +197,13 @@ def test_nobody_waits_for_a_vehicle_that_has_stood_for_long(intersection):
     zones.keys = {"b": 0.0, "a": 1.0}
     paths, p = [[(la, 0.0)], [(lb, 0.0)]], np.array([first_a - 6.0, first_b - 6.0])
     yields = []
-    for step in range(STUCK_STEPS + 1):
-        stop, _ = zones.stop_lines(["a", "b"], paths, p, np.zeros(2), step, VEHICLE_LENGTH)
+    for step in range(STUCK_STEPS + 1):  # both stand; the worker counts the steps each has stood
+        stop, _ = zones.stop_lines(["a", "b"], paths, p, np.zeros(2), step, VEHICLE_LENGTH,
+                                   standing=np.array([step, step]))
         yields.append(math.isfinite(stop[0]))
-    assert all(yields[:STUCK_STEPS - 1]) and not yields[-1]
-    stop, _ = zones.stop_lines(["a", "b"], paths, p, np.array([0.0, 2.0]), STUCK_STEPS + 1, VEHICLE_LENGTH)
+    assert all(yields[:STUCK_STEPS]) and not yields[STUCK_STEPS]
+    stop, _ = zones.stop_lines(["a", "b"], paths, p, np.array([0.0, 2.0]), STUCK_STEPS + 1, VEHICLE_LENGTH,
+                               standing=np.array([STUCK_STEPS + 1, 0]))
     assert math.isfinite(stop[0])
 
 

@@ -215,14 +215,15 @@ def test_the_lane_a_vehicle_drives_by_past_its_lanes_end_and_inside_a_junction()
         route = (">", ">>", ">>>", "1O0_0_", "1O0_1_")
         w.lane_of[0] = None
         inside = np.asarray(entry.position(entry.length - 2.0, 0.0))
-        assert w._driven_lane(0, entry, inside, route) is entry
+        assert w._driven_lane(0, entry, inside, route)[0] is entry
         past = np.asarray(ring.position(1.5, 0.0))
         assert entry.local_coordinates(past)[0] > entry.length
-        assert w._driven_lane(0, entry, past, route) is ring
+        lane, (p, _) = w._driven_lane(0, entry, past, route)
+        assert lane is ring and p == pytest.approx(1.5, abs=1e-6)  # in the ring lane's frame
         # in the junction: the entry's other lane (no lines of its own) reported, the held one kept
         w.lane_of[0] = entry
         other = net.graph[">>>"]["1O0_0_"][0]
-        assert w._driven_lane(0, other, inside, route) is entry
+        assert w._driven_lane(0, other, inside, route)[0] is entry
     finally:
         w.close()
 

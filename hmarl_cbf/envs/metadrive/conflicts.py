@@ -75,10 +75,8 @@ KEY_DISTANCE = 25.0
 STOP_BRAKE = 3.0
 #: The hardest braking a vehicle that must yield is counted on for (MetaDrive's brake: 6 m/s², less a margin) [m/s²].
 COMMIT_BRAKE = 5.0
-#: A vehicle slower than this without a key (stopped before a lane end, a lane change) holds its queue [m/s].
-HELD_SPEED = 0.5
-#: A vehicle that has stood (below HELD_SPEED) this many steps makes nobody wait: whatever holds it
-#: (a queue across lanes, a neighbour's barrier), it is not going [env steps].
+#: A vehicle that has stood this many steps makes nobody wait: whatever holds it (a queue across
+#: lanes, a neighbour's barrier), it is not going [env steps].
 STUCK_STEPS = 30
 #: The speed floor of the time to a zone in the priority key [m/s].
 ETA_SPEED = 2.0
@@ -144,7 +142,6 @@ class ConflictZones:
         self.main = {lane.index: all(marked_line(t) for t in getattr(lane, "line_types", ()) or ("",))
                      for lane in lanes}
         self.keys: dict[str, float] = {}  # vehicle id -> priority key
-        self.standing: dict[str, int] = {}  # vehicle id -> consecutive steps below HELD_SPEED
         self.yields: dict[str, tuple] = {}
         self._paths: dict[int, tuple] = {}  # id(path) -> (path, its zone entries)
 
@@ -153,10 +150,11 @@ class ConflictZones:
         return float(np.hypot(*(p - q))) < SAME_PLACE
 
     def reset(self) -> None:
-        self.keys, self.yields, self._paths, self.standing = {}, {}, {}, {}
+        self.keys, self.yields, self._paths = {}, {}, {}
 
     def stop_lines(self, ids: list[str], paths: list[list[tuple[Any, float]]], p: np.ndarray, v: np.ndarray,
-                   step: int, body_length: float) -> tuple[np.ndarray, np.ndarray]:
+                   step: int, body_length: float,
+                   standing: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """``(stop [n], key [n])`` for ``n`` vehicles: the distance ahead to each one's stop line
         [m] (``inf``: it need not yield; ``≤ 0``: stop now) and its priority key (``inf``: it
         sees no zone).
@@ -168,6 +166,7 @@ class ConflictZones:
                 (:meth:`~.route.RouteProfiles.path`).
             p, v: arc length on the current lane [m] and speed [m/s].
             step: the env step (the keys' clock); body_length: vehicle length [m].
+            standing: how many steps each vehicle has stood (the worker's count; default 0).
         """
         n = len(ids)
         stop, key = np.full(n, math.inf), np.full(n, math.inf)
@@ -195,8 +194,8 @@ class ConflictZones:
                 key[i] = self.keys[ids[i]]
         self.keys = {ids[i]: key[i] for i in range(n) if math.isfinite(key[i])}
         key, leader = self._queued(key, paths, p)
-        self.standing = {ids[i]: self.standing.get(ids[i], 0) + 1 if v[i] < HELD_SPEED else 0 for i in range(n)}
-        stuck = {i for i in range(n) if self.standing[ids[i]] >= STUCK_STEPS}
+        standing = np.zeros(n, np.int64) if standing is None else np.asarray(standing)
+        stuck = set(np.flatnonzero(standing >= STUCK_STEPS).tolist())
         # committed (its front in a zone, or unable to stop short of it) to its nearest zone is
         # committed to all of them: a vehicle never stops inside the junction
         commit = v * np.maximum(v, 0.0) >= 2.0 * COMMIT_BRAKE * (first - 0.5 * body_length)
@@ -215,7 +214,7 @@ class ConflictZones:
         waiting: set[int] = set()
         for i in sorted((i for i in range(n) if not commit[i] and math.isfinite(key[i])), key=lambda i: (key[i], i)):
             ahead = leader[i]
-            if ahead >= 0 and (ahead in waiting or (v[ahead] < HELD_SPEED and not math.isfinite(key[ahead]))):
+            if ahead >= 0 and (ahead in waiting or (standing[ahead] > 0 and not math.isfinite(key[ahead]))):
                 waiting.add(i)  # held behind a vehicle that waits (or stands for its own reasons)
             for j, lane, other, main_i, main_j in conflicts.get(i, ()):
                 first_j = commit[j] or (main_j, -key[j], -j) > (main_i, -key[i], -i)

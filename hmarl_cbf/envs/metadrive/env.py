@@ -42,6 +42,7 @@ from ...safety import (
     lateral_heading_tracking,
     speed_limit,
     state_tracking,
+    superellipse_axes,
 )
 from ..base import BatchedMultiAgentEnv, EnvArgumentError, StepResult, build_config
 from .action_map import ActionMap
@@ -53,6 +54,8 @@ from .worker import VEHICLE_LENGTH, VEHICLE_WIDTH
 CLEARANCES = ("vehicles", "obstacles", "road")
 #: Heading CLF: desired heading ``ψ_max tanh(k (d_T − d) / ψ_max)`` (gain ``k`` [rad/m], ``ψ_max`` [rad]).
 HEADING_GAIN, HEADING_MAX = 0.3, 0.15
+#: The vehicle and booth barriers' super-ellipse power (:func:`~hmarl_cbf.safety.frenet_ellipse_distance`).
+VEHICLE_BARRIER_POWER = 4
 
 
 def body_extent(heading: float) -> float:
@@ -359,8 +362,10 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
     def make_safety_layer(self, **kwargs) -> SafetyLayer:
         c = self.cfg
         barriers = [  # the features hold both bodies' extents and the headway term (see safety_inputs)
-            frenet_ellipse_distance("vehicles", c.longitudinal_margin, c.lateral_margin, alpha_default=c.cbf_gain),
-            frenet_ellipse_distance("obstacles", c.longitudinal_margin, c.lateral_margin, alpha_default=c.cbf_gain),
+            frenet_ellipse_distance("vehicles", c.longitudinal_margin, c.lateral_margin, VEHICLE_BARRIER_POWER,
+                                    alpha_default=c.cbf_gain),
+            frenet_ellipse_distance("obstacles", c.longitudinal_margin, c.lateral_margin, VEHICLE_BARRIER_POWER,
+                                    alpha_default=c.cbf_gain),
             # the road and the route's speed limit stay hard when an infeasible QP is relaxed
             frenet_path_corridor("road", alpha_default=c.road_gain, relaxable=False),
             speed_limit("speed_limit", alpha_default=c.speed_gain, relaxable=False),
@@ -413,7 +418,9 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         # drive on (the rear one would come more alongside, the front one nearer) and stood for good
         beside = a["others_beside"] & a["others_mask"] & alive[..., None]
         d_rel = a["others"][..., 1] - a["x"][..., 1:2]
-        reach = np.where(beside, 2.0 ** (1.0 / 4) * a["others"][..., 5] + c.lateral_margin, np.inf)
+        _, across = superellipse_axes(0.0, a["others"][..., 5], c.longitudinal_margin, c.lateral_margin,
+                                      VEHICLE_BARRIER_POWER)
+        reach = np.where(beside, across, np.inf)
         left, right = beside & (d_rel > 0), beside & (d_rel < 0)
         upper = np.min(np.where(left, a["others"][..., 1] - reach, np.inf), -1, initial=np.inf)
         lower = np.max(np.where(right, a["others"][..., 1] + reach, -np.inf), -1, initial=-np.inf)
@@ -455,8 +462,7 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         t = lambda v: torch.from_numpy(np.ascontiguousarray(v)).to(self.device)  # noqa: E731
         # the QP's cost is centred on steering with the lane (not on driving straight, which in a
         # curve pulls against the heading CLF: lateral errors of metres in junction turns)
-        x = a["x"]
-        follow = self.model.wheelbase * x[..., 4] * np.cos(x[..., 2]) / (1.0 - x[..., 1] * x[..., 4])
+        follow = self.model.lane_following_steer(a["x"])
         u_ref = np.stack([np.clip(follow, lb[..., 0], ub[..., 0]), np.zeros_like(follow)], -1).astype(float_type)
         return SafetyInputs(self.states, {k: t(v) for k, v in others.items()}, {k: t(v) for k, v in masks.items()},
                             context={"road": t(edges), "speed_limit": t(limit_ctx),

@@ -368,7 +368,8 @@ class SlotWorker:
         return vehicles, pos, vel, head
 
     def _driven_lane(self, slot: int, lane, position: np.ndarray, route: tuple):
-        """The lane slot ``slot``'s vehicle drives by: MetaDrive's ``vehicle.lane``, except
+        """The lane slot ``slot``'s vehicle drives by, and ``position`` in its frame
+        (``(p, lateral)``, MetaDrive's ``local_coordinates``): MetaDrive's ``vehicle.lane``, except
 
         - inside a junction (a road without lines of its own) a vehicle keeps the lane it
           entered by. There MetaDrive's lanes overlap (the two U-turns, turns fanning out of one
@@ -383,12 +384,14 @@ class SlotWorker:
         if held is not None and held.index != lane.index and held.index[:2] == lane.index[:2] and \
                 not any(marked_line(t) for t in getattr(lane, "line_types", ()) or ("",)):
             lane = held
-        if lane.local_coordinates(position)[0] > lane.length:
+        coords = lane.local_coordinates(position)
+        if coords[0] > lane.length:
             path = self.routes.path(lane, route)
             if len(path) > 1:
                 lane = path[1][0]
+                coords = lane.local_coordinates(position)
         self.lane_of[slot] = lane
-        return lane
+        return lane, coords
 
     def _features(self, obs: dict, new: np.ndarray) -> dict[str, Any]:
         N, K, O = self.n_slots, self.K, self.O
@@ -424,12 +427,11 @@ class SlotWorker:
         frames = np.zeros((len(slots), 8))
         lanes_now = []
         for r, (s, aid, veh) in enumerate(slots):
-            lane = self._driven_lane(s, veh.lane, ego[r], self.route_of.get(aid, ()))
+            where = ego[r]
+            lane, (p, lat) = self._driven_lane(s, veh.lane, where, self.route_of.get(aid, ()))
             start, end = lane.index[:2]
             lanes = net.graph[start][end] if start in net.graph and end in net.graph[start] else [lane]
             lanes_now.append(lane)
-            where = ego[r]
-            p, lat = lane.local_coordinates(where)
             self.lane_left[s] = lane.length - p
             out["x"][s, :4] = (p, -lat, ego_head[r] - lane.heading_theta_at(p), ego_speed[r])  # ψ wrapped below
             out["lane"][s] = (lane.index[2], len(lanes), lane.width,
@@ -444,11 +446,12 @@ class SlotWorker:
         out["position"][idx], out["heading"][idx] = ego, ego_head
         out["speed"][idx] = ego_speed
         self.speed = out["speed"].copy()
+        # consecutive standing steps (the right of way's and the timeout causes' count)
+        self.still_steps[idx] = np.where(ego_speed < STANDING_SPEED, self.still_steps[idx] + 1, 0)
         x = out["x"][idx]
         routes = [self.route_of.get(aid, ()) for _, aid, _ in slots]
         limit, slope, out["lane_end"][idx], out["lane_escape"][idx], change, change_slope = self.routes.limits(
             lanes_now, routes, x[:, 0])
-        paths = [self.routes.path(lane, route) for lane, route in zip(lanes_now, routes, strict=True)]
         # right of way: the keys order the vehicle barriers' right of way too (lower goes first;
         # a vehicle that sees no zone: 10⁶ plus the distance to its lane's end)
         keys, gives_way = np.full(len(idx), np.inf), np.full(len(idx), -1, np.int64)
@@ -456,7 +459,7 @@ class SlotWorker:
             ids = [aid for _, aid, _ in slots]
             paths = [self.routes.path(lane, route) for lane, route in zip(lanes_now, routes, strict=True)]
             stop, keys = self.conflicts.stop_lines(ids, paths, x[:, 0], x[:, 3], int(self.env.episode_step),
-                                                   VEHICLE_LENGTH)
+                                                   VEHICLE_LENGTH, self.still_steps[idx])
             row = {aid: r for r, aid in enumerate(ids)}  # who gives way to whom, as rows of idx
             for aid, (_, _, other) in self.conflicts.yields.items():
                 gives_way[row[aid]] = row[other]
@@ -481,7 +484,7 @@ class SlotWorker:
             self._fill_objects(out, "obstacles", "clearance_obstacles", idx, frames, x, ego, ego_head,
                                np.full(len(idx), -1), b[:, :2], np.zeros_like(b[:, :2]), b[:, 2], b[:, 3], b[:, 4],
                                priority, gives_way)
-        self._track_standing(out, idx, x)
+        self._track_blocked(out, idx, x)
         # the planning model's ψ is the course (direction of travel) relative to the lane: the
         # centre of the vehicle moves at the kinematic bicycle's side-slip angle from its body
         # (sin β = l_r κ: ~0.15 rad in a 10 m turn, ~0.3 rad in a 5 m one), and ḋ = v sin ψ holds
@@ -510,11 +513,10 @@ class SlotWorker:
             out["obs"][idx] = obs
         return out
 
-    def _track_standing(self, out: dict[str, Any], idx: np.ndarray, x: np.ndarray) -> None:
-        """Count each slot's consecutive standing steps, and whether a standing vehicle is right
-        ahead of it in its lane (the timeout causes of :func:`outcome`)."""
+    def _track_blocked(self, out: dict[str, Any], idx: np.ndarray, x: np.ndarray) -> None:
+        """Whether a standing vehicle is right ahead of each standing one in its lane (a timeout
+        cause of :func:`outcome`; the standing steps themselves are counted in :meth:`_features`)."""
         standing = out["speed"][idx] < STANDING_SPEED
-        self.still_steps[idx] = np.where(standing, self.still_steps[idx] + 1, 0)
         y, mask = out["others"][idx], out["others_mask"][idx]
         gap = y[..., 0] - x[:, None, 0] - y[..., 4]
         ahead = mask & (gap > -1.0) & (gap < BLOCKING_GAP) & (np.abs(y[..., 1] - x[:, None, 1]) < BLOCKING_LATERAL)
