@@ -65,8 +65,9 @@ class RuleBasedDrivingPolicy(UniformSkillPolicy):
     - **left / right lane change** out of a lane whose path ends within ``lane_end_distance``
       m (towards the lane beside it that goes on: out of the merging scenario's acceleration
       lane, out of a lane that leads into a tollgate booth, out of the intersection's inner
-      lane before a U-turn), when that lane is free next to the ego, or once the change is
-      under way (half a metre towards it);
+      lane before a U-turn), when the gap in that lane is at least ``gap_min`` ahead and
+      behind, plus what the vehicles there close in within ``change_time`` seconds, or once
+      the change is under way (half a metre towards it);
     - **accelerate** below the cruise speed ``min(v_cruise, route speed limit)``;
     - **cruise** otherwise.
 
@@ -81,10 +82,10 @@ class RuleBasedDrivingPolicy(UniformSkillPolicy):
 
     def __init__(self, phi_default, generator, v_cruise: float = 10.0, gap_time: float = 1.0,
                  gap_min: float = 4.0, ttc: float = 3.0, conflict_gap: float = 12.0,
-                 lane_end_distance: float = 60.0):
+                 lane_end_distance: float = 60.0, change_time: float = 3.0):
         super().__init__(phi_default, generator)
         self.v_cruise, self.gap_time, self.gap_min, self.ttc = v_cruise, gap_time, gap_min, ttc
-        self.conflict_gap, self.lane_end_distance = conflict_gap, lane_end_distance
+        self.conflict_gap, self.lane_end_distance, self.change_time = conflict_gap, lane_end_distance, change_time
         self.env = None
 
     def bind(self, env) -> None:
@@ -112,12 +113,16 @@ class RuleBasedDrivingPolicy(UniformSkillPolicy):
         side = a["lane_escape"]
         ending = (a["lane_end"] < self.lane_end_distance) & (side != 0)
         toward = -side[..., None] * dd  # lateral offset towards the escape side (d is left-positive)
-        beside = (mask & (np.abs(dp) < y[..., 4] + 3.0) & (toward > 0.5 * width[..., None])
-                  & (toward < 1.5 * width[..., None])).any(-1)
+        # the gap in the lane it changes to: room ahead of and behind it, at least gap_min, and
+        # more by what the others close in during the change (change_time)
+        target = mask & (toward > 0.5 * width[..., None]) & (toward < 1.5 * width[..., None])
+        closing_in = np.where(dp >= 0, p_dot - y[..., 2], y[..., 2] - p_dot)
+        room = np.abs(dp) - y[..., 4]
+        taken = (target & (room < self.gap_min + np.maximum(closing_in, 0.0) * self.change_time)).any(-1)
         # a change under way goes on whatever is beside (the barriers keep it apart): stopped
         # half-way at the lane's end it could never finish
         under_way = -side * d > 0.5
-        skill = np.where(ending & (~beside | under_way), np.where(side < 0, self.LEFT, self.RIGHT), skill)
+        skill = np.where(ending & (~taken | under_way), np.where(side < 0, self.LEFT, self.RIGHT), skill)
         skill = np.where(must_yield, self.YIELD, skill)
         skill = torch.from_numpy(skill).to(available.device)
         ok = available.gather(-1, skill.unsqueeze(-1)).squeeze(-1)

@@ -379,16 +379,28 @@ def _is_frenet(dyn) -> bool:
     return isinstance(dyn, FrenetBicycle)
 
 
-def superellipse_axes(along, across, longitudinal_margin: float, lateral_margin: float, power: int):
+def corner_factors(power: int, across_share: float = 0.5) -> tuple[float, float]:
+    """``(f_p, f_d)`` with ``f_p^{−q} + f_d^{−q} = 1``: half axes ``f_p a, f_d c`` put the
+    super-ellipse through the corner ``(a, c)`` of the rectangle. ``across_share`` ``s`` is the
+    corner's share of the lateral term, ``f_d = s^{−1/q}``, ``f_p = (1 − s)^{−1/q}``: ``0.5`` is
+    the symmetric fit (both ``2^{1/q}``); nearer 1 the set hugs the rectangle's sides across
+    the lane (an object passed alongside) at the price of reaching further along it."""
+    if not 0.0 < across_share < 1.0:
+        raise ValueError(f"across_share must lie in (0, 1), got {across_share}")
+    return (1.0 - across_share) ** (-1.0 / power), across_share ** (-1.0 / power)
+
+
+def superellipse_axes(along, across, longitudinal_margin: float, lateral_margin: float, power: int,
+                      across_share: float = 0.5):
     """Half axes ``(A, C)`` of :func:`frenet_ellipse_distance`'s safe set for summed half extents
-    ``along, across`` [m] (tensors or arrays): ``A = 2^{1/q} along + m_p``, ``C = 2^{1/q} across +
-    m_d``, so that the curve passes outside the rectangle's corners."""
-    corner = 2.0 ** (1.0 / power)
-    return corner * along + longitudinal_margin, corner * across + lateral_margin
+    ``along, across`` [m] (tensors or arrays): ``A = f_p along + m_p``, ``C = f_d across + m_d``
+    (:func:`corner_factors`), so that the curve passes outside the rectangle's corners."""
+    f_p, f_d = corner_factors(power, across_share)
+    return f_p * along + longitudinal_margin, f_d * across + lateral_margin
 
 
 def frenet_ellipse_distance(name: str, longitudinal_margin: float = 1.0, lateral_margin: float = 0.3,
-                            power: int = 4, **kw) -> Barrier:
+                            power: int = 4, across_share: float = 0.5, **kw) -> Barrier:
     """Paper eq. ``road_boundary``'s inter-agent constraint with a super-elliptic safe set:
     ``b = (Δp/A)^q + (Δd/C)^q − 1`` (``q = power``, even). Unlike the paper's circle it lets two
     cars drive side by side in adjacent lanes, and with ``q = 4`` it hugs the rectangle where
@@ -398,9 +410,11 @@ def frenet_ellipse_distance(name: str, longitudinal_margin: float = 1.0, lateral
     in the ego's Frenet frame, moving at constant ``(ṗ_j, ḋ_j)`` (``0`` for obstacles), where
     ``a_j, c_j`` are both bodies' summed half extents along / across the lane (plus, in
     ``a_j``, the speed-dependent part of the radius — the paper's ``r(v)``, e.g. a time
-    headway ``τ v`` — held constant over the step). The half axes ``A = 2^{1/q} a_j + m_p``,
-    ``C = 2^{1/q} c_j + m_d`` make the curve pass outside the rectangle's corners, so ``b ≥ 0``
-    implies the bodies are apart.
+    headway ``τ v`` — held constant over the step). The half axes ``A = f_p a_j + m_p``,
+    ``C = f_d c_j + m_d`` make the curve pass outside the rectangle's corners, so ``b ≥ 0``
+    implies the bodies are apart (:func:`corner_factors`: ``across_share = 0.5`` is the
+    symmetric fit ``f = 2^{1/q}``; towards 1, for objects passed alongside such as the
+    tollgate's booths, ``C`` comes down to ``c_j + m_d`` and ``A`` grows).
 
     A HOCBF of relative degree 2 (paper eq. ``HOCBF``): ``b̈`` holds both controls through
     ``p̈`` and ``d̈``, so braking *and* steering can keep the set (a car drifting sideways into
@@ -414,9 +428,10 @@ def frenet_ellipse_distance(name: str, longitudinal_margin: float = 1.0, lateral
     if power < 2 or power % 2:
         raise ValueError(f"barrier {name!r}: power must be an even integer >= 2, got {power}")
     q = power
+    f_p, f_d = corner_factors(power, across_share)
 
     def axes(y):
-        return superellipse_axes(y[..., 4], y[..., 5], longitudinal_margin, lateral_margin, power)
+        return superellipse_axes(y[..., 4], y[..., 5], longitudinal_margin, lateral_margin, power, across_share)
 
     def fn(x, y, shape):
         a, c = axes(y)
@@ -452,10 +467,10 @@ def frenet_ellipse_distance(name: str, longitudinal_margin: float = 1.0, lateral
             return None
         wheelbase = float(dyn.wheelbase)
         return lambda x, y, shape, gains, mask: kernels.frenet_ellipse_rows(x, y, gains, mask, longitudinal_margin,
-                                                                    lateral_margin, q, wheelbase)
+                                                                    lateral_margin, q, f_p, f_d, wheelbase)
 
     kw.setdefault("learned_orders", (1,))
-    key = ("frenet_ellipse", longitudinal_margin, lateral_margin, power, class_k, kw.get("share", 1.0),
+    key = ("frenet_ellipse", longitudinal_margin, lateral_margin, power, across_share, class_k, kw.get("share", 1.0),
            tuple(kw["learned_orders"]))
     return Barrier(name, fn, 2, True, 1, _constant_velocity((0, 1), (2, 3)), analytic=analytic, compiled=compiled,
                    fuse_key=key, **kw)

@@ -72,23 +72,34 @@ def velocity_vector_tracking_bicycle(name: str, **kw) -> CLF:
     return CLF(name, fn, 2, compiled_grad=kernels.velocity_vector_bicycle_grad, **kw)
 
 
-def lateral_heading_tracking(name: str, gain: float = 0.3, max_heading: float = 0.35, **kw) -> CLF:
+def lateral_heading_tracking(name: str, gain: float = 0.3, max_heading: float = 0.35, gain_in_target: bool = False,
+                             scale: float = 1.0, **kw) -> CLF:
     """Heading CLF of paper eq. ``vpsi`` for the Frenet bicycle ``[p, d, ψ, v, κ]``:
-    ``V = ½ (ψ − ψ_des)²`` with the desired heading a smooth function of the lateral error,
+    ``V = ½ ((ψ − ψ_des) / σ)²`` with the desired heading a smooth function of the lateral error,
     ``ψ_des = ψ_max tanh(k (d_T − d) / ψ_max)`` (paper: ``ψ_des = f(e)``); the target is the
-    lateral position ``d_T`` [m] (0: keep the lane centre; ± a lane width: change lanes)."""
+    lateral position ``d_T`` [m] (0: keep the lane centre; ± a lane width: change lanes).
+    ``gain_in_target``: the target is ``[d_T, k]``, the gain ``k`` [rad/m] per agent (held over
+    the step, like the target), instead of the constant ``gain``. ``scale`` ``σ`` [rad]: the
+    heading error that counts as one (the slack's price is per unit of ``V̇``; in radians, an
+    error of a few hundredths was cheaper to keep than to steer away)."""
+    if scale <= 0:
+        raise ValueError(f"CLF {name!r}: scale must be > 0, got {scale}")
+
+    def gain_of(target):
+        return target[..., 1] if gain_in_target else gain
 
     def fn(x, target):
-        psi_des = max_heading * torch.tanh(gain * (target[..., 0] - x[..., 1]) / max_heading)
-        return 0.5 * (x[..., 2] - psi_des) ** 2
+        psi_des = max_heading * torch.tanh(gain_of(target) * (target[..., 0] - x[..., 1]) / max_heading)
+        return 0.5 * ((x[..., 2] - psi_des) / scale) ** 2
 
     def grad(x, target):
-        t = torch.tanh(gain * (target[..., 0] - x[..., 1]) / max_heading)
-        e = x[..., 2] - max_heading * t
+        k = gain_of(target)
+        t = torch.tanh(k * (target[..., 0] - x[..., 1]) / max_heading)
+        e = (x[..., 2] - max_heading * t) / scale
         dv = torch.zeros_like(x)
-        dv[..., 1] = e * gain * (1.0 - t * t)  # ∂ψ_des/∂d = −k (1 − tanh²)
-        dv[..., 2] = e
+        dv[..., 1] = e * k * (1.0 - t * t) / scale  # ∂ψ_des/∂d = −k (1 − tanh²)
+        dv[..., 2] = e / scale
         return 0.5 * e * e, dv
 
-    compiled_grad = lambda x, t: kernels.lateral_heading_grad(x, t, gain, max_heading)  # noqa: E731
-    return CLF(name, fn, 1, grad=grad, compiled_grad=compiled_grad, **kw)
+    compiled_grad = lambda x, t: kernels.lateral_heading_grad(x, t, gain, max_heading, scale)  # noqa: E731
+    return CLF(name, fn, 2 if gain_in_target else 1, grad=grad, compiled_grad=compiled_grad, **kw)

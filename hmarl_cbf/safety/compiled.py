@@ -47,12 +47,12 @@ def frenet_f_g(x, wheelbase):
 
 
 @_jit
-def frenet_ellipse_rows(x, y, gains, mask, long_margin, lat_margin, q, wheelbase):
+def frenet_ellipse_rows(x, y, gains, mask, long_margin, lat_margin, q, f_p, f_d, wheelbase):
     """HOCBF rows of :func:`~.barriers.frenet_ellipse_distance` for the Frenet bicycle
-    (linear class-K): ``b = (Δp/A)^q + (Δd/C)^q − 1``, see its docstring for the terms."""
+    (linear class-K): ``b = (Δp/A)^q + (Δd/C)^q − 1`` with ``A = f_p a + m_p``, ``C = f_d c +
+    m_d`` (:func:`~.barriers.corner_factors`), see its docstring for the terms."""
     A, K = mask.shape
     G, h, b = _empty_rows(A, K)
-    corner = 2.0 ** (1.0 / q)
     for a in range(A):
         p, d, psi, v, kappa = x[a, 0], x[a, 1], x[a, 2], x[a, 3], x[a, 4]
         cos, sin = math.cos(psi), math.sin(psi)
@@ -64,7 +64,7 @@ def frenet_ellipse_rows(x, y, gains, mask, long_margin, lat_margin, q, wheelbase
         for k in range(K):
             if not mask[a, k]:
                 continue
-            ax, cx = corner * y[a, k, 4] + long_margin, corner * y[a, k, 5] + lat_margin
+            ax, cx = f_p * y[a, k, 4] + long_margin, f_d * y[a, k, 5] + lat_margin
             X, Y = (p - y[a, k, 0]) / ax, (d - y[a, k, 1]) / cx
             bk = X**q + Y**q - 1.0
             b_p, b_d = q * X ** (q - 1) / ax, q * Y ** (q - 1) / cx
@@ -167,16 +167,18 @@ def state_tracking_grad(x, target, idx):
 
 
 @_jit
-def lateral_heading_grad(x, target, gain, max_heading):
-    """``V = ½ (ψ − ψ_max tanh(k (d_T − d) / ψ_max))²`` and its gradient
-    (:func:`~.clf.lateral_heading_tracking`)."""
+def lateral_heading_grad(x, target, gain, max_heading, scale):
+    """``V = ½ ((ψ − ψ_max tanh(k (d_T − d) / ψ_max)) / σ)²`` and its gradient
+    (:func:`~.clf.lateral_heading_tracking`); ``k = target[:, 1]`` where the target has two
+    columns, else ``gain``."""
     A, nx = x.shape
     V, dv = np.zeros(A), np.zeros((A, nx))
     for a in range(A):
-        t = math.tanh(gain * (target[a, 0] - x[a, 1]) / max_heading)
-        e = x[a, 2] - max_heading * t
+        k = target[a, 1] if target.shape[1] > 1 else gain
+        t = math.tanh(k * (target[a, 0] - x[a, 1]) / max_heading)
+        e = (x[a, 2] - max_heading * t) / scale
         V[a] = 0.5 * e * e
-        dv[a, 1], dv[a, 2] = e * gain * (1.0 - t * t), e
+        dv[a, 1], dv[a, 2] = e * k * (1.0 - t * t) / scale, e / scale
     return V, dv
 
 

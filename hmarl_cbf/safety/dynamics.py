@@ -150,6 +150,7 @@ class FrenetBicycle(ControlAffineDynamics):
     max_steer: float = 0.6981  # 40°, MetaDrive's max_steering
     max_accel: float = 3.0
     max_brake: float = 6.0
+    fallback_time: float = 0.5  # [s], the emergency control's return to the lane heading
     state_dim: int = 5
     control_dim: int = 2
 
@@ -184,9 +185,13 @@ class FrenetBicycle(ControlAffineDynamics):
         return self.wheelbase * kappa * cos(psi) / (1.0 - d * kappa)
 
     def fallback_control(self, x):
-        """Brake as hard as allowed while following the lane (:meth:`lane_following_steer`), so
-        a vehicle braking in a curve does not run straight off it."""
-        omega = self.lane_following_steer(x)
+        """Brake as hard as allowed and turn back to the lane's heading, ``ψ̇ = −ψ / τ`` with
+        ``τ =`` :attr:`fallback_time` (speeds under 1 m/s count as 1): steering with the lane
+        (:meth:`lane_following_steer`) plus a turn against the heading error, so a vehicle
+        braking in a curve does not run straight off it, nor one braking half-way through a
+        lane change on across the next line. The layer clips it to the steering bound."""
+        v = x[..., 3].clamp(min=1.0)
+        omega = self.lane_following_steer(x) - x[..., 2] * self.wheelbase / (self.fallback_time * v)
         return torch.stack([omega, torch.full_like(omega, -self.max_brake)], dim=-1)
 
     @staticmethod

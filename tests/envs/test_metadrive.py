@@ -154,7 +154,7 @@ def test_frenet_features_match_metadrive_lane_geometry(scenario):
             # the cached road edges equal MetaDrive's geometry at this very place
             start, end, _ = v.lane_index
             lanes = w.env.current_map.road_network.graph[start][end]
-            fresh = SlotWorker._edges(lane, lanes, v.position)
+            fresh = w._edges(lane, lanes, v.position)
             assert out["edges"][s] == pytest.approx(fresh[:2], abs=1e-6)
             assert tuple(out["marked"][s]) == fresh[2:]
         assert checked > 5
@@ -328,6 +328,59 @@ def test_a_vehicle_changing_lanes_out_of_an_ending_lane_gets_the_later_stop():
             drive[0, s, 1] = target
             ctx = env.safety_inputs({"drive": drive}).context["speed_limit"]
             assert float(ctx[0, s, 0]) == pytest.approx(expected)
+    finally:
+        env.close()
+
+
+def test_a_lane_change_held_by_a_vehicle_alongside_stops_with_room_to_finish():
+    """A vehicle changing lanes out of an ending lane with a vehicle alongside on that side
+    (the change cannot go on) gets the braking envelope to the point that leaves it the change
+    room for the lateral distance still to go: ``sqrt(2 a (end − STOP_MARGIN − CHANGE_ROOM ·
+    to_go / width))``, ``a`` the route's braking; where that is above the change limit, or with
+    nothing alongside, the change limit stands."""
+    from hmarl_cbf.envs.metadrive.route import CHANGE_ROOM, STOP_MARGIN
+
+    env = make_env("metadrive-merging", processes=False, n_agents=4, max_steps=50)
+    try:
+        a = env._np
+        s = int(np.nonzero(a["alive"][0])[0][0])
+        a["lane_escape"][0, s], a["lane_end"][0, s], a["lane"][0, s, 2] = -1.0, 40.0, 3.5
+        a["speed_limit"][0, s], a["change_limit"][0, s] = 2.0, 20.0
+        a["x"][0, s, 1] = 1.0  # a metre towards the left lane: 2.5 m to go
+        changing = np.zeros_like(a["alive"])
+        changing[0, s] = True
+        blocked = np.zeros_like(a["others_mask"])
+        v, slope = env._change_limits(changing, blocked)
+        assert v[0, s] == 20.0
+        blocked[0, s, 0] = True
+        v, slope = env._change_limits(changing, blocked)
+        room = 40.0 - STOP_MARGIN - CHANGE_ROOM * 2.5 / 3.5
+        assert v[0, s] == pytest.approx(math.sqrt(2 * env.cfg.route_brake * room))
+        assert slope[0, s] == pytest.approx(-env.cfg.route_brake / v[0, s])
+        a["change_limit"][0, s] = 1.0  # the change limit is lower still: it stands
+        assert env._change_limits(changing, blocked)[0][0, s] == 1.0
+        changing[0, s] = False  # keeping the lane: the earlier stop
+        assert env._change_limits(changing, blocked)[0][0, s] == 2.0
+    finally:
+        env.close()
+
+
+def test_heading_clf_closes_in_on_its_lane_no_faster_at_speed():
+    """Near its target the heading CLF's desired heading is ``ψ_des ≈ k Δd``, so ``ḋ = v ψ_des =
+    v k Δd``: the gain keeps ``v k`` at ``1 / LATERAL_TIME`` above 5 m/s (the constant gain's
+    rate below), and the env hands each vehicle its gain with its lateral target."""
+    from hmarl_cbf.envs.metadrive.env import HEADING_GAIN, LATERAL_TIME, heading_clf_gain
+
+    v = np.array([0.5, 2.0, 5.0, 8.0, 12.0, 20.0])
+    k = heading_clf_gain(v)
+    assert k[:3] == pytest.approx([HEADING_GAIN] * 3)
+    assert v[2:] * k[2:] == pytest.approx([1.0 / LATERAL_TIME] * 4)
+    assert heading_clf_gain(torch.from_numpy(v)).numpy() == pytest.approx(k)
+    env = make_env("metadrive-merging", processes=False, n_agents=4, max_steps=50)
+    try:
+        target = env.safety_inputs().targets["heading"].numpy()
+        alive = env._np["alive"]
+        assert target[alive][:, 1] == pytest.approx(heading_clf_gain(env._np["speed"][alive]))
     finally:
         env.close()
 

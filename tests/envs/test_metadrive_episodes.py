@@ -138,6 +138,33 @@ def test_the_merging_acceleration_lane_ends_and_a_vehicle_stops_before_its_end(m
     assert keep == pytest.approx(change)
 
 
+def test_the_road_beside_an_ending_lane_narrows_to_nothing_at_its_end():
+    """The merging map's acceleration lane is the one lane that ends inside the map (no lane
+    begins where it ends: its road goes on with two lanes). Seen from the main lane beside it
+    (3.5 m lanes), the drivable road reaches over the acceleration lane, 5.25 m to the right,
+    up to CHANGE_ROOM before its end, then narrows linearly to the main lane's own line at
+    1.75 m, which it stays at past the end; the right lane change is available only while the
+    whole lane is there."""
+    w = SlotWorker("merging", 2)
+    try:
+        w.reset(0)
+        lanes = w.env.current_map.road_network.graph["1r0_0_"]["1r0_1_"]
+        main, acc = lanes[1], lanes[2]
+        assert w.dead_ends == {acc.index}
+        for p in np.arange(0.0, main.length, 2.5):
+            lo, hi, _, _ = w._edges(main, lanes, main.position(float(p), 0.0))
+            left = acc.length - p  # both lanes start together
+            expected = -5.25 if left >= CHANGE_ROOM else -1.75 - 3.5 * max(left, 0.0) / CHANGE_ROOM
+            assert lo == pytest.approx(expected, abs=1e-6), p
+            assert hi == pytest.approx(5.25, abs=1e-6)  # lane 0 beside it on the left goes on
+            # the acceleration lane's own edges do not change along it
+            if p <= acc.length:
+                assert w._edges(acc, lanes, acc.position(float(min(p, acc.length)), 0.0))[:2] == \
+                    pytest.approx((-1.75, 8.75), abs=1e-6)
+    finally:
+        w.close()
+
+
 def test_the_intersection_speed_limit_is_the_curve_speed_within_braking_distance(maps):
     net = maps["intersection"]
     routes = RouteProfiles(net, lateral_accel=2.5, brake=3.0)
@@ -230,8 +257,9 @@ def test_the_lane_a_vehicle_drives_by_past_its_lanes_end_and_inside_a_junction()
 
 def test_rules_change_lanes_out_of_an_ending_lane_when_free_or_once_under_way():
     """Out of a lane that ends, towards its escape side: not while a vehicle is beside the ego
-    in that lane, unless the change is already under way (it could never finish, stopped
-    half-way at the lane's end); with nothing beside, at once."""
+    in that lane, or closes in on the gap within the change's time, unless the change is
+    already under way (it could never finish, stopped half-way at the lane's end); with the
+    gap free, at once."""
     from hmarl_cbf.rollout.policies import RuleBasedDrivingPolicy
 
     env = make_env("metadrive-merging", processes=False, n_agents=4, max_steps=50)
@@ -252,6 +280,16 @@ def test_rules_change_lanes_out_of_an_ending_lane_when_free_or_once_under_way():
             a["others"][0, s, 0, 1] = 3.5
             picks[(beside, d)] = int(policy.select_skills(env.observation(), available)[0, s])
         assert picks == {(False, 0.0): policy.LEFT, (True, 0.0): policy.ACCELERATE, (True, 0.8): policy.LEFT}
+        # the gap: a vehicle in that lane 15 m behind closing in at 8 m/s (2 against 10 m/s) takes
+        # it (room 15 − 4.5 m < 4 m + 8 m/s · 3 s), one 40 m behind does not; one 12 m ahead at the
+        # ego's speed does not either (room 7.5 m > 4 m)
+        a["x"][0, s, 1], a["x"][0, s, 2], a["x"][0, s, 3] = 0.0, 0.0, 2.0
+        a["others_mask"][0, s, 0] = True
+        gaps = {}
+        for dp, speed in ((-15.0, 10.0), (-40.0, 10.0), (12.0, 2.0)):
+            a["others"][0, s, 0, 0], a["others"][0, s, 0, 2] = a["x"][0, s, 0] + dp, speed
+            gaps[dp] = int(policy.select_skills(env.observation(), available)[0, s])
+        assert gaps == {-15.0: policy.ACCELERATE, -40.0: policy.LEFT, 12.0: policy.LEFT}
     finally:
         env.close()
 
@@ -408,12 +446,15 @@ def test_report_tabulates_the_causes_of_every_rollout(tmp_path):
 def test_the_tollgates_booth_lanes_are_closed_so_paths_into_them_end():
     """MetaDrive's tollgate stands a booth in every other booth lane: those lanes are closed,
     a path that would lead into one ends before it (with an escape side to an open lane
-    beside), and a path into an open booth lane goes on."""
+    beside), and a path into an open booth lane goes on. The booths are the current map's
+    (MetaDrive's engine keeps the detached booths of earlier resets among its objects)."""
     from hmarl_cbf.envs.metadrive.route import closed_lanes
 
     w = SlotWorker("tollgate", 2)
     try:
-        w.reset(0)
+        for seed in (1, 0):
+            w.reset(seed)
+            assert w.booths.shape == (8, 5)
         net = w.env.current_map.road_network
         booth_lanes = net.graph["1Y0_1_"]["2$0_0_"]
         closed = closed_lanes(net, w.booths)

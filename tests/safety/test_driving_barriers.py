@@ -21,6 +21,7 @@ from hmarl_cbf.safety import (
     frenet_heading_limit,
     frenet_path_corridor,
     speed_limit,
+    superellipse_axes,
 )
 from hmarl_cbf.safety.class_k import linear
 from hmarl_cbf.safety.lie import cbf_rows
@@ -234,13 +235,17 @@ def test_the_speed_limits_slope_stops_a_vehicle_at_its_stop_line():
     assert ends[False] > S + 1.0
 
 
-def test_frenet_fallback_brakes_along_the_lane():
-    """The emergency control brakes as hard as allowed and steers with the lane (``ψ̇ = 0``)."""
-    x = torch.tensor([[0.0, 0.5, 0.1, 8.0, 0.08], [3.0, -0.2, -0.05, 4.0, -0.1]], dtype=D64)
+def test_frenet_fallback_brakes_and_turns_back_to_the_lane_heading():
+    """The emergency control brakes as hard as allowed and turns the heading error away at
+    ``ψ̇ = −ψ / τ`` (the kinematic model's ψ̇ under it), in curves and on straights; with no
+    heading error it steers with the lane (``ψ̇ = 0``)."""
+    x = torch.tensor([[0.0, 0.5, 0.1, 8.0, 0.08], [3.0, -0.2, -0.05, 4.0, -0.1],
+                      [1.0, 0.3, 0.12, 12.0, 0.0], [2.0, 0.0, 0.0, 6.0, 0.05]], dtype=D64)
     u = DYN.fallback_control(x)
     assert (u[:, 1] == -DYN.max_brake).all()
     psi_dot = (DYN.f(x) + (DYN.g(x) @ u.unsqueeze(-1)).squeeze(-1))[:, 2]
-    assert torch.allclose(psi_dot, torch.zeros(2, dtype=D64), atol=1e-12)
+    assert torch.allclose(psi_dot, -x[:, 2] / DYN.fallback_time, atol=1e-12)
+    assert abs(float(psi_dot[3])) < 1e-12
 
 
 def test_path_corridor_rows_are_the_path_derivatives_of_d():
@@ -309,3 +314,26 @@ def test_a_vehicle_at_its_corridor_edge_heading_out_can_drive_off_along_the_path
         # edge (the same for finer steps), within the road margin
         assert float(x[..., 1]) <= 1.0 + 0.05
     assert float(x[..., 0]) > 5.0 and float(x[..., 3]) > 3.0  # it drove off
+
+
+@pytest.mark.parametrize("power,across_share", [(4, 0.5), (8, 0.8)])
+def test_the_ellipse_barrier_is_negative_only_where_the_bodies_could_touch(power, across_share):
+    """``b ≥ 0`` outside the summed-extents rectangle's corner (the curve passes through the
+    corner's margins); the booths' fit (``q = 8``, lateral share 0.8) lets a vehicle centred in
+    an open booth lane (3.5 m from the booth's lane, 0.25 m off its centre) pass alongside the
+    whole booth with ``b > 0``, which the symmetric ``q = 4`` fit does not."""
+    bar = frenet_ellipse_distance("booths", 0.5, 0.3, power=power, across_share=across_share)
+    # a 10 m × 3.5 m booth and a 4.5 m × 1.9 m vehicle, aligned: summed half extents
+    along, across = 5.0 + 2.25, 1.75 + 0.95
+    A, C = superellipse_axes(along, across, 0.5, 0.3, power, across_share)
+    assert (along / (A - 0.5)) ** power + (across / (C - 0.3)) ** power == pytest.approx(1.0)
+    grid = torch.cartesian_prod(torch.linspace(-12, 12, 97, dtype=D64), torch.linspace(-5, 5, 81, dtype=D64))
+    x = torch.cat([grid, torch.zeros(len(grid), 3, dtype=D64)], -1)
+    y = torch.tensor([0.0, 0.0, 0.0, 0.0, along, across], dtype=D64).expand(len(grid), 1, -1)
+    b = bar.fn(x[:, None], y, None)[:, 0]
+    touching = (grid[:, 0].abs() <= along) & (grid[:, 1].abs() <= across)
+    assert (b[touching] < 0).all()
+    passing = torch.stack([torch.linspace(-12, 12, 97, dtype=D64), torch.full((97,), 3.5 - 0.25, dtype=D64)], -1)
+    x = torch.cat([passing, torch.zeros(97, 3, dtype=D64)], -1)
+    b_pass = bar.fn(x[:, None], y[:97], None)[:, 0]
+    assert bool((b_pass > 0).all()) == (power == 8)

@@ -313,12 +313,16 @@ def test_closed_form_frenet_rows_equal_autodiff():
                      2 + u(3, 4, 5), 1 + u(3, 4, 5)], -1)
     dyn = FrenetBicycle(wheelbase=2.47)
     _analytic_vs_autodiff(frenet_ellipse_distance("vehicles", 1.0, 0.3), x, y, dyn, (3, 4, 5), other=UnicycleBicycle())
+    _analytic_vs_autodiff(frenet_ellipse_distance("booths", 1.0, 0.3, power=8, across_share=0.8), x, y, dyn, (3, 4, 5),
+                          other=UnicycleBicycle())
     edges = torch.stack([-3 - u(3, 4), 3 + u(3, 4)], -1)
     _analytic_vs_autodiff(corridor("road", 1), x[:, :, 0], edges, dyn, (3, 4, 1), other=False)
     target = u(3, 4, 5, 1)
-    for clf in (state_tracking("speed", (3,)), lateral_heading_tracking("heading")):
-        closed = clf_rows(clf.fn, x, target, dyn, lambda v: 2 * v, clf.grad)
-        auto = clf_rows(clf.fn, x, target, dyn, lambda v: 2 * v)
+    with_gain = torch.cat([4 * target - 2, 0.05 + 0.3 * u(3, 4, 5, 1)], -1)  # [d_T, k] per agent
+    for clf, tgt in ((state_tracking("speed", (3,)), target), (lateral_heading_tracking("heading"), target),
+                     (lateral_heading_tracking("heading", gain_in_target=True, scale=0.3), with_gain)):
+        closed = clf_rows(clf.fn, x, tgt, dyn, lambda v: 2 * v, clf.grad)
+        auto = clf_rows(clf.fn, x, tgt, dyn, lambda v: 2 * v)
         for a, d in zip(closed, auto, strict=True):
             assert torch.allclose(a, d, rtol=1e-10, atol=1e-12)
 
@@ -566,13 +570,14 @@ def _frenet_pairs(seed, A=7, K=5, ny=6):
     return x, y, gains, mask
 
 
-@pytest.mark.parametrize("power", [2, 4])
-def test_compiled_ellipse_rows_match_the_torch_closed_form(power):
-    """The rollout kernels give the torch closed form's rows (masked slots: G = 0, h = b = +inf)."""
+@pytest.mark.parametrize("power,across_share", [(2, 0.5), (4, 0.5), (8, 0.8)])
+def test_compiled_ellipse_rows_match_the_torch_closed_form(power, across_share):
+    """The rollout kernels give the torch closed form's rows (masked slots: G = 0, h = b = +inf),
+    for the symmetric corner fit and the booths' one."""
     from hmarl_cbf.safety import frenet_ellipse_distance
 
     dyn = FrenetBicycle(wheelbase=2.47)
-    bar = frenet_ellipse_distance("vehicles", 0.8, 0.3, power=power)
+    bar = frenet_ellipse_distance("vehicles", 0.8, 0.3, power=power, across_share=across_share)
     x, y, gains, mask = _frenet_pairs(power)
     G0, h0, b0 = bar.analytic(x[:, None].expand(-1, y.shape[1], -1), y, x.new_zeros(*y.shape[:2], 0), dyn, gains)
     G1, h1, b1 = bar.compiled(dyn)(x.numpy(), y.numpy(), None, gains.numpy(), mask.numpy())
@@ -608,8 +613,11 @@ def test_compiled_clf_rows_and_dynamics_match_torch():
     f, g = dyn.compiled_f_g()(x.numpy())
     assert abs(f - dyn.f(x).numpy()).max() < 1e-12 and abs(g - dyn.g(x).numpy()).max() < 1e-12
     rate = torch.linspace(0.5, 3.0, x.shape[0], dtype=D64)
+    lateral = torch.linspace(-4, 4, x.shape[0], dtype=D64)[:, None]
     for clf, target in ((state_tracking("speed", (3,)), 10 + x[:, :1]),
-                        (lateral_heading_tracking("heading"), torch.linspace(-4, 4, x.shape[0], dtype=D64)[:, None])):
+                        (lateral_heading_tracking("heading"), lateral),
+                        (lateral_heading_tracking("heading", gain_in_target=True, scale=0.3),
+                         torch.cat([lateral, torch.linspace(0.05, 0.3, x.shape[0], dtype=D64)[:, None]], -1))):
         lg0, r0, V0 = clf_rows(clf.fn, x, target, dyn, lambda v: rate * v, clf.grad)
         V, dv = clf.compiled_grad(x.numpy(), target.numpy())
         lg1, r1 = compiled.clf_rows(V, dv, f, g, rate.numpy())

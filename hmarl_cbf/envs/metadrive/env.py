@@ -47,6 +47,7 @@ from ...safety import (
 from ..base import BatchedMultiAgentEnv, EnvArgumentError, StepResult, build_config
 from .action_map import ActionMap
 from .observation import OBSERVATIONS
+from .route import CHANGE_ROOM, STOP_MARGIN, braking_envelope
 from .scenarios import SCENARIOS
 from .worker import VEHICLE_LENGTH, VEHICLE_WIDTH
 
@@ -54,8 +55,25 @@ from .worker import VEHICLE_LENGTH, VEHICLE_WIDTH
 CLEARANCES = ("vehicles", "obstacles", "road")
 #: Heading CLF: desired heading ``ψ_max tanh(k (d_T − d) / ψ_max)`` (gain ``k`` [rad/m], ``ψ_max`` [rad]).
 HEADING_GAIN, HEADING_MAX = 0.3, 0.15
-#: The vehicle and booth barriers' super-ellipse power (:func:`~hmarl_cbf.safety.frenet_ellipse_distance`).
+#: The heading CLF's gain falls with speed, ``k = min(HEADING_GAIN, 1 / (LATERAL_TIME · v))``: near its
+#: target lane a vehicle closes in with a time constant of no less than LATERAL_TIME [s]. With a constant
+#: gain the desired heading fell faster at speed than the steering bound turns the vehicle (at 12 m/s,
+#: 0.36 rad/s against 0.25): a lane change overshot its lane into the next line.
+LATERAL_TIME = 1.0 / (HEADING_GAIN * 5.0)
+
+
+def heading_clf_gain(speed):
+    """``[...]`` the heading CLF's gain ``k`` [rad/m] at ``speed`` [m/s] (numpy or torch)."""
+    if isinstance(speed, torch.Tensor):
+        return (1.0 / (LATERAL_TIME * speed.clamp(min=1e-3))).clamp(max=HEADING_GAIN)
+    return np.minimum(HEADING_GAIN, 1.0 / (LATERAL_TIME * np.maximum(speed, 1e-3)))
+#: The vehicle barrier's super-ellipse power (:func:`~hmarl_cbf.safety.frenet_ellipse_distance`).
 VEHICLE_BARRIER_POWER = 4
+#: The booth barrier's power and corner fit: a vehicle passes a booth alongside, 0.7 m from it
+#: in an open booth lane (booths stand in every other lane, 3.5 m apart), so the safe set hugs
+#: the booth's sides across the lane (``C = 1.03 c + m_d``; the symmetric q = 4 fit, ``1.19 c +
+#: m_d``, reached into the open lane and held every vehicle at the booths' entrance).
+BOOTH_BARRIER_POWER, BOOTH_ACROSS_SHARE = 8, 0.8
 
 
 def body_extent(heading: float) -> float:
@@ -247,7 +265,7 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         x = self.states
         v_des = target[..., 0]
         d_t = self.lateral_target(target[..., 1])
-        psi_des = HEADING_MAX * torch.tanh(HEADING_GAIN * (d_t - x[..., 1]) / HEADING_MAX)
+        psi_des = HEADING_MAX * torch.tanh(heading_clf_gain(x[..., 3]) * (d_t - x[..., 1]) / HEADING_MAX)
         return (-rc.c1 * u.pow(2).sum(-1) - rc.c2 * ((x[..., 3] - v_des) / v_des.clamp(min=1.0)) ** 2
                 - rc.c3 * ((x[..., 2] - psi_des) / torch.pi) ** 2 - rc.c4 * x[..., 1] ** 2)
 
@@ -364,16 +382,16 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         barriers = [  # the features hold both bodies' extents and the headway term (see safety_inputs)
             frenet_ellipse_distance("vehicles", c.longitudinal_margin, c.lateral_margin, VEHICLE_BARRIER_POWER,
                                     alpha_default=c.cbf_gain),
-            frenet_ellipse_distance("obstacles", c.longitudinal_margin, c.lateral_margin, VEHICLE_BARRIER_POWER,
-                                    alpha_default=c.cbf_gain),
+            frenet_ellipse_distance("obstacles", c.longitudinal_margin, c.lateral_margin, BOOTH_BARRIER_POWER,
+                                    BOOTH_ACROSS_SHARE, alpha_default=c.cbf_gain),
             # the road and the route's speed limit stay hard when an infeasible QP is relaxed
             frenet_path_corridor("road", alpha_default=c.road_gain, relaxable=False),
             speed_limit("speed_limit", alpha_default=c.speed_gain, relaxable=False),
             frenet_heading_limit("heading_limit", c.heading_limit, alpha_default=c.heading_gain, relaxable=False),
         ]
         clfs = [state_tracking("speed", (3,), rate_default=3.0, slack_weight_default=8.0),
-                lateral_heading_tracking("heading", HEADING_GAIN, HEADING_MAX, rate_default=2.0,
-                                                                                           slack_weight_default=8.0)]
+                lateral_heading_tracking("heading", HEADING_GAIN, HEADING_MAX, gain_in_target=True, rate_default=2.0,
+                                         slack_weight_default=8.0)]
         # 2 controls + 2 CLF slacks: where the torch methods solve (off the CPU), four two-variable
         # QPs per vehicle beat one four-variable QP; the CPU's compiled solver ignores the flag
         kwargs.setdefault("eliminate_slacks", True)
@@ -398,6 +416,29 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         tgt = np.minimum(np.maximum(np.rint(target_lane), 0), np.maximum(count - 1, 0))
         tgt = np.where(target_lane < 0, index, tgt)
         return ((index - tgt) * a["lane"][..., 2]).astype(a["x"].dtype)
+
+    def _change_limits(self, changing: np.ndarray, blocked: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(v_lim, dv_lim/dp)`` ``[B, N]``: the route's speed limit, where each vehicle may drive.
+
+        One that keeps an ending lane stops :data:`~.route.CHANGE_ROOM` before its end; one that
+        changes lanes towards the side it escapes to (``changing [B, N]``) may drive on to the
+        end, unless a vehicle is alongside on that side (``blocked [B, N, K]``): then the change
+        cannot go on, and it stops where the room to finish it from a standstill is left (the
+        change room in proportion to the lateral distance still to go). Without that, a vehicle
+        that began its change and was held halfway drove on to the lane's end, and stood there
+        across two lanes for good (it cannot move sideways without moving on)."""
+        a = self._np
+        limit = np.where(changing, a["change_limit"], a["speed_limit"])
+        slope = np.where(changing, a["change_limit_slope"], a["speed_limit_slope"])
+        held = changing & blocked.any(-1)
+        if held.any():
+            width = np.maximum(a["lane"][..., 2], 1.0)
+            to_go = width + a["lane_escape"] * a["x"][..., 1]  # to the next lane's centre (d is left-positive)
+            room = CHANGE_ROOM * np.clip(to_go / width, 0.0, 1.0)
+            early, rate = braking_envelope(0.0, a["lane_end"] - STOP_MARGIN - room, self.cfg.route_brake)
+            lower = held & (early < limit)
+            limit, slope = np.where(lower, early, limit), np.where(lower, rate, slope)
+        return limit, slope
 
     def safety_inputs(self, targets: dict[str, torch.Tensor] | None = None) -> SafetyInputs:
         """Frenet states, neighbours / booths in each ego's frame, road edges, CLF targets.
@@ -442,8 +483,8 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
             changing = (a["lane_escape"] != 0) & (np.sign(shift) == a["lane_escape"])
         else:
             drive, changing = None, np.zeros_like(alive)
-        limit = np.where(changing, a["change_limit"], a["speed_limit"])[..., None]
-        limit_slope = np.where(changing, a["change_limit_slope"], a["speed_limit_slope"])[..., None]
+        limit, limit_slope = self._change_limits(changing, beside & (-a["lane_escape"][..., None] * d_rel > 0))
+        limit, limit_slope = limit[..., None], limit_slope[..., None]
         limited = np.isfinite(limit) & alive[..., None]
         # the limit, its slope along the lane and where it was taken (see safety.speed_limit)
         limit_ctx = np.where(limited, np.concatenate([limit, limit_slope, a["x"][..., :1]], -1),
@@ -453,9 +494,11 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
                  "road": np.ascontiguousarray(bounded[..., ::-1]),  # corridor rows are (upper, lower)
                  "speed_limit": limited}
         if drive is not None:
-            clf_targets = {"speed": drive[..., :1], "heading": self._lateral_offset(drive[..., 1])[..., None]}
+            offset = self._lateral_offset(drive[..., 1])
+            clf_targets = {"speed": drive[..., :1]}
         else:
-            clf_targets = {"speed": speed[..., None], "heading": np.zeros_like(speed)[..., None]}
+            offset, clf_targets = np.zeros_like(speed), {"speed": speed[..., None]}
+        clf_targets["heading"] = np.stack([offset, heading_clf_gain(speed).astype(float_type)], -1)
         lb, ub = self._control_bounds_np()
         # the heading limit's context: the planning heading's offset from the body's, and the steering bound
         heading_ctx = np.stack([a["heading_offset"], ub[..., 0]], -1).astype(float_type)

@@ -93,6 +93,19 @@ def tight_lanes(network) -> frozenset:
                      if 0.0 < _radius(lane) < MIN_TURN_RADIUS)
 
 
+def dead_ends(network) -> frozenset:
+    """Indices of the lanes that end inside the map: no lane begins where they end (within
+    :data:`CONTINUATION_GAP`), though roads leave their end node (an acceleration lane, the
+    bottleneck's outer lanes). Lanes into a map exit (no road leaves) are not among them."""
+    lanes = [lane for ends in network.graph.values() for group in ends.values() for lane in group]
+    out = set()
+    for lane in lanes:
+        after = [c for group in network.graph.get(lane.index[1], {}).values() for c in group]
+        if after and min(float(np.linalg.norm(_start(c) - _end(lane))) for c in after) > CONTINUATION_GAP:
+            out.add(lane.index)
+    return frozenset(out)
+
+
 def _start(lane) -> np.ndarray:
     return np.asarray(lane.position(0.0, 0.0), dtype=float)
 

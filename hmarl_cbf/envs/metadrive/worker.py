@@ -64,7 +64,7 @@ from . import frenet
 from .action_map import ActionMap
 from .conflicts import STOP_BRAKE, ConflictZones, marked_line
 from .observation import OBSERVATIONS, feature_observation, features_dim
-from .route import RouteProfiles, braking_envelope, closed_lanes
+from .route import CHANGE_ROOM, CONTINUATION_GAP, RouteProfiles, braking_envelope, closed_lanes, dead_ends
 from .scenarios import SCENARIOS, scenario_class
 
 #: MetaDrive's per-vehicle termination flags, in the order of ``finished[...]["flags"]``.
@@ -186,6 +186,7 @@ class SlotWorker:
         self.obs_dim = 0
         self.speed = np.zeros(n_slots)  # of the last features (the state the next action acts on)
         self._lane_cache: dict[int, tuple[np.ndarray, Any]] = {}  # id(lane) -> (frame, edges or None)
+        self.dead_ends: frozenset = frozenset()  # lanes that end inside the map (route.dead_ends)
 
     # ------------------------------------------------------------------ episode control
     def reset(self, seed: int) -> dict[str, Any]:
@@ -203,6 +204,7 @@ class SlotWorker:
         self.booths = self._booths()
         net = self.env.current_map.road_network
         self.routes = RouteProfiles(net, *self.route_params, closed=closed_lanes(net, self.booths))
+        self.dead_ends = dead_ends(net)
         if self.conflicts is None:  # the same map every episode (zones by lane index)
             self.conflicts = ConflictZones(net, self.routes.closed)
         self.conflicts.reset()
@@ -351,11 +353,15 @@ class SlotWorker:
 
     # ------------------------------------------------------------------ features
     def _booths(self) -> np.ndarray:
-        """``[O, 5]`` tollgate booths: centre, heading, length, width."""
+        """``[O, 5]`` tollgate booths of the current map: centre, heading, length, width. Read
+        from the map's blocks: MetaDrive's engine keeps the booths of earlier resets among its
+        objects, detached from the scene (one more set per reset)."""
         rows = []
-        for obj in self.env.engine.get_objects().values():
-            if type(obj).__name__ == "TollGateBuilding":
-                rows.append([obj.position[0], obj.position[1], obj.heading_theta, obj.BUILDING_LENGTH, obj.lane_width])
+        for block in self.env.current_map.blocks:
+            for obj in getattr(block, "_block_objects", None) or ():
+                if type(obj).__name__ == "TollGateBuilding":
+                    rows.append([obj.position[0], obj.position[1], obj.heading_theta, obj.BUILDING_LENGTH,
+                                 obj.lane_width])
         return np.array(rows, dtype=float).reshape(-1, 5)
 
     def _scene_vehicles(self):
@@ -562,27 +568,32 @@ class SlotWorker:
     def _lane_geometry(self, lane, lanes, position) -> tuple[np.ndarray, tuple]:
         """``(frame, (d_lo, d_hi, lo_marked, hi_marked))`` of ``lane`` at ``position``, cached per
         lane (reset clears it): the frame always; the edges where they do not depend on where
-        along the lane the vehicle is (parallel straight or concentric circular lanes: checked
-        at two places on first use), else recomputed every time."""
+        along the lane the vehicle is (parallel straight or concentric circular lanes of the same
+        extent: checked at its start, middle and end on first use), else recomputed every time."""
         hit = self._lane_cache.get(id(lane))
         if hit is None:
             edges = self._edges(lane, lanes, position)
-            there = self._edges(lane, lanes, lane.position(0.5 * lane.length, 0.0))
-            constant = abs(edges[0] - there[0]) < 1e-9 and abs(edges[1] - there[1]) < 1e-9 and edges[2:] == there[2:]
+            constant = True
+            for at in (0.01, 0.5, 0.99):  # (a lane beside may end, or begin, part-way)
+                there = self._edges(lane, lanes, lane.position(at * lane.length, 0.0))
+                constant &= np.allclose(edges[:2], there[:2], rtol=0.0, atol=1e-9) and edges[2:] == there[2:]
             self._lane_cache[id(lane)] = (frenet.lane_frame(lane), edges if constant else None)
             return self._lane_cache[id(lane)][0], edges
         frame, edges = hit
         return frame, edges if edges is not None else self._edges(lane, lanes, position)
 
-    @staticmethod
-    def _edges(lane, lanes, position) -> tuple[float, float, bool, bool]:
+    def _edges(self, lane, lanes, position) -> tuple[float, float, bool, bool]:
         """``(d_lo, d_hi, lo_marked, hi_marked)``: the right and left edges of the drivable part
         of the road around ``lane``, as lateral offsets (left-positive) in ``lane``'s frame at
         the vehicle's position: from ``lane`` outwards across broken lines, up to the first
         continuous line or road edge (crossing either is out of road for MetaDrive; the
         tollgate's booth lanes are walled in by them). A side without a line of its own
         (junction and roundabout lanes: the nearby lines belong to other roads) is reported as
-        unmarked and ends at the group's outermost lane edge."""
+        unmarked and ends at the group's outermost lane edge. A lane beside that ends within
+        :data:`~.route.CHANGE_ROOM` ahead counts in proportion to the length it has left (its
+        part of the road narrows to nothing at its end, so a vehicle straddling into it is
+        brought back in time: the road edge past an acceleration lane is a continuous line),
+        and one that has not begun yet does not count."""
         def line(other, side):  # side +1 left line, −1 right line
             return str(other.line_types[0 if side > 0 else 1]) if getattr(other, "line_types", None) else ""
 
@@ -593,13 +604,23 @@ class SlotWorker:
             point = other.position(long_o, -side * other.width_at(long_o) / 2)  # MetaDrive lateral: right-positive
             return -lane.local_coordinates(point)[1], marked
 
+        def ahead(other):  # how far the lane goes on past the vehicle (−inf: it has not begun here)
+            long_o, _ = other.local_coordinates(position)
+            if long_o < -CONTINUATION_GAP:
+                return -np.inf
+            return other.length - long_o if other.index in self.dead_ends else np.inf
+
         def edge(side):
             k = next((i for i, other in enumerate(lanes) if other is lane), 0)
             step = -1 if side > 0 else 1  # lane 0 is the leftmost
-            while 0 <= k + step < len(lanes) and "BROKEN" in line(lanes[k], side):
-                k += step
             if all("BROKEN" in line(lanes[j], side) or not offset(lanes[j], side)[1] for j in range(len(lanes))):
-                k = 0 if side > 0 else len(lanes) - 1  # no line at all on this side: the group's edge
+                return offset(lanes[0 if side > 0 else len(lanes) - 1], side)  # no line on this side: the group's edge
+            while 0 <= k + step < len(lanes) and "BROKEN" in line(lanes[k], side):
+                room = ahead(lanes[k + step])
+                if room < CHANGE_ROOM:  # a lane beside that ends (or has not begun): its part drops out
+                    inner, (outer, marked) = offset(lanes[k], side)[0], offset(lanes[k + step], side)
+                    return inner + (outer - inner) * float(np.clip(room / CHANGE_ROOM, 0.0, 1.0)), marked
+                k += step
             return offset(lanes[k], side)
 
         (lo, lo_marked), (hi, hi_marked) = edge(-1), edge(+1)
