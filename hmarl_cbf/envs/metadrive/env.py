@@ -67,8 +67,8 @@ def heading_clf_gain(speed):
     if isinstance(speed, torch.Tensor):
         return (1.0 / (LATERAL_TIME * speed.clamp(min=1e-3))).clamp(max=HEADING_GAIN)
     return np.minimum(HEADING_GAIN, 1.0 / (LATERAL_TIME * np.maximum(speed, 1e-3)))
-#: The vehicle barrier's super-ellipse power (:func:`~hmarl_cbf.safety.frenet_ellipse_distance`).
-VEHICLE_BARRIER_POWER = 4
+#: The vehicle barrier's super-ellipse power and corner fit (:func:`~hmarl_cbf.safety.frenet_ellipse_distance`).
+VEHICLE_BARRIER_POWER, VEHICLE_ACROSS_SHARE = 4, 0.5
 #: The booth barrier's power and corner fit: a vehicle passes a booth alongside, 0.7 m from it
 #: in an open booth lane (booths stand in every other lane, 3.5 m apart), so the safe set hugs
 #: the booth's sides across the lane (``C = 1.03 c + m_d``; the symmetric q = 4 fit, ``1.19 c +
@@ -381,7 +381,7 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         c = self.cfg
         barriers = [  # the features hold both bodies' extents and the headway term (see safety_inputs)
             frenet_ellipse_distance("vehicles", c.longitudinal_margin, c.lateral_margin, VEHICLE_BARRIER_POWER,
-                                    alpha_default=c.cbf_gain),
+                                    VEHICLE_ACROSS_SHARE, alpha_default=c.cbf_gain),
             frenet_ellipse_distance("obstacles", c.longitudinal_margin, c.lateral_margin, BOOTH_BARRIER_POWER,
                                     BOOTH_ACROSS_SHARE, alpha_default=c.cbf_gain),
             # the road and the route's speed limit stay hard when an infeasible QP is relaxed
@@ -460,7 +460,7 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         beside = a["others_beside"] & a["others_mask"] & alive[..., None]
         d_rel = a["others"][..., 1] - a["x"][..., 1:2]
         _, across = superellipse_axes(0.0, a["others"][..., 5], c.longitudinal_margin, c.lateral_margin,
-                                      VEHICLE_BARRIER_POWER)
+                                      VEHICLE_BARRIER_POWER, VEHICLE_ACROSS_SHARE)
         reach = np.where(beside, across, np.inf)
         left, right = beside & (d_rel > 0), beside & (d_rel < 0)
         upper = np.min(np.where(left, a["others"][..., 1] - reach, np.inf), -1, initial=np.inf)
