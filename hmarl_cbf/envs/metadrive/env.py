@@ -69,10 +69,10 @@ def heading_clf_gain(speed):
     return np.minimum(HEADING_GAIN, 1.0 / (LATERAL_TIME * np.maximum(speed, 1e-3)))
 #: The vehicle barrier's super-ellipse power and corner fit (:func:`~hmarl_cbf.safety.frenet_ellipse_distance`).
 VEHICLE_BARRIER_POWER, VEHICLE_ACROSS_SHARE = 4, 0.5
-#: The booth barrier's power and corner fit: a vehicle passes a booth alongside, 0.7 m from it
+#: The booth barrier's power and corner fit: a vehicle passes a booth alongside, 0.8 m from it
 #: in an open booth lane (booths stand in every other lane, 3.5 m apart), so the safe set hugs
 #: the booth's sides across the lane (``C = 1.03 c + m_d``; the symmetric q = 4 fit, ``1.19 c +
-#: m_d``, reached into the open lane and held every vehicle at the booths' entrance).
+#: m_d`` ≈ 3.7 m, reached past the open lane's centre and held every vehicle at the booths' entrance).
 BOOTH_BARRIER_POWER, BOOTH_ACROSS_SHARE = 8, 0.8
 
 
