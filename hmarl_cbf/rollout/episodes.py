@@ -70,7 +70,10 @@ def run_episodes(
             parameters), ``"rules"`` (rule-based skills, driving suite), ``"metadrive-idm"``
             (MetaDrive's IDM drives, driving suite); ignored when
             ``policy_obj`` (an object with ``select_skills`` / ``qp_parameters``) is given.
-        seed: seeds the env (batch ``k`` is reset with ``seed + k``) and the policy.
+        seed: seeds the env (batch ``k`` of ``batch`` episodes is reset with ``seed + k·batch``)
+            and the policy. On MetaDrive episode ``e`` is then the episode of seed ``seed + e``
+            whatever the batch (:func:`~hmarl_cbf.envs.metadrive.env.episode_seeds`), and the
+            policy's random generator is the batch's.
         env_args: env arguments (validated by the env).
         batch: episodes run in parallel.
         keep_trajectories: also return ``positions [E, T, N, 2]``, ``headings [E, T, N]``,
@@ -102,9 +105,9 @@ def run_episodes(
     n_batches = math.ceil(episodes / batch)
     for k in range(n_batches):
         B = min(batch, episodes - k * batch)
-        env = make_env(env_name, num_envs=B, device=device, seed=seed + k, **env_args)
+        env = make_env(env_name, num_envs=B, device=device, seed=seed + k * batch, **env_args)
         try:
-            obs = env.reset(seed=seed + k)
+            obs = env.reset(seed=seed + k * batch)
             skills, layer = env.make_skills(), env.make_safety_layer()
             gen = torch.Generator(device=env.device).manual_seed(seed * 1_000_003 + k)
             pol = policy_obj or POLICIES[policy](layer.spec.default(env.dtype).to(env.device), gen)
@@ -164,7 +167,7 @@ def run_episodes(
     metrics["agent_sps"] = env_steps * env.n_agents / wall
     config = {"env": env_name, "env_args": env_args, "policy": policy if policy_obj is None else
               getattr(policy_obj, "name", type(policy_obj).__name__), "episodes": episodes, "seed": seed,
-              "batch_seeds": [seed + k for k in range(n_batches)],
+              "batch_seeds": [seed + k * batch for k in range(n_batches)],
               "n_agents": env.n_agents, "max_steps": env.max_steps}
     info = {} if not outcomes else {"outcomes": outcomes, "causes": cause_rates(outcomes)}
     info["machine"] = {"platform": platform.platform(), "processor": platform.processor(),

@@ -615,3 +615,22 @@ def test_a_failing_worker_leaves_no_stale_answer_behind(mailboxes):
         assert after == [before[0] + 1, before[1] + 2]  # worker 1 also stepped during the failed call
     finally:
         pool.close()
+
+
+def test_a_metadrive_episode_is_the_same_however_the_episodes_are_batched():
+    """Env ``k`` of a batch reset with seed ``s`` plays the episode of seed ``s + k`` (so
+    ``hmarl rollout --seed`` names the same episodes on a machine of any core count), a single
+    env reset with ``s`` plays that of ``s``, and resets without a seed go on to new episodes."""
+    from hmarl_cbf.envs.metadrive.env import episode_seeds
+
+    assert episode_seeds(30000, [0, 1, 2]) == [episode_seeds(30000 + k, [0])[0] for k in range(3)]
+    assert episode_seeds(30000, [1]) == episode_seeds(30001, [0])
+    assert len(set(episode_seeds(30000, [0, 1, 2]))) == 3
+    env = make_env("metadrive-merging", num_envs=1, seed=5, n_agents=2, processes=False)
+    try:
+        env.reset(seed=30001)
+        assert env._episode_seeds == episode_seeds(30001, [0])
+        env.reset()
+        assert env._episode_seeds != episode_seeds(30001, [0])
+    finally:
+        env.close()

@@ -76,6 +76,14 @@ VEHICLE_BARRIER_POWER, VEHICLE_ACROSS_SHARE = 4, 0.5
 BOOTH_BARRIER_POWER, BOOTH_ACROSS_SHARE = 8, 0.8
 
 
+def episode_seeds(seed: int, envs: list[int]) -> list[int]:
+    """MetaDrive's episode seeds of envs ``envs`` reset with ``seed``: env ``k``'s follows from
+    ``seed + k`` alone, so env ``k`` of a batch reset with ``seed`` plays the episode a single env
+    reset with ``seed + k`` plays, however the episodes are batched."""
+    return [int(torch.randint(0, 999_999, (1,), generator=torch.Generator().manual_seed(int(seed) + k)))
+            for k in envs]
+
+
 def body_extent(heading: float) -> float:
     """Half the vehicle body's extent across its lane at relative heading ``heading`` [m]:
     ``½ (W cos ψ + L |sin ψ|)`` (increasing in ``|ψ|`` up to ``atan(L / W)`` ≈ 68°)."""
@@ -218,7 +226,10 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         which = list(range(self.num_envs)) if env_mask is None else torch.nonzero(env_mask).flatten().tolist()
         if seed is not None:
             self.seed(seed)
-        seeds = [int(torch.randint(0, 999_999, (1,), generator=self.generator)) for _ in which]
+            seeds = episode_seeds(seed, which)
+            torch.randint(0, 999_999, (len(which),), generator=self.generator)  # later resets go on from here
+        else:
+            seeds = [int(torch.randint(0, 999_999, (1,), generator=self.generator)) for _ in which]
         for k, data in zip(which, self.pool.call("reset", [(s,) for s in seeds], which), strict=True):
             self._data[k] = data
             self._episode_seeds[k] = seeds[which.index(k)]
