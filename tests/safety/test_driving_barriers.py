@@ -337,3 +337,26 @@ def test_the_ellipse_barrier_is_negative_only_where_the_bodies_could_touch(power
     x = torch.cat([passing, torch.zeros(97, 3, dtype=D64)], -1)
     b_pass = bar.fn(x[:, None], y[:97], None)[:, 0]
     assert bool((b_pass > 0).all()) == (power == 8)
+
+
+@pytest.mark.parametrize("power,across_share,other", [(4, 0.5, "vehicle"), (8, 0.8, "booth")])
+def test_a_nonnegative_ellipse_barrier_means_the_rotated_bodies_are_apart(power, across_share, other):
+    """Brute force on the simulator's rectangles: over dense random relative poses (both
+    headings off the lane), wherever the barrier built from the features' summed half extents
+    is ``b ≥ 0`` — with no margins at all — the separating-axis distance between the ego's and
+    the other's rectangles is positive."""
+    from hmarl_cbf.envs.metadrive.frenet import _extents, rect_separation
+    from hmarl_cbf.envs.metadrive.worker import VEHICLE_LENGTH, VEHICLE_WIDTH
+
+    rng = np.random.default_rng(7)
+    n = 20000
+    length, width, turn = (VEHICLE_LENGTH, VEHICLE_WIDTH, 0.6) if other == "vehicle" else (10.0, 3.5, 0.0)
+    ego_head, other_head = rng.uniform(-0.4, 0.4, n), rng.uniform(-turn, turn, n)
+    rel = np.stack([rng.uniform(-14, 14, n), rng.uniform(-6, 6, n)], -1)  # other's centre, ego at the origin
+    ext = np.array([_extents(ego_head[i], 0.0, other_head[i], length, width, VEHICLE_LENGTH, VEHICLE_WIDTH)
+                    for i in range(n)])
+    A, C = superellipse_axes(ext[:, 0], ext[:, 1], 0.0, 0.0, power, across_share)
+    b = (rel[:, 0] / A) ** power + (rel[:, 1] / C) ** power - 1.0
+    sep = rect_separation(np.zeros((n, 2)), ego_head, VEHICLE_LENGTH, VEHICLE_WIDTH, rel, other_head, length, width)
+    assert (b >= 0).sum() > n // 4 and (sep < 0).sum() > n // 20  # both sides of the claim sampled
+    assert (sep[b >= 0] > 0).all()
