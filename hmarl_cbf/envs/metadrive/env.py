@@ -61,12 +61,6 @@ HEADING_GAIN, HEADING_MAX = 0.3, 0.15
 #: 0.36 rad/s against 0.25): a lane change overshot its lane into the next line.
 LATERAL_TIME = 1.0 / (HEADING_GAIN * 5.0)
 
-
-def heading_clf_gain(speed):
-    """``[...]`` the heading CLF's gain ``k`` [rad/m] at ``speed`` [m/s] (numpy or torch)."""
-    if isinstance(speed, torch.Tensor):
-        return (1.0 / (LATERAL_TIME * speed.clamp(min=1e-3))).clamp(max=HEADING_GAIN)
-    return np.minimum(HEADING_GAIN, 1.0 / (LATERAL_TIME * np.maximum(speed, 1e-3)))
 #: The vehicle barrier's super-ellipse power and corner fit (:func:`~hmarl_cbf.safety.frenet_ellipse_distance`).
 VEHICLE_BARRIER_POWER, VEHICLE_ACROSS_SHARE = 4, 0.5
 #: The booth barrier's power and corner fit: a vehicle passes a booth alongside, 0.8 m from it
@@ -74,6 +68,13 @@ VEHICLE_BARRIER_POWER, VEHICLE_ACROSS_SHARE = 4, 0.5
 #: the booth's sides across the lane (``C = 1.03 c + m_d``; the symmetric q = 4 fit, ``1.19 c +
 #: m_d`` ≈ 3.7 m, reached past the open lane's centre and held every vehicle at the booths' entrance).
 BOOTH_BARRIER_POWER, BOOTH_ACROSS_SHARE = 8, 0.8
+
+
+def heading_clf_gain(speed):
+    """``[...]`` the heading CLF's gain ``k`` [rad/m] at ``speed`` [m/s] (numpy or torch)."""
+    if isinstance(speed, torch.Tensor):
+        return (1.0 / (LATERAL_TIME * speed.clamp(min=1e-3))).clamp(max=HEADING_GAIN)
+    return np.minimum(HEADING_GAIN, 1.0 / (LATERAL_TIME * np.maximum(speed, 1e-3)))
 
 
 def episode_seeds(seed: int, envs: list[int]) -> list[int]:

@@ -95,8 +95,8 @@ def tight_lanes(network) -> frozenset:
 
 def dead_ends(network) -> frozenset:
     """Indices of the lanes that end inside the map: no lane begins where they end (within
-    :data:`CONTINUATION_GAP`), though roads leave their end node (an acceleration lane, the
-    bottleneck's outer lanes). Lanes into a map exit (no road leaves) are not among them."""
+    :data:`CONTINUATION_GAP`), though roads leave their end node (the merging scenario's
+    acceleration lane). Lanes into a map exit (no road leaves) are not among them."""
     lanes = [lane for ends in network.graph.values() for group in ends.values() for lane in group]
     out = set()
     for lane in lanes:
