@@ -9,12 +9,13 @@ config as ``config.yaml``, so ``eval`` and ``resume`` need only the run director
 from __future__ import annotations
 
 import dataclasses
-import difflib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import yaml
+
+from .names import did_you_mean
 
 
 class ConfigError(ValueError):
@@ -246,9 +247,8 @@ def _apply(obj, data: dict[str, Any], prefix: str = "") -> None:
     fields = {f.name: f for f in dataclasses.fields(obj)}
     for key, value in data.items():
         if key not in fields:
-            close = difflib.get_close_matches(key, fields, n=1)
-            hint = f"; did you mean {prefix + close[0]!r}?" if close else ""
-            raise ConfigError(f"unknown config key {prefix + key!r}{hint} (valid: {', '.join(sorted(fields))})")
+            raise ConfigError(f"unknown config key {prefix + key!r}{did_you_mean(key, fields, prefix)} "
+                              f"(valid: {', '.join(sorted(fields))})")
         current = getattr(obj, key)
         if dataclasses.is_dataclass(current):
             if not isinstance(value, dict):

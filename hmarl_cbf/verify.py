@@ -2,32 +2,17 @@
 
 from __future__ import annotations
 
-import importlib
 import importlib.util
 import platform
-from importlib import metadata
 
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
-OPTIONAL = {
-    "cvxpy": "test extra: reference QP solver",
-    "clarabel": "test extra: reference QP solver",
-    "qpth": "bench extra: compared in `hmarl bench qp`",
-    "cvxpylayers": "bench extra: compared in `hmarl bench qp`",
-    "proxsuite": "bench extra: compared in `hmarl bench qp`",
-    "matplotlib": "plots and trajectory pictures",
-    "tensorboard": "TensorBoard logs of training runs (CSV is always written)",
-    "metadrive": "metadrive extra: driving suite",
-    "ray": "ray extra: distributed rollouts",
-}
+from .machine import declared_extras, version
 
-
-def _version(dist: str) -> str | None:
-    try:
-        return metadata.version(dist)
-    except metadata.PackageNotFoundError:
-        return None
+#: Installed by ``make bench`` outside the extras (qpth 0.0.18 declares numpy<2, so it goes in with --no-deps).
+BENCH_NO_DEPS = ("qpth",)
 
 
 def _check_qp() -> str:
@@ -104,8 +89,9 @@ def verify_install() -> bool:
     table.add_column("detail")
     ok = True
     table.add_row("python", "ok", platform.python_version())
-    for dist in ("hmarl-cbf", "torch", "numpy", "pyyaml", "rich", "gymnasium", "pettingzoo"):
-        v = _version(dist)
+    for dist in ("hmarl-cbf", "torch", "numpy", "numba", "pyyaml", "rich", "gymnasium", "pettingzoo", "matplotlib",
+                 "tqdm", "tensorboard"):
+        v = version(dist)
         ok &= v is not None
         table.add_row(dist, "ok" if v else "MISSING", v or "pip install -e .")
     for name, check in (("qp solver", _check_qp), ("safety layer", _check_safety), ("lidar envs", _check_envs)):
@@ -114,12 +100,15 @@ def verify_install() -> bool:
         except Exception as err:  # noqa: BLE001 - reported, not raised
             ok = False
             table.add_row(name, "FAILED", str(err))
-    for mod, purpose in OPTIONAL.items():
-        try:
-            importlib.import_module(mod)
-            table.add_row(mod, "ok", f"{_version(mod) or _version(mod + '-simulator') or '?'} ({purpose})")
-        except Exception:  # noqa: BLE001 - optional
-            table.add_row(mod, "not installed", purpose)
+    for extra, dists in declared_extras().items():  # exactly the extras pyproject.toml declares
+        found = {d: version(d) for d in dists}
+        missing = [d for d, v in found.items() if v is None]
+        detail = ", ".join(f"{d} {v}" for d, v in found.items() if v)
+        table.add_row(f"extra {extra}", "ok" if not missing else "not installed",
+                      detail if not missing else escape(f"missing {', '.join(missing)}: pip install -e '.[{extra}]'"))
+    for dist in BENCH_NO_DEPS:
+        v = version(dist)
+        table.add_row(dist, "ok" if v else "not installed", v or "make bench (installs it with --no-deps)")
     if importlib.util.find_spec("metadrive") is not None:  # the extra is installed: it must work
         try:
             table.add_row("driving suite", "ok", _check_metadrive())

@@ -15,6 +15,19 @@ def test_verify_install_reports_core_ok(capsys):
     assert "core OK" in out and "qp solver" in out
 
 
+def test_verify_install_reports_exactly_the_extras_pyproject_declares(capsys):
+    """One row per optional-dependency group of pyproject.toml, none more (read from the file itself)."""
+    import re
+    import tomllib
+    from pathlib import Path
+
+    declared = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())["project"][
+        "optional-dependencies"]
+    main(["verify-install"])
+    rows = re.findall(r"│ extra (\S+)", capsys.readouterr().out)
+    assert rows == list(declared), (rows, list(declared))
+
+
 def test_bench_qp_writes_json_and_markdown(tmp_path):
     js, md = tmp_path / "b.json", tmp_path / "b.md"
     assert main(["bench", "qp", "--quick", "--batches", "16", "--solvers", "hmarl", "--repeats", "1",

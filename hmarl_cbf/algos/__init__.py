@@ -3,6 +3,7 @@
 Capability flags: ``on_policy``, ``hierarchical``, ``safety_layer``.
 """
 
+from ..names import did_you_mean
 from .hmarl_cbf import HMARLCBF
 from .hmarl_cbf_offpolicy import HMARLCBFOffPolicy
 
@@ -14,12 +15,9 @@ ALGORITHMS = {
 
 
 def get_algorithm(name: str):
-    import difflib
-
     if name not in ALGORITHMS:
-        close = difflib.get_close_matches(name, ALGORITHMS, n=1)
-        hint = f"; did you mean {close[0]!r}?" if close else ""
-        raise ValueError(f"unknown algorithm {name!r}{hint} (registered: {', '.join(sorted(ALGORITHMS))})")
+        raise ValueError(f"unknown algorithm {name!r}{did_you_mean(name, ALGORITHMS)} "
+                         f"(registered: {', '.join(sorted(ALGORITHMS))})")
     return ALGORITHMS[name]
 
 

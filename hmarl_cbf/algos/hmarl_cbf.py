@@ -16,7 +16,7 @@ import torch
 from torch import nn
 
 from ..config import TrainConfig
-from ..policies import QPParameterActor, SkillActor, ValueNet, gaussian_sample
+from ..networks import QPParameterActor, SkillActor, ValueNet, gaussian_sample
 from .base import HierarchicalAgent
 from .ppo import clipped_policy_loss, normalize, value_loss
 from .smdp import gae, high_level_targets

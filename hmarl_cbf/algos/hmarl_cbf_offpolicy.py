@@ -26,7 +26,7 @@ import torch
 from torch import nn
 
 from ..config import TrainConfig
-from ..policies import MonotonicMixer, SkillQNet, SquashedGaussianQPActor, TwinQ, gaussian_sample
+from ..networks import MonotonicMixer, SkillQNet, SquashedGaussianQPActor, TwinQ, gaussian_sample
 from .base import HierarchicalAgent
 from .qmix import conditional_greedy, row_inputs, skill_epochs, smdp_q_targets
 from .replay import ReplayBuffer

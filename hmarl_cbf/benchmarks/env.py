@@ -8,7 +8,6 @@ default parameters, and ``env.step``. Measured after warm-up, under ``torch.no_g
 from __future__ import annotations
 
 import json
-import platform
 import time
 from pathlib import Path
 
@@ -16,6 +15,7 @@ import numpy as np
 import torch
 
 from ..envs import make_env
+from ..machine import machine_info
 from ..rollout import UniformSkillPolicy
 
 
@@ -80,9 +80,7 @@ def run_env_benchmark(env_name: str, batches=(1, 64, 1024), modes=("raw", "safet
             print(f"{env_name:<22} {batch:>6} {rec['n_agents']:>6} {mode:>7} {rec['env_steps_per_s']:>12.0f} "
                   f"{rec['agent_steps_per_s']:>14.0f}")
     result = {"records": records, "timing": f"best of {repeats} blocks of {n_steps} steps after 5 warm-up steps",
-              "machine": {"platform": platform.platform(), "processor": platform.processor(),
-                                              "torch": torch.__version__, "threads": torch.get_num_threads(),
-                                              "device": device}}
+              "machine": {**machine_info(), "device": device}}
     if json_path:
         Path(json_path).parent.mkdir(parents=True, exist_ok=True)
         Path(json_path).write_text(json.dumps(result, indent=2))
@@ -183,9 +181,7 @@ def run_metadrive_benchmark(env_name: str, processes=(1, 2), modes=("raw", "safe
     result = {"records": records, "ratios": ratios,
               "timing": f"{repeats} blocks of {n_steps} steps after 10 warm-up steps, all timed; overhead = time "
                         "per step outside MetaDrive's step / time inside it, on the same steps",
-              "machine": {"platform": platform.platform(), "processor": platform.processor(),
-                          "torch": torch.__version__, "metadrive": metadrive_version(),
-                          "metadrive_assets": asset_mode(), "threads": torch.get_num_threads()}}
+              "machine": {**machine_info(), "metadrive": metadrive_version(), "metadrive_assets": asset_mode()}}
     if json_path:
         Path(json_path).parent.mkdir(parents=True, exist_ok=True)
         Path(json_path).write_text(json.dumps(result, indent=2))

@@ -9,13 +9,14 @@ and an ``env_mask`` (partial reset), so a rollout never stops for one env.
 from __future__ import annotations
 
 import dataclasses
-import difflib
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import torch
+
+from ..names import did_you_mean
 
 
 @dataclass
@@ -51,10 +52,8 @@ def build_config(config_cls, kwargs: dict[str, Any], env_name: str):
     fields = {f.name: f for f in dataclasses.fields(config_cls)}
     for key in kwargs:
         if key not in fields:
-            close = difflib.get_close_matches(key, fields, n=1)
-            hint = f"; did you mean {close[0]!r}?" if close else ""
             raise EnvArgumentError(
-                f"{env_name}: unknown argument {key!r}{hint} (valid: {', '.join(sorted(fields))})"
+                f"{env_name}: unknown argument {key!r}{did_you_mean(key, fields)} (valid: {', '.join(sorted(fields))})"
             )
     values = {}
     for key, value in kwargs.items():

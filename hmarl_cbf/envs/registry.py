@@ -6,10 +6,10 @@ names or arguments fail with a one-line error that lists what is valid.
 
 from __future__ import annotations
 
-import difflib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from ..names import did_you_mean
 from .base import BatchedMultiAgentEnv, EnvArgumentError
 
 
@@ -50,9 +50,8 @@ def env_names(suite: str | None = None) -> list[str]:
 
 def get_env_entry(name: str) -> EnvEntry:
     if name not in _REGISTRY:
-        close = difflib.get_close_matches(name, _REGISTRY, n=1)
-        hint = f"; did you mean {close[0]!r}?" if close else ""
-        raise EnvArgumentError(f"unknown environment {name!r}{hint} (registered: {', '.join(env_names())})")
+        raise EnvArgumentError(f"unknown environment {name!r}{did_you_mean(name, _REGISTRY)} "
+                               f"(registered: {', '.join(env_names())})")
     return _REGISTRY[name]
 
 

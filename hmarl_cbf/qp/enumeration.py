@@ -28,7 +28,7 @@ from math import comb
 
 import torch
 
-from .kkt import SINGULAR_PIVOT, dual_feasible, row_scale, solve_active_set
+from .kkt import SINGULAR_PIVOT, dual_feasible, row_scale, solve_equality_qp
 from .planar import solve_planar
 from .status import QPStatus
 
@@ -434,7 +434,7 @@ def _chunked(fn, H, F, G, h, tol, per_problem: int, supports):
 
 def _kkt_holds(H, F, G, h, idx, tol):
     """KKT point of the active set ``idx`` and whether it is optimal (primal and dual feasible)."""
-    x, lam, ok = solve_active_set(H, F, G, h, idx, idx >= 0)
+    x, lam, ok = solve_equality_qp(H, F, G, h, idx, idx >= 0)
     viol = ((G @ x.unsqueeze(-1)).squeeze(-1) - h) / row_scale(G, h, x)
     return x, lam, ok, ok & (viol <= tol).all(-1) & dual_feasible(lam, tol)
 
@@ -497,7 +497,7 @@ def solve_enumeration(H, F, G, h, tol: float = 1e-9, warm: torch.Tensor | None =
     if rest.numel():
         outs = _chunked(_solve_chunk, H[rest], F[rest], G[rest], h[rest], tol, C * max(M, n), supports)
         idx_r, status_r = torch.cat([o[0] for o in outs]), torch.cat([o[1] for o in outs])
-        x_r, lam_r, ok_r = solve_active_set(H[rest], F[rest], G[rest], h[rest], idx_r, idx_r >= 0)
+        x_r, lam_r, ok_r = solve_equality_qp(H[rest], F[rest], G[rest], h[rest], idx_r, idx_r >= 0)
         idx, status = idx.index_put((rest,), idx_r), status.index_put((rest,), status_r)
         x, lam, ok = x.index_put((rest,), x_r), lam.index_put((rest,), lam_r), ok.index_put((rest,), ok_r)
     return idx, status, x, lam, ok

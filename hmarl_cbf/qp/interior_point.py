@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import torch
 
-from .kkt import dual_feasible, row_scale, solve_active_set
+from .kkt import dual_feasible, row_scale, solve_equality_qp
 from .status import QPStatus
 
 
@@ -144,7 +144,7 @@ def polish(H, F, G, h, x, z, s, status, tol: float = 1e-9, rounds: int = 4):
     slots = torch.arange(n, device=G.device)
     scale = row_scale(G, h, x)
     for r in range(rounds + 1):
-        xp, lam, ok = solve_active_set(H, F, G, h, idx, mask)
+        xp, lam, ok = solve_equality_qp(H, F, G, h, idx, mask)
         viol = ((G @ xp.unsqueeze(-1)).squeeze(-1) - h) / scale
         lam_S = torch.where(mask, torch.gather(lam, 1, idx.clamp(min=0)), torch.zeros_like(xp))
         primal, dual = (viol <= tol).all(-1), dual_feasible(lam, tol)

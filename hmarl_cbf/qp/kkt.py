@@ -72,7 +72,7 @@ def dual_feasible(lam: torch.Tensor, tol: float) -> torch.Tensor:
     return lam.amin(-1) >= -tol * (1.0 + lam.abs().amax(-1))
 
 
-def solve_active_set(H, F, G, h, idx, mask):
+def solve_equality_qp(H, F, G, h, idx, mask):
     """Solve the QP with the rows ``idx`` held as equalities.
 
     Args:

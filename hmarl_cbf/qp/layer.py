@@ -276,7 +276,7 @@ def solve_qp(
         if Hb.device.type != "cpu":
             raise ValueError(f"method='active_set' runs on the CPU, got tensors on {Hb.device}; use 'auto'")
         if not needs_grad(Hb, Fb, Gbar, hbar):  # rollouts: no autograd node at all
-            return _unflatten(*_solve_active_set(Hb, Fb, Gbar, hbar, layout, tol, H.dtype), layout)
+            return _unflatten(*_solve_compiled_no_grad(Hb, Fb, Gbar, hbar, layout, tol, H.dtype), layout)
         # compiled forward, implicit (KKT) backward
         x, lam, status, active = _QPFunction.apply(Hb, Fb, Gbar, hbar, "active_set", tol, max_iter, validate, None,
                                                    layout)
@@ -331,7 +331,7 @@ def _solve_unconstrained(Hb, Fb):
     return x, x.new_zeros(B, 0), status, torch.zeros(B, 0, dtype=torch.bool, device=x.device)
 
 
-def _solve_active_set(Hb, Fb, Gbar, hbar, layout: QPLayout, tol: float, dtype):
+def _solve_compiled_no_grad(Hb, Fb, Gbar, hbar, layout: QPLayout, tol: float, dtype):
     """:func:`.active_set.solve_active_set` on the stacked rows without autograd, finished as
     in :class:`_QPFunction` (unsolved points clipped, active flags from the active set).
     Returns ``x, lam, status, active`` over the rows of ``Ḡ``."""

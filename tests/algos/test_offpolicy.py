@@ -11,7 +11,7 @@ from hmarl_cbf.algos.qmix import conditional_greedy, skill_epochs, smdp_q_target
 from hmarl_cbf.algos.replay import ReplayBuffer
 from hmarl_cbf.algos.sac import alpha_loss, unit_log_prob
 from hmarl_cbf.config import load_config
-from hmarl_cbf.policies import MonotonicMixer
+from hmarl_cbf.networks import MonotonicMixer
 from hmarl_cbf.train import build
 
 

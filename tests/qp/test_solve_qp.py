@@ -359,7 +359,7 @@ def test_planar_solver_matches_exhaustive_enumeration():
     infeasible problems included, and uses its fallback only for the problems that need it."""
     from hmarl_cbf.qp import planar
     from hmarl_cbf.qp.enumeration import _solve_chunk
-    from hmarl_cbf.qp.kkt import solve_active_set
+    from hmarl_cbf.qp.kkt import solve_equality_qp
     from hmarl_cbf.qp.problem import prepare
 
     H, F, G, h = random_qps(900, 2, 10, seed=11, degenerate=True)
@@ -367,7 +367,7 @@ def test_planar_solver_matches_exhaustive_enumeration():
     Hb, Fb, Gb, hb, _ = prepare(H, F, G, h, -1.0, 1.0, validate=True)
     idx, status, x, lam, ok = planar.solve_planar(Hb, Fb, Gb, hb)
     idx_ref, status_ref = _solve_chunk(Hb, Fb, Gb, hb, 1e-9)
-    x_ref, lam_ref, _ = solve_active_set(Hb, Fb, Gb, hb, idx_ref, idx_ref >= 0)
+    x_ref, lam_ref, _ = solve_equality_qp(Hb, Fb, Gb, hb, idx_ref, idx_ref >= 0)
     assert torch.equal(status, status_ref)
     assert (status == QPStatus.INFEASIBLE).sum() >= 60
     solved = status == QPStatus.OPTIMAL

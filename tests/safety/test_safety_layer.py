@@ -464,9 +464,11 @@ def test_eliminated_clf_slacks_give_the_same_controls_and_gradients(monkeypatch)
     """Four two-variable QPs per agent (one per CLF activity pattern) solve the QP over
     [u, e] exactly: same controls, slacks, statuses and parameter gradients. (Elimination runs
     where the torch methods solve; on the CPU "auto" keeps the compiled solver's joint QP.)"""
+    from hmarl_cbf.safety import layer as layer_module
+
     calls = []
-    real = SafetyLayer._solve_slacks_eliminated
-    monkeypatch.setattr(SafetyLayer, "_solve_slacks_eliminated", lambda self, *a: calls.append(1) or real(self, *a))
+    real = layer_module.solve_slacks_eliminated
+    monkeypatch.setattr(layer_module, "solve_slacks_eliminated", lambda *a: calls.append(1) or real(*a))
     outs = []
     for eliminate in (False, True):
         layer, inputs, phi = _driving_layer_and_inputs(eliminate_slacks=eliminate, warm_start=False,
@@ -491,9 +493,9 @@ def test_fused_barrier_families_give_the_same_rows():
     import dataclasses
 
     layer, inputs, phi = _driving_layer_and_inputs()
-    assert [len(g) for g in layer._groups] == [2, 1]
+    assert [len(g) for g in layer.assembly.groups] == [2, 1]
     separate = SafetyLayer(layer.dynamics, [dataclasses.replace(b, fuse_key=None) for b in layer.barriers], layer.clfs)
-    assert [len(g) for g in separate._groups] == [1, 1, 1]
+    assert [len(g) for g in separate.assembly.groups] == [1, 1, 1]
     p = layer.spec.split(phi)
     G0, h0, v0 = layer.constraint_rows(inputs, p)
     G1, h1, v1 = separate.constraint_rows(inputs, p)
@@ -628,9 +630,11 @@ def test_compiled_clf_rows_and_dynamics_match_torch():
 def test_rollout_path_uses_compiled_rows_only_where_every_part_has_them(monkeypatch):
     """A driving layer's rollout builds its whole QP with the kernels; a family without one
     (the paper's circle) keeps the torch rows: the same controls either way, and certify too."""
+    from hmarl_cbf.safety import layer as layer_module
+
     calls = []
-    real = SafetyLayer._solve_compiled_rows
-    monkeypatch.setattr(SafetyLayer, "_solve_compiled_rows", lambda self, *a: calls.append(1) or real(self, *a))
+    real = layer_module.CompiledBackend
+    monkeypatch.setattr(layer_module, "CompiledBackend", lambda *a: calls.append(1) or real(*a))
     layer, inputs, phi = _driving_layer_and_inputs(seed=4, warm_start=False)
     with torch.no_grad():
         u1, _ = layer(inputs, phi)
@@ -728,10 +732,11 @@ def test_lidar_rollouts_use_compiled_rows_and_match_the_torch_path(name, monkeyp
     """Every LiDAR env's layer has kernels for all its parts, so its rollouts build the QP
     in numpy: the same controls, statuses and barrier values as the torch path."""
     from hmarl_cbf.envs import make_env
+    from hmarl_cbf.safety import layer as layer_module
 
     calls = []
-    real = SafetyLayer._solve_compiled_rows
-    monkeypatch.setattr(SafetyLayer, "_solve_compiled_rows", lambda self, *a: calls.append(1) or real(self, *a))
+    real = layer_module.CompiledBackend
+    monkeypatch.setattr(layer_module, "CompiledBackend", lambda *a: calls.append(1) or real(*a))
     env = make_env(name, num_envs=8, seed=1, dtype=D64)
     layer = env.make_safety_layer(warm_start=False)
     torch_path = env.make_safety_layer(method="enumerate", warm_start=False)
