@@ -47,13 +47,14 @@ def solve_with_policy(qp: AssembledQP, dynamics: ControlAffineDynamics, x: torch
                           bound_rows=qp.bound_rows, hard_solve=hard_solve)
     dtype = x.dtype
     fallback = (sol.status != QPStatus.OPTIMAL) & ~sol.relaxed  # (numpy or torch, as the solve's)
-    z = _torch(sol.x, dtype)
+    z = _torch(sol.x)  # in the solve's dtype (float64 on the compiled path) until the end
     if fallback.any():
         nu = dynamics.control_dim
         idx = _torch(fallback).nonzero().squeeze(-1)
-        lb, ub = _torch(qp.lb, dtype)[idx, :nu], _torch(qp.ub, dtype)[idx, :nu]
+        lb, ub = _torch(qp.lb, z.dtype)[idx, :nu], _torch(qp.ub, z.dtype)[idx, :nu]
         # a fallback computed from a broken (NaN) state: zero control
-        u_fb = torch.nan_to_num(dynamics.fallback_control(x[idx]), nan=0.0, posinf=0.0, neginf=0.0)
-        u_fb = torch.maximum(torch.minimum(u_fb.to(dtype), ub), lb)
+        u_fb = torch.nan_to_num(dynamics.fallback_control(x[idx].to(z.dtype)), nan=0.0, posinf=0.0, neginf=0.0)
+        u_fb = torch.maximum(torch.minimum(u_fb, ub), lb)
         z = z.index_put((idx,), torch.cat([u_fb, u_fb.new_zeros(idx.numel(), z.shape[1] - nu)], -1))
-    return Outcome(z, _torch(sol.status), _torch(sol.relaxed), _torch(fallback), _torch(sol.relaxation, dtype))
+    return Outcome(z.to(dtype), _torch(sol.status), _torch(sol.relaxed), _torch(fallback),
+                   _torch(sol.relaxation, dtype))
