@@ -147,7 +147,8 @@ def bicycle_corridor_kernel(x, bounds, index, gains, mask, turn_gain, accel_gain
             sign = -1.0 if k == 0 else 1.0  # upper, lower
             bk = bounds[a, 1] - x[a, index] if k == 0 else x[a, index] - bounds[a, 0]
             wx, wy = (sign, 0.0) if index == 0 else (0.0, sign)
-            G[a, k, 0], G[a, k, 1], h[a, k] = bicycle_position_row(wx, wy, 0.0, sign * vk, bk, c, s, v, gains[a, k, 0],
-                                                           gains[a, k, 1], turn_gain, accel_gain)
+            G[a, k, 0], G[a, k, 1], h[a, k] = bicycle_position_row(wx, wy, 0.0, sign * vk, bk, c, s, v,
+                                                                   gains[a, k, 0], gains[a, k, 1], turn_gain,
+                                                                   accel_gain)
             b[a, k] = bk
     return G, h, b

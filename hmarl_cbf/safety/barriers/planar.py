@@ -274,6 +274,7 @@ def bicycle_halfspace_kernel(x, y, margin, gains, mask, turn_gain, accel_gain):
             nx, ny = y[a, k, 0], y[a, k, 1]
             bk = nx * x[a, 0] + ny * x[a, 1] - y[a, k, 2] - margin[a]
             G[a, k, 0], G[a, k, 1], h[a, k] = bicycle_position_row(nx, ny, 0.0, v * (nx * c + ny * s), bk, c, s, v,
-                                                           gains[a, k, 0], gains[a, k, 1], turn_gain, accel_gain)
+                                                                   gains[a, k, 0], gains[a, k, 1], turn_gain,
+                                                                   accel_gain)
             b[a, k] = bk
     return G, h, b
