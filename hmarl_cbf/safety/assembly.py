@@ -104,12 +104,21 @@ class TorchBackend:
     def vector(self, t: torch.Tensor) -> torch.Tensor:
         return t.to(self.like)
 
+    @staticmethod
+    def copy(a: torch.Tensor) -> torch.Tensor:
+        return a.clone()
+
     def tile(self, a: torch.Tensor) -> torch.Tensor:
         """``[...]`` -> ``[A, ...]``."""
         return a.expand(self.A, *a.shape)
 
     def mask(self, K: int) -> torch.Tensor:
         return torch.ones(self.A, K, dtype=torch.bool, device=self.like.device)
+
+    @staticmethod
+    def constant(key, make):
+        """A structural constant of the QP (``make()``; the torch backend builds it each call)."""
+        return make()
 
     stack, cat = staticmethod(torch.stack), staticmethod(torch.cat)
 
@@ -153,9 +162,10 @@ class TorchBackend:
 class CompiledBackend:
     """Float64 numpy evaluation by the compiled kernels of ``plan`` (:meth:`QPAssembly.compiled_plan`)."""
 
-    def __init__(self, plan, A: int):
+    def __init__(self, plan, A: int, constants: dict | None = None):
         self.f_g, self.rows, self.grads = plan
         self.A, self._fg = A, None
+        self._constants = {} if constants is None else constants
 
     def flat(self, t: torch.Tensor, boolean: bool = False) -> np.ndarray:
         """A ``[B, N, ...]`` CPU tensor as a C-contiguous ``[A, ...]`` float64 (or bool) array."""
@@ -172,23 +182,40 @@ class CompiledBackend:
     def vector(t: torch.Tensor) -> np.ndarray:
         return np.asarray(t.detach().numpy(), np.float64)
 
+    @staticmethod
+    def copy(a: np.ndarray) -> np.ndarray:
+        return a.copy()
+
     def tile(self, a: np.ndarray) -> np.ndarray:
-        return np.ascontiguousarray(np.broadcast_to(a, (self.A, *a.shape)))
+        return np.repeat(a[None], self.A, axis=0)
 
     def mask(self, K: int) -> np.ndarray:
         return np.ones((self.A, K), np.bool_)
 
+    def constant(self, key, make):
+        """A structural constant of the QP (slack columns, paddings, fixed gains), built once per
+        ``key`` and kept by the assembly: only ever read (copied into the QP's arrays)."""
+        if key not in self._constants:
+            self._constants[key] = make()
+        return self._constants[key]
+
     @staticmethod
     def stack(arrays, axis):
-        return np.ascontiguousarray(np.stack(arrays, axis))
+        if axis != 1:
+            return np.stack(arrays, axis)
+        first = arrays[0]  # (np.stack's own checks cost more than the copy at these sizes)
+        out = np.empty((first.shape[0], len(arrays), *first.shape[1:]), np.result_type(*arrays))
+        for i, a in enumerate(arrays):
+            out[:, i] = a
+        return out
 
     @staticmethod
     def cat(arrays, axis):
-        return np.ascontiguousarray(np.concatenate(arrays, axis))
+        return np.concatenate(arrays, axis)
 
     @staticmethod
     def repeat(a: np.ndarray, k: int) -> np.ndarray:
-        return np.ascontiguousarray(np.broadcast_to(a[:, None], (a.shape[0], k, *a.shape[1:])))
+        return np.repeat(a[:, None], k, axis=1)
 
     @staticmethod
     def diag(d: np.ndarray) -> np.ndarray:
@@ -219,6 +246,8 @@ class QPAssembly:
         self.groups = fuse(barriers)
         self._plans: dict[int, tuple | None] = {}
         self._default_bounds: dict[tuple[int, int], tuple] = {}  # compiled backend
+        self._relax: dict[tuple, np.ndarray] = {}  # the relaxation's row flags per row layout
+        self.constants: dict = {}  # the compiled backend's structural constants
 
     def compiled_plan(self, n_clfs: int):
         """``(f_g, rows per group, CLF gradients)``: the compiled kernels of every part of the QP
@@ -238,20 +267,25 @@ class QPAssembly:
         learned = p.get(f"cbf/{bar.name}/alpha")
         if bar.learned_orders == tuple(range(bar.relative_degree)):
             return learned
-        cols = [learned[:, bar.learned_orders.index(k)] if k in bar.learned_orders
-                else be.full((be.A,), bar.alpha_default) for k in range(bar.relative_degree)]
-        return be.stack(cols, 1)
+        fixed = be.constant(("gains", bar.name, be.A),
+                            lambda: be.tile(be.const([bar.alpha_default] * bar.relative_degree)))
+        if not bar.learned_orders:
+            return fixed
+        gains = be.copy(fixed)
+        gains[:, list(bar.learned_orders)] = learned
+        return gains
 
     @staticmethod
     def shape(bar: Barrier, p: dict, be) -> object:
         """``[A, n_shape]`` shape parameters: learned from ``p`` or the fixed defaults."""
         if bar.n_shape_params and not bar.learn_shape:
-            return be.tile(be.const(bar.shape_default))
-        return p.get(f"cbf/{bar.name}/shape", be.full((be.A, 0), 0.0))
+            return be.constant(("shape", bar.name, be.A), lambda: be.tile(be.const(bar.shape_default)))
+        return p.get(f"cbf/{bar.name}/shape", be.constant(("empty", be.A), lambda: be.full((be.A, 0), 0.0)))
 
-    def barrier_blocks(self, inputs, p: dict, be):
-        """Per group ``(as_bounds, relaxable, G [A, K, nu], h [A, K])`` and the values ``{family: [A, K]}``."""
-        x = be.flat(inputs.x)
+    def barrier_blocks(self, inputs, p: dict, be, x=None):
+        """Per group ``(as_bounds, relaxable, G [A, K, nu], h [A, K])`` and the values ``{family: [A, K]}``
+        (``x``: the flat states, if already at hand)."""
+        x = be.flat(inputs.x) if x is None else x
         blocks, values = [], {}
         for index, group in enumerate(self.groups):
             bar = group[0]
@@ -288,11 +322,11 @@ class QPAssembly:
         ``H_diag, F_u [A, nu]`` and the CLFs ``clfs`` (all or none), evaluated by ``be``."""
         A, nu, nc = be.A, self.dynamics.control_dim, len(clfs)
         n = nu + nc
-        blocks, values = self.barrier_blocks(inputs, p, be)
+        x = be.flat(inputs.x)
+        blocks, values = self.barrier_blocks(inputs, p, be, x)
         blocks = [blk for flag in (False, True) for blk in blocks if blk[0] == flag]  # the row order above
-        rows, relax = [], [np.zeros(nc, np.bool_)]
+        rows = []
         if nc:
-            x = be.flat(inputs.x)
             lgs, rhss = [], []
             for j, clf in enumerate(clfs):
                 if clf.name not in inputs.targets:
@@ -300,15 +334,22 @@ class QPAssembly:
                 lg, rhs = be.clf_row(j, clf, x, be.flat(inputs.targets[clf.name]), p[f"clf/{clf.name}/rate"][:, 0])
                 lgs.append(lg)
                 rhss.append(rhs)
-            slack_cols = be.tile(-be.diag(be.full((1, nc), 1.0))[0])  # −e_j in row j
+            slack_cols = be.constant(("slack", A, nc), lambda: be.tile(-be.diag(be.full((1, nc), 1.0))[0]))  # −e_j
             rows.append((be.cat([be.stack(lgs, 1), slack_cols], 2), be.stack(rhss, 1)))
             slack_w = be.stack([p[f"clf/{c.name}/slack"][:, 0] for c in clfs], 1)
-            H, F = be.diag(be.cat([H_diag, slack_w], 1)), be.cat([F_u, be.full((A, nc), 0.0)], 1)
+            zeros = be.constant(("zeros", A, nc), lambda: be.full((A, nc), 0.0))
+            H, F = be.diag(be.cat([H_diag, slack_w], 1)), be.cat([F_u, zeros], 1)
         else:
             H, F = be.diag(H_diag), F_u
-        for _, soft, G, h in blocks:
-            rows.append((be.cat([G, be.full((A, G.shape[1], nc), 0.0)], 2) if nc else G, h))
-            relax.append(np.full(G.shape[1], soft, np.bool_))
+        for _, _, G, h in blocks:
+            K = G.shape[1]
+            pad = be.constant(("pad", A, K, nc), lambda: be.full((A, K, nc), 0.0)) if nc else None  # noqa: B023
+            rows.append((be.cat([G, pad], 2) if nc else G, h))
+        layout = (nc, tuple((G.shape[1], soft) for _, soft, G, _ in blocks))
+        if layout not in self._relax:
+            self._relax[layout] = np.concatenate([np.zeros(nc, np.bool_)]
+                                                 + [np.full(k, soft, np.bool_) for k, soft in layout[1]])
+        relax = self._relax[layout]
         if rows:
             G, h = be.cat([r[0] for r in rows], 1), be.cat([r[1] for r in rows], 1)
         else:
@@ -316,7 +357,7 @@ class QPAssembly:
         lb, ub = self.bounds(inputs, be, nc)
         finite = [v for v in values.values() if v.shape[1]]
         min_b = be.amin(be.cat(finite, 1)) if finite else be.full((A,), np.inf)
-        return AssembledQP(H, F, G, h, lb, ub, np.concatenate(relax), sum(G_.shape[1] for f, _, G_, _ in blocks if f),
+        return AssembledQP(H, F, G, h, lb, ub, relax, sum(G_.shape[1] for f, _, G_, _ in blocks if f),
                            values, min_b)
 
     def bounds(self, inputs, be, nc: int):
@@ -329,10 +370,13 @@ class QPAssembly:
         return self._bounds(inputs, be, nc)
 
     def _bounds(self, inputs, be, nc: int):
-        lo, hi = self.dynamics.control_bounds()
-        out = []
-        for given, default, free in ((inputs.u_lb, lo, -np.inf), (inputs.u_ub, hi, np.inf)):
-            t = given if given is not None else default
+        defaults, out = None, []
+        for i, (given, free) in enumerate(((inputs.u_lb, -np.inf), (inputs.u_ub, np.inf))):
+            if given is None and defaults is None:
+                defaults = self.dynamics.control_bounds()
+            t = given if given is not None else defaults[i]
             b = be.tile(be.vector(t)) if t.dim() == 1 else be.flat(t)
-            out.append(be.cat([b, be.full((be.A, nc), free)], 1) if nc else b)
+            if nc:
+                b = be.cat([b, be.constant(("free", be.A, nc, free), lambda: be.full((be.A, nc), free))], 1)  # noqa: B023
+            out.append(b)
         return out[0], out[1]

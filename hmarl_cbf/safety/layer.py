@@ -224,7 +224,7 @@ class SafetyLayer(torch.nn.Module):
             every = [x, inputs.u_lb, inputs.u_ub, inputs.u_ref, *tensors, *inputs.others.values(),
                      *inputs.context.values(), *inputs.targets.values()]
             if solver_path(self.method, *every) == "compiled":
-                return CompiledBackend(plan, A)
+                return CompiledBackend(plan, A, self.assembly.constants)
         return TorchBackend(self.dynamics, A, x)
 
     def _flat_phi(self, phi: torch.Tensor, x: torch.Tensor, be) -> dict:
