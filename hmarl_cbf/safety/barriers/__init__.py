@@ -14,7 +14,7 @@ A family is its barrier ``fn`` (any model: autodiff rows) and, per dynamics mode
 suite), :mod:`.corridor` (both).
 """
 
-from .base import Barrier, RowForm, ShapedBarrierFn, constant_velocity, hocbf_rhs, linear_forms, per_slot
+from .base import Barrier, RowForm, ShapedBarrierFn
 from .corridor import corridor
 from .frenet import (
     corner_factors,
@@ -29,7 +29,6 @@ from .planar import agent_distance, bicycle_agent_distance, bicycle_coasting_dri
 
 __all__ = [
     "Barrier", "RowForm", "ShapedBarrierFn", "agent_distance", "bicycle_agent_distance", "bicycle_coasting_drift",
-    "circle_obstacle", "constant_velocity", "corner_factors", "corridor", "frenet_agent_distance",
-    "frenet_ellipse_distance", "frenet_heading_limit", "frenet_path_corridor", "halfspace", "hocbf_rhs",
-    "linear_forms", "per_slot", "speed_limit", "superellipse_axes",
+    "circle_obstacle", "corner_factors", "corridor", "frenet_agent_distance", "frenet_ellipse_distance",
+    "frenet_heading_limit", "frenet_path_corridor", "halfspace", "speed_limit", "superellipse_axes",
 ]
