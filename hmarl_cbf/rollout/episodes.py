@@ -27,6 +27,14 @@ from .policies import POLICIES
 _PER_ENV_STATIC = ("lane_polylines", "vehicle_length", "vehicle_width", "frames")
 
 
+def pad_steps(parts: list[np.ndarray]) -> list[np.ndarray]:
+    """Per-step arrays ``[B_k, T_k, ...]`` of successive batches padded with zeros to the longest
+    ``T`` (MetaDrive's episodes end when their last vehicle finishes: batches differ in length;
+    zeros make ``alive`` false past a batch's end)."""
+    T = max(part.shape[1] for part in parts)
+    return [np.pad(part, [(0, 0), (0, T - part.shape[1])] + [(0, 0)] * (part.ndim - 2)) for part in parts]
+
+
 @dataclass
 class RolloutResult:
     """Metrics (mean over episodes at the top level), their std, per-episode values, and
@@ -101,6 +109,7 @@ def run_episodes(
     per_episode: dict[str, list[float]] = {}
     outcomes: list[dict] = []
     traj: dict[str, list[np.ndarray]] = {}
+    stepped: set[str] = set()  # per-step arrays [B, T, ...]: MetaDrive's batches end at different T
     solve_ms, wall, env_steps = [], 0.0, 0
     n_batches = math.ceil(episodes / batch)
     for k in range(n_batches):
@@ -147,6 +156,7 @@ def run_episodes(
             if keep_trajectories:
                 for name, seq in steps.items():
                     traj.setdefault(name, []).append(torch.stack(seq, 1).cpu().numpy())
+                    stepped.add(name)
                 for name, t in env.trajectory_static().items():
                     value = t.cpu().numpy() if isinstance(t, torch.Tensor) else np.asarray(t)
                     traj.setdefault(name, []).append(value)
@@ -174,6 +184,8 @@ def run_episodes(
                         "torch": torch.__version__, "threads": torch.get_num_threads(), "device": str(device)}
     trajectories = None
     if keep_trajectories:
+        for name in stepped:
+            traj[name] = pad_steps(traj[name])
         trajectories = {name: np.concatenate(parts) if parts[0].ndim >= 1 and name not in _PER_ENV_STATIC
                         else parts[0] for name, parts in traj.items()}
         for name in ("agent_radius", "area_size"):

@@ -11,6 +11,7 @@ from hmarl_cbf.cli import main
 from hmarl_cbf.envs import env_names
 from hmarl_cbf.report.trajectories import load_trajectories
 from hmarl_cbf.rollout import run_episodes
+from hmarl_cbf.rollout.episodes import pad_steps
 
 METRIC_KEYS = ["safety_rate", "safety_rate_exact", "reward", "success_rate", "min_barrier", "violations",
                "qp_infeasible_rate", "qp_fallback_rate", "mean_slack", "qp_solve_ms", "sps", "agent_sps"]
@@ -34,6 +35,15 @@ def test_the_same_seed_gives_the_same_metrics():
     b = run_episodes("lidar-target", episodes=3, seed=5, env_args={"n_agents": 4, "max_steps": 20})
     c = run_episodes("lidar-target", episodes=3, seed=6, env_args={"n_agents": 4, "max_steps": 20})
     assert a.per_episode["reward"] == b.per_episode["reward"] != c.per_episode["reward"]
+
+
+def test_batches_of_different_lengths_are_padded_with_steps_where_no_one_is_alive():
+    alive = [np.ones((1, 5, 3), bool), np.ones((2, 3, 3), bool)]
+    pos = [np.full((1, 5, 3, 2), 1.0), np.full((2, 3, 3, 2), 2.0)]
+    a, p = np.concatenate(pad_steps(alive)), np.concatenate(pad_steps(pos))
+    assert a.shape == (3, 5, 3) and p.shape == (3, 5, 3, 2)
+    assert a[0].all() and a[1:, :3].all() and not a[1:, 3:].any()
+    assert (p[0] == 1).all() and (p[1:, :3] == 2).all() and (p[1:, 3:] == 0).all()
 
 
 def test_cli_rollout_writes_metrics_trajectories_and_pictures(tmp_path):
