@@ -73,7 +73,7 @@ def velocity_vector_tracking_bicycle(name: str, **kw) -> CLF:
 
 
 def lateral_heading_tracking(name: str, gain: float = 0.3, max_heading: float = 0.35, gain_in_target: bool = False,
-                             scale: float = 1.0, **kw) -> CLF:
+                             scale: float = 1.0, scale_in_target: bool = False, **kw) -> CLF:
     """Heading CLF of paper eq. ``vpsi`` for the Frenet bicycle ``[p, d, ψ, v, κ]``:
     ``V = ½ ((ψ − ψ_des) / σ)²`` with the desired heading a smooth function of the lateral error,
     ``ψ_des = ψ_max tanh(k (d_T − d) / ψ_max)`` (paper: ``ψ_des = f(e)``); the target is the
@@ -81,25 +81,32 @@ def lateral_heading_tracking(name: str, gain: float = 0.3, max_heading: float = 
     ``gain_in_target``: the target is ``[d_T, k]``, the gain ``k`` [rad/m] per agent (held over
     the step, like the target), instead of the constant ``gain``. ``scale`` ``σ`` [rad]: the
     heading error that counts as one (the slack's price is per unit of ``V̇``; in radians, an
-    error of a few hundredths was cheaper to keep than to steer away)."""
+    error of a few hundredths was cheaper to keep than to steer away); ``scale_in_target`` (with
+    ``gain_in_target``): the target is ``[d_T, k, σ]``, the scale per agent."""
     if scale <= 0:
         raise ValueError(f"CLF {name!r}: scale must be > 0, got {scale}")
+    if scale_in_target and not gain_in_target:
+        raise ValueError(f"CLF {name!r}: scale_in_target needs gain_in_target (the target is [d_T, k, scale])")
 
     def gain_of(target):
         return target[..., 1] if gain_in_target else gain
 
+    def scale_of(target):
+        return target[..., 2] if scale_in_target else scale
+
     def fn(x, target):
         psi_des = max_heading * torch.tanh(gain_of(target) * (target[..., 0] - x[..., 1]) / max_heading)
-        return 0.5 * ((x[..., 2] - psi_des) / scale) ** 2
+        return 0.5 * ((x[..., 2] - psi_des) / scale_of(target)) ** 2
 
     def grad(x, target):
-        k = gain_of(target)
+        k, sigma = gain_of(target), scale_of(target)
         t = torch.tanh(k * (target[..., 0] - x[..., 1]) / max_heading)
-        e = (x[..., 2] - max_heading * t) / scale
+        e = (x[..., 2] - max_heading * t) / sigma
         dv = torch.zeros_like(x)
-        dv[..., 1] = e * k * (1.0 - t * t) / scale  # ∂ψ_des/∂d = −k (1 − tanh²)
-        dv[..., 2] = e / scale
+        dv[..., 1] = e * k * (1.0 - t * t) / sigma  # ∂ψ_des/∂d = −k (1 − tanh²)
+        dv[..., 2] = e / sigma
         return 0.5 * e * e, dv
 
     compiled_grad = lambda x, t: kernels.lateral_heading_grad(x, t, gain, max_heading, scale)  # noqa: E731
-    return CLF(name, fn, 2 if gain_in_target else 1, grad=grad, compiled_grad=compiled_grad, **kw)
+    dim = 3 if scale_in_target else 2 if gain_in_target else 1
+    return CLF(name, fn, dim, grad=grad, compiled_grad=compiled_grad, **kw)

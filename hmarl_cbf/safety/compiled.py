@@ -65,15 +65,16 @@ def state_tracking_grad(x, target, idx):
 def lateral_heading_grad(x, target, gain, max_heading, scale):
     """``V = ½ ((ψ − ψ_max tanh(k (d_T − d) / ψ_max)) / σ)²`` and its gradient
     (:func:`~.clf.lateral_heading_tracking`); ``k = target[:, 1]`` where the target has two
-    columns, else ``gain``."""
+    columns or more, else ``gain``; ``σ = target[:, 2]`` where it has three, else ``scale``."""
     A, nx = x.shape
     V, dv = np.zeros(A), np.zeros((A, nx))
     for a in range(A):
         k = target[a, 1] if target.shape[1] > 1 else gain
+        s = target[a, 2] if target.shape[1] > 2 else scale
         t = math.tanh(k * (target[a, 0] - x[a, 1]) / max_heading)
-        e = (x[a, 2] - max_heading * t) / scale
+        e = (x[a, 2] - max_heading * t) / s
         V[a] = 0.5 * e * e
-        dv[a, 1], dv[a, 2] = e * k * (1.0 - t * t) / scale, e / scale
+        dv[a, 1], dv[a, 2] = e * k * (1.0 - t * t) / s, e / s
     return V, dv
 
 

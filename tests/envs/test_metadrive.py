@@ -369,7 +369,13 @@ def test_heading_clf_closes_in_on_its_lane_no_faster_at_speed():
     """Near its target the heading CLF's desired heading is ``ψ_des ≈ k Δd``, so ``ḋ = v ψ_des =
     v k Δd``: the gain keeps ``v k`` at ``1 / LATERAL_TIME`` above 5 m/s (the constant gain's
     rate below), and the env hands each vehicle its gain with its lateral target."""
-    from hmarl_cbf.envs.metadrive.env import HEADING_GAIN, LATERAL_TIME, heading_clf_gain
+    from hmarl_cbf.envs.metadrive.env import (
+        HEADING_GAIN,
+        HEADING_SCALE,
+        LANE_CHANGE_HEADING_SCALE,
+        LATERAL_TIME,
+        heading_clf_gain,
+    )
 
     v = np.array([0.5, 2.0, 5.0, 8.0, 12.0, 20.0])
     k = heading_clf_gain(v)
@@ -381,6 +387,17 @@ def test_heading_clf_closes_in_on_its_lane_no_faster_at_speed():
         target = env.safety_inputs().targets["heading"].numpy()
         alive = env._np["alive"]
         assert target[alive][:, 1] == pytest.approx(heading_clf_gain(env._np["speed"][alive]))
+        # the heading error is priced tighter while a vehicle changes lanes (σ in the target's third column)
+        assert (target[alive][:, 2] == HEADING_SCALE).all()
+        index, count = env._np["lane"][..., 0], env._np["lane"][..., 1]
+        s = int(np.flatnonzero(alive[0] & (count[0] >= 2))[0])
+        drive = torch.zeros(1, env.n_agents, 3, dtype=env.dtype)
+        drive[..., 0], drive[..., 1] = 8.0, -1.0  # keep the lane ...
+        drive[0, s, 1] = 1.0 - min(float(index[0, s]), 1.0)  # ... but slot s: change to the lane beside
+        target = env.safety_inputs({"drive": drive}).targets["heading"].numpy()
+        assert target[0, s, 0] != 0 and target[0, s, 2] == LANE_CHANGE_HEADING_SCALE < HEADING_SCALE
+        others = alive[0] & (np.arange(env.n_agents) != s)
+        assert (target[0, others, 0] == 0).all() and (target[0, others, 2] == HEADING_SCALE).all()
     finally:
         env.close()
 

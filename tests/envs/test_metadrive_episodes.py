@@ -165,6 +165,38 @@ def test_the_road_beside_an_ending_lane_narrows_to_nothing_at_its_end():
         w.close()
 
 
+def test_the_bottleneck_road_narrows_to_the_lane_that_goes_on_into_the_neck():
+    """The bottleneck's westbound road has four lanes up to the neck; only lane 0 goes on
+    straight into it (one lane), the others curve into it as roads of their own. Seen from lane
+    0 with the neck as its next lane, the drivable road reaches over the three lanes beside it
+    up to CHANGE_ROOM before the road's end, then over the part of lane 1 left, narrowing
+    linearly to lane 0's own line (1.75 m), where the neck's road takes over; with no next
+    lane given (no route) it does not narrow. Seen from lane 1, whose next lane (the curve) has
+    no lane beside it either, the road narrows so on both sides."""
+    w = SlotWorker("bottleneck", 2)
+    try:
+        w.reset(0)
+        net = w.env.current_map.road_network
+        lanes = net.graph["-2Y0_1_"]["-2Y0_0_"]
+        neck = net.graph["-2Y0_0_"]["-1y0_1_"][0]
+        curve = net.graph["-2Y0_0_"]["-2Y1_1_"][0]
+        assert len(lanes) == 4 and len(net.graph["-2Y0_0_"]["-1y0_1_"]) == 1
+        lane0, lane1 = lanes[0], lanes[1]
+        for p in np.arange(0.0, lane0.length + 0.1, 2.5):
+            at = lane0.position(float(p), 0.0)
+            lo, hi, _, _ = w._edges(lane0, lanes, at, neck)
+            left = lane0.length - p
+            part = 3.5 * max(left, 0.0) / CHANGE_ROOM  # what is left of the lane beside
+            assert lo == pytest.approx(-12.25 if left >= CHANGE_ROOM else -1.75 - part, abs=1e-6), p
+            assert hi == pytest.approx(1.75, abs=1e-6)  # a continuous line on its left
+            assert w._edges(lane0, lanes, at)[0] == pytest.approx(-12.25, abs=1e-6)
+            lo1, hi1, _, _ = w._edges(lane1, lanes, lane1.position(float(p), 0.0), curve)
+            assert lo1 == pytest.approx(-8.75 if left >= CHANGE_ROOM else -1.75 - part, abs=1e-6), p
+            assert hi1 == pytest.approx(5.25 if left >= CHANGE_ROOM else 1.75 + part, abs=1e-6), p
+    finally:
+        w.close()
+
+
 def test_the_intersection_speed_limit_is_the_curve_speed_within_braking_distance(maps):
     net = maps["intersection"]
     routes = RouteProfiles(net, lateral_accel=2.5, brake=3.0)

@@ -319,8 +319,10 @@ def test_closed_form_frenet_rows_equal_autodiff():
     _analytic_vs_autodiff(corridor("road", 1), x[:, :, 0], edges, dyn, (3, 4, 1), other=False)
     target = u(3, 4, 5, 1)
     with_gain = torch.cat([4 * target - 2, 0.05 + 0.3 * u(3, 4, 5, 1)], -1)  # [d_T, k] per agent
+    with_scale = torch.cat([with_gain, 0.2 + u(3, 4, 5, 1)], -1)  # [d_T, k, σ] per agent
     for clf, tgt in ((state_tracking("speed", (3,)), target), (lateral_heading_tracking("heading"), target),
-                     (lateral_heading_tracking("heading", gain_in_target=True, scale=0.3), with_gain)):
+                     (lateral_heading_tracking("heading", gain_in_target=True, scale=0.3), with_gain),
+                     (lateral_heading_tracking("heading", gain_in_target=True, scale_in_target=True), with_scale)):
         closed = clf_rows(clf.fn, x, tgt, dyn, lambda v: 2 * v, clf.grad)
         auto = clf_rows(clf.fn, x, tgt, dyn, lambda v: 2 * v)
         for a, d in zip(closed, auto, strict=True):
@@ -619,12 +621,23 @@ def test_compiled_clf_rows_and_dynamics_match_torch():
     for clf, target in ((state_tracking("speed", (3,)), 10 + x[:, :1]),
                         (lateral_heading_tracking("heading"), lateral),
                         (lateral_heading_tracking("heading", gain_in_target=True, scale=0.3),
-                         torch.cat([lateral, torch.linspace(0.05, 0.3, x.shape[0], dtype=D64)[:, None]], -1))):
+                         torch.cat([lateral, torch.linspace(0.05, 0.3, x.shape[0], dtype=D64)[:, None]], -1)),
+                        (lateral_heading_tracking("heading", gain_in_target=True, scale_in_target=True),
+                         torch.cat([lateral, torch.linspace(0.05, 0.3, x.shape[0], dtype=D64)[:, None],
+                                    torch.linspace(0.2, 1.0, x.shape[0], dtype=D64)[:, None]], -1))):
         lg0, r0, V0 = clf_rows(clf.fn, x, target, dyn, lambda v: rate * v, clf.grad)
         V, dv = clf.compiled_grad(x.numpy(), target.numpy())
         lg1, r1 = compiled.clf_rows(V, dv, f, g, rate.numpy())
         assert abs(V - V0.numpy()).max() < 1e-12
         assert abs(lg1 - lg0.numpy()).max() < 1e-12 and abs(r1 - r0.numpy()).max() < 1e-10
+    # a per-agent scale σ prices the same heading error as the constant one does
+    both = torch.cat([lateral, torch.full_like(lateral, 0.2)], -1)
+    V_const, _ = lateral_heading_tracking("h", gain_in_target=True, scale=0.3).compiled_grad(x.numpy(), both.numpy())
+    V_agent, _ = lateral_heading_tracking("h", gain_in_target=True, scale_in_target=True).compiled_grad(
+        x.numpy(), torch.cat([both, torch.full_like(lateral, 0.3)], -1).numpy())
+    assert abs(V_const - V_agent).max() < 1e-15 and V_const.max() > 0
+    with pytest.raises(ValueError, match="scale_in_target needs gain_in_target"):
+        lateral_heading_tracking("h", scale_in_target=True)
 
 
 def test_rollout_path_uses_compiled_rows_only_where_every_part_has_them(monkeypatch):

@@ -60,6 +60,13 @@ HEADING_GAIN, HEADING_MAX = 0.3, 0.15
 #: gain the desired heading fell faster at speed than the steering bound turns the vehicle (at 12 m/s,
 #: 0.36 rad/s against 0.25): a lane change overshot its lane into the next line.
 LATERAL_TIME = 1.0 / (HEADING_GAIN * 5.0)
+#: The heading CLF's scale ``σ`` [rad] (the heading error that counts as one): in lane keeping, and
+#: while a vehicle changes lanes. In a lane change the looser one left the heading error to the
+#: cheap slack (ψ ≈ 0.06 rad of the desired 0.15): ramp vehicles that began their change 20 m
+#: before the acceleration lane's end stood there a third of the way across, for good. In lane
+#: keeping the tighter one holds a vehicle on the outer U-turn's centre, where the body's corner
+#: crosses the exit's edge line (out of road 0.19 at the intersection, traced).
+HEADING_SCALE, LANE_CHANGE_HEADING_SCALE = 1.0, 0.3
 
 #: The vehicle barrier's super-ellipse power and corner fit (:func:`~hmarl_cbf.safety.frenet_ellipse_distance`).
 VEHICLE_BARRIER_POWER, VEHICLE_ACROSS_SHARE = 4, 0.5
@@ -402,8 +409,8 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
             frenet_heading_limit("heading_limit", c.heading_limit, alpha_default=c.heading_gain, relaxable=False),
         ]
         clfs = [state_tracking("speed", (3,), rate_default=3.0, slack_weight_default=8.0),
-                lateral_heading_tracking("heading", HEADING_GAIN, HEADING_MAX, gain_in_target=True, rate_default=2.0,
-                                         slack_weight_default=8.0)]
+                lateral_heading_tracking("heading", HEADING_GAIN, HEADING_MAX, gain_in_target=True,
+                                         scale_in_target=True, rate_default=2.0, slack_weight_default=8.0)]
         # 2 controls + 2 CLF slacks: where the torch methods solve (off the CPU), four two-variable
         # QPs per vehicle beat one four-variable QP; the CPU's compiled solver ignores the flag
         kwargs.setdefault("eliminate_slacks", True)
@@ -510,7 +517,8 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
             clf_targets = {"speed": drive[..., :1]}
         else:
             offset, clf_targets = np.zeros_like(speed), {"speed": speed[..., None]}
-        clf_targets["heading"] = np.stack([offset, heading_clf_gain(speed).astype(float_type)], -1)
+        scale = np.where(offset != 0.0, LANE_CHANGE_HEADING_SCALE, HEADING_SCALE).astype(float_type)
+        clf_targets["heading"] = np.stack([offset, heading_clf_gain(speed).astype(float_type), scale], -1)
         lb, ub = self._control_bounds_np()
         # the heading limit's context: the planning heading's offset from the body's, and the steering bound
         heading_ctx = np.stack([a["heading_offset"], ub[..., 0]], -1).astype(float_type)

@@ -442,7 +442,8 @@ class SlotWorker:
             out["x"][s, :4] = (p, -lat, ego_head[r] - lane.heading_theta_at(p), ego_speed[r])  # ψ wrapped below
             out["lane"][s] = (lane.index[2], len(lanes), lane.width,
                               zlib.crc32(f"{start}>{end}".encode()) % 1_000_003)
-            frames[r], edges = self._lane_geometry(lane, lanes, where)
+            path = self.routes.path(lane, self.route_of.get(aid, ()))
+            frames[r], edges = self._lane_geometry(lane, lanes, where, path[1][0] if len(path) > 1 else None)
             out["edges"][s], out["marked"][s] = edges[:2], edges[2:]
             if aid in obs:
                 out["obs"][s] = obs[aid]
@@ -565,24 +566,26 @@ class SlotWorker:
         if key + "_beside" in out:
             out[key + "_beside"][idx] = beside
 
-    def _lane_geometry(self, lane, lanes, position) -> tuple[np.ndarray, tuple]:
+    def _lane_geometry(self, lane, lanes, position, next_lane=None) -> tuple[np.ndarray, tuple]:
         """``(frame, (d_lo, d_hi, lo_marked, hi_marked))`` of ``lane`` at ``position``, cached per
-        lane (reset clears it): the frame always; the edges where they do not depend on where
-        along the lane the vehicle is (parallel straight or concentric circular lanes of the same
-        extent: checked at its start, middle and end on first use), else recomputed every time."""
-        hit = self._lane_cache.get(id(lane))
+        (lane, next lane of the route) (reset clears it): the frame always; the edges where they
+        do not depend on where along the lane the vehicle is (parallel straight or concentric
+        circular lanes of the same extent: checked at its start, middle and end on first use),
+        else recomputed every time."""
+        key = (id(lane), id(next_lane))
+        hit = self._lane_cache.get(key)
         if hit is None:
-            edges = self._edges(lane, lanes, position)
+            edges = self._edges(lane, lanes, position, next_lane)
             constant = True
             for at in (0.01, 0.5, 0.99):  # (a lane beside may end, or begin, part-way)
-                there = self._edges(lane, lanes, lane.position(at * lane.length, 0.0))
+                there = self._edges(lane, lanes, lane.position(at * lane.length, 0.0), next_lane)
                 constant &= np.allclose(edges[:2], there[:2], rtol=0.0, atol=1e-9) and edges[2:] == there[2:]
-            self._lane_cache[id(lane)] = (frenet.lane_frame(lane), edges if constant else None)
-            return self._lane_cache[id(lane)][0], edges
+            self._lane_cache[key] = (frenet.lane_frame(lane), edges if constant else None)
+            return self._lane_cache[key][0], edges
         frame, edges = hit
-        return frame, edges if edges is not None else self._edges(lane, lanes, position)
+        return frame, edges if edges is not None else self._edges(lane, lanes, position, next_lane)
 
-    def _edges(self, lane, lanes, position) -> tuple[float, float, bool, bool]:
+    def _edges(self, lane, lanes, position, next_lane=None) -> tuple[float, float, bool, bool]:
         """``(d_lo, d_hi, lo_marked, hi_marked)``: the right and left edges of the drivable part
         of the road around ``lane``, as lateral offsets (left-positive) in ``lane``'s frame at
         the vehicle's position: from ``lane`` outwards across broken lines, up to the first
@@ -593,7 +596,19 @@ class SlotWorker:
         :data:`~.route.CHANGE_ROOM` ahead counts in proportion to the length it has left (its
         part of the road narrows to nothing at its end, so a vehicle straddling into it is
         brought back in time: the road edge past an acceleration lane is a continuous line),
-        and one that has not begun yet does not count."""
+        and one that has not begun yet does not count. A lane beside *ends* where it is a dead
+        end, or where the road ends and ``next_lane`` (the ego's next lane on its route) has no
+        lane on that side: the bottleneck's lanes that curve into the neck are roads of their
+        own, and a vehicle that changed into one just before the road's end stood across the
+        neck's edge."""
+        group = []
+        if next_lane is not None:
+            group = self.env.current_map.road_network.graph.get(next_lane.index[0], {}).get(next_lane.index[1], [])
+
+        def continues(side):  # the ego's next lane has a lane beside it on that side
+            k = next_lane.index[2] if next_lane is not None else 0
+            return next_lane is None or (k > 0 if side > 0 else k < len(group) - 1)
+
         def line(other, side):  # side +1 left line, −1 right line
             return str(other.line_types[0 if side > 0 else 1]) if getattr(other, "line_types", None) else ""
 
@@ -604,11 +619,11 @@ class SlotWorker:
             point = other.position(long_o, -side * other.width_at(long_o) / 2)  # MetaDrive lateral: right-positive
             return -lane.local_coordinates(point)[1], marked
 
-        def ahead(other):  # how far the lane goes on past the vehicle (−inf: it has not begun here)
+        def ahead(other, side):  # how far the lane goes on past the vehicle (−inf: it has not begun here)
             long_o, _ = other.local_coordinates(position)
             if long_o < -CONTINUATION_GAP:
                 return -np.inf
-            return other.length - long_o if other.index in self.dead_ends else np.inf
+            return other.length - long_o if other.index in self.dead_ends or not continues(side) else np.inf
 
         def edge(side):
             k = next((i for i, other in enumerate(lanes) if other is lane), 0)
@@ -616,7 +631,7 @@ class SlotWorker:
             if all("BROKEN" in line(lanes[j], side) or not offset(lanes[j], side)[1] for j in range(len(lanes))):
                 return offset(lanes[0 if side > 0 else len(lanes) - 1], side)  # no line on this side: the group's edge
             while 0 <= k + step < len(lanes) and "BROKEN" in line(lanes[k], side):
-                room = ahead(lanes[k + step])
+                room = ahead(lanes[k + step], side)
                 if room < CHANGE_ROOM:  # a lane beside that ends (or has not begun): its part drops out
                     inner, (outer, marked) = offset(lanes[k], side)[0], offset(lanes[k + step], side)
                     return inner + (outer - inner) * float(np.clip(room / CHANGE_ROOM, 0.0, 1.0)), marked
