@@ -431,18 +431,21 @@ class SlotWorker:
         ego, ego_head = pos[self_index], head[self_index]
         ego_speed = (vel[self_index] * np.stack([np.cos(ego_head), np.sin(ego_head)], -1)).sum(-1)
         frames = np.zeros((len(slots), 8))
-        lanes_now = []
+        lanes_now, routes, paths = [], [], []  # per vehicle: its lane, route, and path ahead on it
         for r, (s, aid, veh) in enumerate(slots):
             where = ego[r]
-            lane, (p, lat) = self._driven_lane(s, veh.lane, where, self.route_of.get(aid, ()))
+            route = self.route_of.get(aid, ())
+            lane, (p, lat) = self._driven_lane(s, veh.lane, where, route)
             start, end = lane.index[:2]
             lanes = net.graph[start][end] if start in net.graph and end in net.graph[start] else [lane]
+            path = self.routes.path(lane, route)
             lanes_now.append(lane)
+            routes.append(route)
+            paths.append(path)
             self.lane_left[s] = lane.length - p
             out["x"][s, :4] = (p, -lat, ego_head[r] - lane.heading_theta_at(p), ego_speed[r])  # ψ wrapped below
             out["lane"][s] = (lane.index[2], len(lanes), lane.width,
                               zlib.crc32(f"{start}>{end}".encode()) % 1_000_003)
-            path = self.routes.path(lane, self.route_of.get(aid, ()))
             frames[r], edges = self._lane_geometry(lane, lanes, where, path[1][0] if len(path) > 1 else None)
             out["edges"][s], out["marked"][s] = edges[:2], edges[2:]
             if aid in obs:
@@ -456,7 +459,6 @@ class SlotWorker:
         # consecutive standing steps (the right of way's and the timeout causes' count)
         self.still_steps[idx] = np.where(ego_speed < STANDING_SPEED, self.still_steps[idx] + 1, 0)
         x = out["x"][idx]
-        routes = [self.route_of.get(aid, ()) for _, aid, _ in slots]
         limit, slope, out["lane_end"][idx], out["lane_escape"][idx], change, change_slope = self.routes.limits(
             lanes_now, routes, x[:, 0])
         # right of way: the keys order the vehicle barriers' right of way too (lower goes first;
@@ -464,7 +466,6 @@ class SlotWorker:
         keys, gives_way = np.full(len(idx), np.inf), np.full(len(idx), -1, np.int64)
         if self.right_of_way:
             ids = [aid for _, aid, _ in slots]
-            paths = [self.routes.path(lane, route) for lane, route in zip(lanes_now, routes, strict=True)]
             stop, keys = self.conflicts.stop_lines(ids, paths, x[:, 0], x[:, 3], int(self.env.episode_step),
                                                    VEHICLE_LENGTH, self.still_steps[idx])
             row = {aid: r for r, aid in enumerate(ids)}  # who gives way to whom, as rows of idx
@@ -601,13 +602,12 @@ class SlotWorker:
         lane on that side: the bottleneck's lanes that curve into the neck are roads of their
         own, and a vehicle that changed into one just before the road's end stood across the
         neck's edge."""
-        group = []
-        if next_lane is not None:
-            group = self.env.current_map.road_network.graph.get(next_lane.index[0], {}).get(next_lane.index[1], [])
+        if next_lane is not None:  # the ego's next lane: its index and how many lanes its road has
+            start, end, k = next_lane.index
+            n = len(self.env.current_map.road_network.graph.get(start, {}).get(end, ()))
 
-        def continues(side):  # the ego's next lane has a lane beside it on that side
-            k = next_lane.index[2] if next_lane is not None else 0
-            return next_lane is None or (k > 0 if side > 0 else k < len(group) - 1)
+        def continues(side):  # whether the ego's next lane has a lane beside it on that side (lane 0: leftmost)
+            return next_lane is None or (k > 0 if side > 0 else k < n - 1)
 
         def line(other, side):  # side +1 left line, −1 right line
             return str(other.line_types[0 if side > 0 else 1]) if getattr(other, "line_types", None) else ""
