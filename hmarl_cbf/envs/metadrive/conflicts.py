@@ -54,6 +54,7 @@ import math
 from typing import Any
 
 import numpy as np
+from numba import njit
 
 #: Lanes whose centrelines come closer than this conflict [m] (two 1.85 m bodies plus 0.6 m).
 CONFLICT_DISTANCE = 2.5
@@ -141,16 +142,21 @@ class ConflictZones:
         # main lanes: a line of their own on both sides
         self.main = {lane.index: all(marked_line(t) for t in getattr(lane, "line_types", ()) or ("",))
                      for lane in lanes}
+        # each directed zone pair (lane, other) as a code, and each lane index as one
+        self._pairs = [(lane, other) for lane, zones in self.zones.items() for other, _, _ in zones]
+        self._pair_code = {pair: c for c, pair in enumerate(self._pairs)}
+        self._lane_code: dict[tuple, int] = {}
         self.keys: dict[str, float] = {}  # vehicle id -> priority key
         self.yields: dict[str, tuple] = {}
         self._paths: dict[int, tuple] = {}  # id(path) -> (path, its zone entries)
+        self._path_lanes: dict[int, tuple] = {}  # id(path) -> (path, its lanes' codes and offsets)
 
     @staticmethod
     def _same_place(p, q) -> bool:
         return float(np.hypot(*(p - q))) < SAME_PLACE
 
     def reset(self) -> None:
-        self.keys, self.yields, self._paths = {}, {}, {}
+        self.keys, self.yields, self._paths, self._path_lanes = {}, {}, {}, {}
 
     def stop_lines(self, ids: list[str], paths: list[list[tuple[Any, float]]], p: np.ndarray, v: np.ndarray,
                    step: int, body_length: float,
@@ -167,109 +173,57 @@ class ConflictZones:
             p, v: arc length on the current lane [m] and speed [m/s].
             step: the env step (the keys' clock); body_length: vehicle length [m].
             standing: how many steps each vehicle has stood (the worker's count; default 0).
+
+        The keys persist in a dict by vehicle id; the rest (the zones ahead, the queues, who
+        yields) are compiled passes over the vehicles' zone entries (:func:`_yield_pass`).
         """
         n = len(ids)
-        stop, key = np.full(n, math.inf), np.full(n, math.inf)
-        # every vehicle's zones ahead: (lane, other lane) -> [(i, on a main road)]; on a main
-        # road: every lane of its path from where it is up to this one is a main lane
-        seen: dict[tuple, list[tuple[int, bool]]] = {}
-        first = np.full(n, math.inf)  # the nearest zone entry ahead
+        p, v = np.asarray(p, dtype=float), np.asarray(v, dtype=float)
+        standing = np.zeros(n, np.int64) if standing is None else np.asarray(standing, dtype=np.int64)
         entries = [self._entries(path) for path in paths]
-        counts = [len(e[0]) for e in entries]
-        if sum(counts):  # one vectorised pass over every vehicle's entries
-            owner = np.repeat(np.arange(n), counts)
-            s_in = np.concatenate([e[2] for e in entries]) - p[owner]
-            s_out = np.concatenate([e[3] for e in entries]) - p[owner] + 0.5 * body_length
-            flat = [(lane, other, main) for e in entries for lane, other, main in zip(e[0], e[1], e[4], strict=True)]
-            for k in np.flatnonzero((s_out >= 0.0) & (s_in <= HORIZON)):
-                i = owner[k]
-                first[i] = min(first[i], s_in[k])
-                lane, other, main = flat[k]
-                seen.setdefault((lane, other), []).append((int(i), main))
+        lanes = [self._lanes(path) for path in paths]
+        cat = np.concatenate
+        if n:
+            owner = np.repeat(np.arange(n), [len(e[2]) for e in entries])
+            enter, leave = cat([e[2] for e in entries]), cat([e[3] for e in entries])
+            code, rev, main = cat([e[5] for e in entries]), cat([e[6] for e in entries]), cat([e[4] for e in entries])
+            lane_owner = np.repeat(np.arange(n), [len(c) for c, _ in lanes])
+            lane_code, lane_offset = cat([c for c, _ in lanes]), cat([o for _, o in lanes])
+        else:
+            owner = code = rev = lane_owner = lane_code = np.zeros(0, np.int64)
+            enter = leave = lane_offset = np.zeros(0)
+            main = np.zeros(0, bool)
+        # the zones ahead that each vehicle has not left, within HORIZON; its nearest entry
+        sel, first = _zones_ahead(owner, enter, leave, p, 0.5 * body_length, n)
         near = np.maximum(first, 0.0)
+        key = np.full(n, math.inf)
         for i in range(n):
             if ids[i] not in self.keys and near[i] <= KEY_DISTANCE:
                 self.keys[ids[i]] = step + 10.0 * near[i] / max(v[i], ETA_SPEED)
             if math.isfinite(near[i]) and ids[i] in self.keys:
                 key[i] = self.keys[ids[i]]
         self.keys = {ids[i]: key[i] for i in range(n) if math.isfinite(key[i])}
-        key, leader = self._queued(key, paths, p)
-        standing = np.zeros(n, np.int64) if standing is None else np.asarray(standing)
-        stuck = set(np.flatnonzero(standing >= STUCK_STEPS).tolist())
-        # committed (its front in a zone, or unable to stop short of it) to its nearest zone is
-        # committed to all of them: a vehicle never stops inside the junction
-        commit = v * np.maximum(v, 0.0) >= 2.0 * COMMIT_BRAKE * (first - 0.5 * body_length)
-        conflicts: dict[int, list] = {}  # i -> [(j, i's lane, j's lane, main_i, main_j)]
-        for (lane, other), mine in seen.items():
-            theirs = seen.get((other, lane), ())
-            for i, main_i in mine:
-                for j, main_j in theirs:
-                    if i != j and math.isfinite(key[j]):
-                        conflicts.setdefault(i, []).append((j, lane, other, main_i, main_j))
-        # decided in key order: a vehicle goes unless a conflicting one that goes before it
-        # (committed, then the main road, then the keys) goes too; one that itself waits makes
-        # nobody wait (with every vehicle waiting for every lower key, a junction passed its
-        # vehicles one at a time)
-        self.yields = {}  # vehicle id -> (its lane, the other lane, the vehicle it gives way to)
-        waiting: set[int] = set()
-        for i in sorted((i for i in range(n) if not commit[i] and math.isfinite(key[i])), key=lambda i: (key[i], i)):
-            ahead = leader[i]
-            if ahead >= 0 and (ahead in waiting or (standing[ahead] > 0 and not math.isfinite(key[ahead]))):
-                waiting.add(i)  # held behind a vehicle that waits (or stands for its own reasons)
-            for j, lane, other, main_i, main_j in conflicts.get(i, ()):
-                first_j = commit[j] or (main_j, -key[j], -j) > (main_i, -key[i], -i)
-                if first_j and j not in waiting and j not in stuck:  # j goes, or is undecided and goes first
-                    stop[i] = first[i] - STOP_MARGIN  # it yields: before its first zone
-                    self.yields[ids[i]] = (lane, other, ids[j])
-                    waiting.add(i)
-                    break
+        stop, key, to, via = _yield_pass(owner, sel, code, rev, main, lane_owner, lane_code, lane_offset, key, p, v,
+                                         first, standing, body_length)
+        self.yields = {ids[i]: (*self._pairs[via[i]], ids[to[i]]) for i in np.flatnonzero(to >= 0)}
         return stop, key
 
-    @staticmethod
-    def _queued(key: np.ndarray, paths: list[list[tuple[Any, float]]],
-                p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Keys that respect the queues: a vehicle never goes before the vehicle ahead of it on
-        its own path (its *leader*, within :data:`HORIZON`), which it cannot pass; its key is
-        raised to just above its leader's (``max(k_j, k_leader + ε)``, down each queue). With
-        the raw keys a vehicle that took its key early, queued behind one that took it late,
-        could make its leader yield to it: the leader waits at its stop line, the follower
-        behind the leader, for good. Returns the keys and each vehicle's leader (``−1``: none)."""
-        n = len(key)
-        on_lane: dict[tuple, list[int]] = {}
-        for i in range(n):
-            if paths[i]:
-                on_lane.setdefault(paths[i][0][0].index, []).append(i)
-        leader = np.full(n, -1)
-        for j in range(n):
-            if not math.isfinite(key[j]):
-                continue
-            for lane, offset in paths[j]:
-                if offset - p[j] > HORIZON:
-                    break
-                ahead = [(offset + p[i] - p[j], i) for i in on_lane.get(lane.index, ()) if i != j]
-                ahead = [(s, i) for s, i in ahead if 0.0 < s <= HORIZON]
-                if ahead:
-                    leader[j] = min(ahead)[1]
-                    break
-        out = key.copy()  # (leaders decided first: keys rise down each queue)
-        done = np.zeros(n, dtype=bool)
-        for j in range(n):
-            chain, i = [], j
-            while i >= 0 and not done[i] and i not in chain:  # walk up to a settled vehicle (a ring: stop)
-                chain.append(i)
-                i = leader[i]
-            above = out[i] if i >= 0 and done[i] else -math.inf
-            for i in reversed(chain):  # settle down the queue, from its head
-                if math.isfinite(out[i]) and math.isfinite(above):
-                    out[i] = max(out[i], above + 1e-3)
-                above = out[i] if math.isfinite(out[i]) else above
-                done[i] = True
-        return out, leader
+    def _lanes(self, path: list[tuple[Any, float]]) -> tuple[np.ndarray, np.ndarray]:
+        """The codes of ``path``'s lanes and their offsets [m] (cached per path object until :meth:`reset`)."""
+        hit = self._path_lanes.get(id(path))
+        if hit is not None and hit[0] is path:
+            return hit[1]
+        codes = np.array([self._lane_code.setdefault(lane.index, len(self._lane_code)) for lane, _ in path],
+                         dtype=np.int64)
+        out = (codes, np.array([offset for _, offset in path], dtype=float))
+        self._path_lanes[id(path)] = (path, out)  # the path is held, so its id is not reused
+        return out
 
     def _entries(self, path: list[tuple[Any, float]]):
         """The zones along ``path`` (cached per path object until :meth:`reset`): lane and other
-        lane indices, ``enter`` / ``leave`` in arc length from the path's start [m], and whether
-        the path runs on main lanes up to there."""
+        lane indices, ``enter`` / ``leave`` in arc length from the path's start [m], whether
+        the path runs on main lanes up to there, and the codes of the zone pairs ``(lane,
+        other)`` and ``(other, lane)``."""
         hit = self._paths.get(id(path))
         if hit is not None and hit[0] is path:
             return hit[1]
@@ -282,6 +236,142 @@ class ConflictZones:
                 enter.append(offset + a)
                 leave.append(offset + b)
                 main.append(on_main)
-        out = (lanes, others, np.array(enter), np.array(leave), main)
+        code = np.array([self._pair_code[pair] for pair in zip(lanes, others, strict=True)], dtype=np.int64)
+        rev = np.array([self._pair_code[pair] for pair in zip(others, lanes, strict=True)], dtype=np.int64)
+        out = (lanes, others, np.array(enter, dtype=float), np.array(leave, dtype=float), np.array(main, dtype=bool),
+               code, rev)
         self._paths[id(path)] = (path, out)  # the path is held, so its id is not reused
         return out
+
+
+@njit(cache=True)
+def _zones_ahead(owner, enter, leave, p, half_length, n):
+    """Which zone entries lie ahead of their vehicle (its rear not past ``leave``, ``enter``
+    within :data:`HORIZON`), and each vehicle's nearest ``enter`` ahead [m] (``inf``: none)."""
+    sel = np.zeros(len(owner), np.bool_)
+    first = np.full(n, np.inf)
+    for k in range(len(owner)):
+        i = owner[k]
+        s_in = enter[k] - p[i]
+        if leave[k] - p[i] + half_length >= 0.0 and s_in <= HORIZON:
+            sel[k] = True
+            first[i] = min(first[i], s_in)
+    return sel, first
+
+
+@njit(cache=True)
+def _leaders(key, lane_owner, lane_code, lane_offset, p):
+    """Each keyed vehicle's *leader*, which it cannot pass: the nearest vehicle ahead (``0 < s
+    ≤ HORIZON``) on the first lane of its path (within :data:`HORIZON`) that has one (ties: the
+    lower index); ``−1``: none. A vehicle is on the first lane of its own path."""
+    n = len(key)
+    current = np.full(n, -1)
+    start = np.full(n + 1, len(lane_owner))  # vehicle i's path lanes: start[i] .. start[i + 1]
+    for e in range(len(lane_owner) - 1, -1, -1):
+        start[lane_owner[e]] = e
+        current[lane_owner[e]] = lane_code[e]
+    for i in range(n - 1, -1, -1):  # a vehicle without a path: an empty range
+        start[i] = min(start[i], start[i + 1])
+    leader = np.full(n, -1)
+    for j in range(n):
+        if not np.isfinite(key[j]):
+            continue
+        for e in range(start[j], start[j + 1]):
+            if lane_offset[e] - p[j] > HORIZON:
+                break
+            best, best_s = -1, np.inf
+            for i in range(n):
+                if i != j and current[i] == lane_code[e]:
+                    s = lane_offset[e] + p[i] - p[j]
+                    if 0.0 < s <= HORIZON and s < best_s:
+                        best, best_s = i, s
+            if best >= 0:
+                leader[j] = best
+                break
+    return leader
+
+
+@njit(cache=True)
+def _settled(key, leader):
+    """The keys raised to just above the leader's (``max(k_j, k_leader + ε)``), down each queue
+    from its head (a ring of leaders: stop where it closes)."""
+    n = len(key)
+    out, done, chain = key.copy(), np.zeros(n, np.bool_), np.empty(n, np.int64)
+    for j in range(n):
+        m, i = 0, j
+        while i >= 0 and not done[i]:  # walk up to a settled vehicle
+            ring = False
+            for c in range(m):
+                ring = ring or chain[c] == i
+            if ring:
+                break
+            chain[m] = i
+            m += 1
+            i = leader[i]
+        above = out[i] if i >= 0 and done[i] else -np.inf
+        for c in range(m - 1, -1, -1):  # settle down the queue, from its head
+            i = chain[c]
+            if np.isfinite(out[i]) and np.isfinite(above):
+                out[i] = max(out[i], above + 1e-3)
+            if np.isfinite(out[i]):
+                above = out[i]
+            done[i] = True
+    return out
+
+
+@njit(cache=True)
+def _yield_pass(owner, sel, code, rev, main, lane_owner, lane_code, lane_offset, key, p, v, first, standing,
+                body_length):
+    """Who yields to whom, by the rules of the module docstring.
+
+    Args: the vehicles' zone entries (per entry: its vehicle ``owner``, whether it lies ahead
+    ``sel``, the codes of its zone pair ``(lane, other)`` and ``(other, lane)``, whether the path
+    runs on main lanes up to it), their path lanes (``lane_owner``, ``lane_code``,
+    ``lane_offset``), and per vehicle its key, ``p``, ``v``, nearest zone ``first`` and
+    standing steps.
+
+    Returns ``(stop, key, to, via)``: the stop lines [m], the keys raised along the queues
+    (:func:`_leaders`, :func:`_settled`), and for each yielding vehicle the one it gives way
+    to and the code of its zone pair (``−1``: it goes)."""
+    n = len(key)
+    leader = _leaders(key, lane_owner, lane_code, lane_offset, p)
+    key = _settled(key, leader)
+    commit = v * np.maximum(v, 0.0) >= 2.0 * COMMIT_BRAKE * (first - 0.5 * body_length)
+    stop, to, via = np.full(n, np.inf), np.full(n, -1), np.full(n, -1)
+    ahead = np.flatnonzero(sel)
+    m = len(ahead)
+    # a vehicle's conflicts are tried in the order of their zone pair's first appearance
+    # among the entries ahead, then by entry
+    appear = np.arange(m)
+    for x in range(m):
+        for y in range(x):
+            if code[ahead[y]] == code[ahead[x]]:
+                appear[x] = y
+                break
+    rank = appear * (m + 1) + np.arange(m)
+    waiting = np.zeros(n, np.bool_)
+    for i in np.argsort(key, kind="mergesort"):  # in key order (ties: the lower index)
+        if commit[i] or not np.isfinite(key[i]):
+            continue
+        lead = leader[i]
+        if lead >= 0 and (waiting[lead] or (standing[lead] > 0 and not np.isfinite(key[lead]))):
+            waiting[i] = True  # held behind a vehicle that waits (or stands for its own reasons)
+        mine = np.array([x for x in range(m) if owner[ahead[x]] == i], np.int64)
+        for x in mine[np.argsort(rank[mine], kind="mergesort")]:
+            a = ahead[x]
+            for y in range(m):
+                b = ahead[y]
+                j = owner[b]
+                if j == i or rev[a] != code[b] or not np.isfinite(key[j]):
+                    continue
+                # j goes before i: committed, or on the main road, or the lower key (then index)
+                first_j = commit[j] or main[b] > main[a] or (main[b] == main[a] and (
+                    key[j] < key[i] or (key[j] == key[i] and j < i)))
+                if first_j and not waiting[j] and standing[j] < STUCK_STEPS:  # j goes (or goes first)
+                    stop[i] = first[i] - STOP_MARGIN  # i yields: before its first zone
+                    to[i], via[i] = j, code[a]
+                    waiting[i] = True
+                    break
+            if to[i] >= 0:
+                break
+    return stop, key, to, via
