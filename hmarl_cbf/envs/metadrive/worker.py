@@ -54,6 +54,7 @@ Per step it returns (``N`` slots, ``K`` neighbours, ``O`` obstacles):
 
 from __future__ import annotations
 
+import math
 import time
 import zlib
 from typing import Any
@@ -124,6 +125,12 @@ def outcome(flags: list[bool], end: dict[str, Any], still_steps: int, blocked: b
     return res
 
 
+def _wrap_to_pi(angle: np.ndarray) -> np.ndarray:
+    """MetaDrive's ``wrap_to_pi`` on arrays (the same arithmetic): into ``(−π, π]``."""
+    angle = angle % (2 * np.pi)
+    return angle - 2 * np.pi * (angle > np.pi)
+
+
 class SlotWorker:
     """A MetaDrive env of scenario ``scenario`` with ``n_slots`` agent slots.
 
@@ -186,6 +193,7 @@ class SlotWorker:
         self.obs_dim = 0
         self.speed = np.zeros(n_slots)  # of the last features (the state the next action acts on)
         self._lane_cache: dict[int, tuple[np.ndarray, Any]] = {}  # id(lane) -> (frame, edges or None)
+        self._road_codes: dict[tuple[str, str], int] = {}
         self.dead_ends: frozenset = frozenset()  # lanes that end inside the map (route.dead_ends)
 
     # ------------------------------------------------------------------ episode control
@@ -365,13 +373,27 @@ class SlotWorker:
         return np.array(rows, dtype=float).reshape(-1, 5)
 
     def _scene_vehicles(self):
+        """Every vehicle of the scene, with its position, velocity [m/s] and heading [rad]: MetaDrive's
+        ``position``, ``velocity`` and ``heading_theta``, read from the scene graph in one pass (the
+        same numbers, without three property calls per vehicle)."""
         from metadrive.component.vehicle.base_vehicle import BaseVehicle
 
         vehicles = [o for o in self.env.engine.get_objects().values() if isinstance(o, BaseVehicle)]
-        pos = np.array([v.position for v in vehicles], dtype=float).reshape(-1, 2)
-        vel = np.array([v.velocity for v in vehicles], dtype=float).reshape(-1, 2)
-        head = np.array([v.heading_theta for v in vehicles], dtype=float)
-        return vehicles, pos, vel, head
+        rows = []
+        for v in vehicles:
+            at, vel = v.origin.getPos(), v.body.get_linear_velocity()
+            rows.append((at[0], at[1], vel[0], vel[1], v.origin.getH()))
+        state = np.array(rows, dtype=float).reshape(-1, 5)
+        # BaseVehicle.heading_theta: the node's heading [deg] wrapped, plus a quarter turn, wrapped
+        head = _wrap_to_pi(_wrap_to_pi(state[:, 4] / 180 * math.pi) + np.pi / 2)
+        return vehicles, state[:, :2], state[:, 2:4], head
+
+    def _road_code(self, start: str, end: str) -> int:
+        """A number for the road ``start → end`` (the observation's road id: a CRC of its name)."""
+        code = self._road_codes.get((start, end))
+        if code is None:
+            code = self._road_codes[(start, end)] = zlib.crc32(f"{start}>{end}".encode()) % 1_000_003
+        return code
 
     def _driven_lane(self, slot: int, lane, position: np.ndarray, route: tuple):
         """The lane slot ``slot``'s vehicle drives by, and ``position`` in its frame
@@ -432,6 +454,7 @@ class SlotWorker:
         ego_speed = (vel[self_index] * np.stack([np.cos(ego_head), np.sin(ego_head)], -1)).sum(-1)
         frames = np.zeros((len(slots), 8))
         lanes_now, routes, paths = [], [], []  # per vehicle: its lane, route, and path ahead on it
+        frenet_rows, lane_rows, edge_rows = [], [], []
         for r, (s, aid, veh) in enumerate(slots):
             where = ego[r]
             route = self.route_of.get(aid, ())
@@ -442,15 +465,18 @@ class SlotWorker:
             lanes_now.append(lane)
             routes.append(route)
             paths.append(path)
-            self.lane_left[s] = lane.length - p
-            out["x"][s, :4] = (p, -lat, ego_head[r] - lane.heading_theta_at(p), ego_speed[r])  # ψ wrapped below
-            out["lane"][s] = (lane.index[2], len(lanes), lane.width,
-                              zlib.crc32(f"{start}>{end}".encode()) % 1_000_003)
+            frenet_rows.append((p, -lat, ego_head[r] - lane.heading_theta_at(p), lane.length))  # ψ wrapped below
+            lane_rows.append((lane.index[2], len(lanes), lane.width, self._road_code(start, end)))
             frames[r], edges = self._lane_geometry(lane, lanes, where, path[1][0] if len(path) > 1 else None)
-            out["edges"][s], out["marked"][s] = edges[:2], edges[2:]
+            edge_rows.append(edges)
             if aid in obs:
                 out["obs"][s] = obs[aid]
-            out["alive"][s] = True
+        frenet_rows, edge_rows = np.array(frenet_rows, dtype=float), np.array(edge_rows, dtype=float)
+        self.lane_left[idx] = frenet_rows[:, 3] - frenet_rows[:, 0]
+        out["x"][idx, :3], out["x"][idx, 3] = frenet_rows[:, :3], ego_speed
+        out["lane"][idx] = lane_rows
+        out["edges"][idx], out["marked"][idx] = edge_rows[:, :2], edge_rows[:, 2:] != 0.0
+        out["alive"][idx] = True
         out["x"][idx, 2] = frenet.wrap_angle(out["x"][idx, 2])
         out["x"][idx, 4] = frenet.curvature(frames)
         out["position"][idx], out["heading"][idx] = ego, ego_head
