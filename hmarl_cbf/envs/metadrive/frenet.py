@@ -115,11 +115,14 @@ def object_features(frames, ego, ego_head, x, pos, vel, head, length, width, sel
         for j in range(M):
             dx, dy = ego[i, 0] - pos[j, 0], ego[i, 1] - pos[j, 1]
             dist[j] = math.inf if j == self_index[i] else math.sqrt(dx * dx + dy * dy)
+            if dist[j] > radius:  # out of sensing range: only its clearance (from dist) is read
+                key[j] = math.inf
+                continue
             rel[j, 0], rel[j, 1], rel[j, 2], rel[j, 3] = _frenet_point(frames[i], ego[i, 0], ego[i, 1], pos[j, 0],
                                                                        pos[j, 1], vel[j, 0], vel[j, 1])
             rel[j, 4], rel[j, 5] = _extents(x[i, 2], lane_heading, head[j], length[j], width[j], ego_length,
                                             ego_width)
-            eligible = dist[j] <= radius and rel[j, 0] > -rel[j, 4]
+            eligible = rel[j, 0] > -rel[j, 4]
             r = object_ego[j]
             first = priority[i] < priority[r] or (priority[i] == priority[r] and i < r)
             off_path = abs(rel[j, 1]) > rel[j, 5] + PATH_MARGIN
