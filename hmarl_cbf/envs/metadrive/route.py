@@ -28,6 +28,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit
 
 #: A lane of the next road continues ``L`` when it starts within this distance of ``L``'s end [m].
 CONTINUATION_GAP = 1.5
@@ -245,18 +246,32 @@ class RouteProfiles:
             lane_end[i] = end_at - p[i]
             if math.isfinite(end_at):
                 side[i] = self.escape(lane, route)
-        counts = np.array([len(S) for S, _, _, _ in profiles], dtype=np.int64)
-        if counts.sum():  # every vehicle's envelope in one pass; its lowest point is its limit
+        counts = [len(S) for S, _, _, _ in profiles]
+        if sum(counts):  # every vehicle's envelope in one pass; its lowest point is its limit
             owner = np.repeat(np.arange(n), counts)
-            envelope, rate = braking_envelope(np.concatenate([V for _, V, _, _ in profiles]),
-                                              np.concatenate([S for S, _, _, _ in profiles]) - p[owner], self.brake)
-            order = np.lexsort((envelope, owner))  # by vehicle, lowest first
-            first = order[np.concatenate([[0], np.cumsum(counts[counts > 0])[:-1]])]
-            who = owner[first]
-            lower = envelope[first] < v_lim[who]
-            v_lim[who[lower]], slope[who[lower]] = envelope[first][lower], rate[first][lower]
+            S, V = np.concatenate([S for S, _, _, _ in profiles]), np.concatenate([V for _, V, _, _ in profiles])
+            _lowest_envelope(owner, S, V, np.ascontiguousarray(p, dtype=float), float(self.brake), v_lim, slope)
         v_change, slope_change = v_lim.copy(), slope.copy()
         early, rate = braking_envelope(0.0, lane_end - STOP_MARGIN - CHANGE_ROOM, self.brake)
         keep = (side != 0) & (early < v_lim)
         v_lim, slope = np.where(keep, early, v_lim), np.where(keep, rate, slope)
         return v_lim, slope, lane_end, side, v_change, slope_change
+
+
+@njit(cache=True)
+def _lowest_envelope(owner, S, V, p, brake, v_lim, slope) -> None:
+    """Lower ``v_lim [n]`` (and set ``slope``) to each vehicle's lowest braking envelope
+    (:func:`braking_envelope`) over its profile points ``S, V`` (point ``k`` belongs to vehicle
+    ``owner[k]``, at arc length ``p``); ties keep the first point."""
+    n = len(v_lim)
+    best, rate = np.full(n, np.inf), np.zeros(n)
+    for k in range(len(owner)):
+        i = owner[k]
+        ahead = S[k] - p[i]
+        v = math.sqrt(V[k] ** 2 + 2.0 * brake * max(ahead, 0.0))
+        if v < best[i]:
+            best[i] = v
+            rate[i] = -brake / v if ahead > 0.0 and v > 0.0 else 0.0
+    for i in range(n):
+        if best[i] < v_lim[i]:
+            v_lim[i], slope[i] = best[i], rate[i]
