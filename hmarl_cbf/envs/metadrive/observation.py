@@ -28,12 +28,15 @@ def features_dim(state_dim: int, max_neighbors: int, max_obstacles: int) -> int:
     return state_dim + EGO_DIM + ROAD_DIM + OBJECT_DIM * (max_neighbors + max_obstacles)
 
 
-def _objects(objects: np.ndarray, mask: np.ndarray, x: np.ndarray, p_dot: np.ndarray) -> np.ndarray:
-    """``[A, K, 7]`` relative object features (see the module docstring)."""
-    rel = np.stack([(objects[..., 0] - x[:, None, 0]) / 30.0, (objects[..., 1] - x[:, None, 1]) / 10.0,
-                    (objects[..., 2] - p_dot[:, None]) / 20.0, objects[..., 3] / 10.0, objects[..., 4] / 5.0,
-                    objects[..., 5] / 5.0, np.ones_like(objects[..., 0])], -1)
-    return np.where(mask[..., None], rel, 0.0)
+def _objects(out: np.ndarray, objects: np.ndarray, mask: np.ndarray, x: np.ndarray, p_dot: np.ndarray) -> None:
+    """Relative object features ``[A, K, 7]`` (see the module docstring) into ``out``."""
+    out[..., 0] = (objects[..., 0] - x[:, None, 0]) / 30.0
+    out[..., 1] = (objects[..., 1] - x[:, None, 1]) / 10.0
+    out[..., 2] = (objects[..., 2] - p_dot[:, None]) / 20.0
+    out[..., 3] = objects[..., 3] / 10.0
+    out[..., 4:6] = objects[..., 4:6] / 5.0
+    out[..., 6] = 1.0
+    out[~mask] = 0.0
 
 
 def feature_observation(state: np.ndarray, x: np.ndarray, lane: np.ndarray, edges: np.ndarray,
@@ -47,13 +50,21 @@ def feature_observation(state: np.ndarray, x: np.ndarray, lane: np.ndarray, edge
             worker's arrays; ``speed_limit, lane_end [A]`` [m/s], [m] (``inf``: none).
         others, obstacles: ``[A, K, 6]``, ``[A, O, 6]`` objects with masks ``[A, K]``, ``[A, O]``.
     """
+    (A, S), K, O = state.shape, others.shape[1], obstacles.shape[1]
+    out = np.empty((A, features_dim(S, K, O)))
     width = np.maximum(lane[:, 2], 1.0)
     p_dot = x[:, 3] * np.cos(x[:, 2]) / np.maximum(1.0 - x[:, 1] * x[:, 4], 0.1)
-    ego = np.stack([x[:, 1] / width, x[:, 2], x[:, 3] / 20.0, 10.0 * x[:, 4]], -1)
-    road = np.stack([np.clip(edges[:, 0] / 10.0, -3, 3), np.clip(edges[:, 1] / 10.0, -3, 3),
-                     marked[:, 0], marked[:, 1], lane[:, 0] / 4.0, lane[:, 1] / 4.0,
-                     np.minimum(speed_limit, 30.0) / 20.0, np.minimum(lane_end, 50.0) / 50.0], -1)
-    A = len(x)
-    parts = [state, ego, road, _objects(others, others_mask, x, p_dot).reshape(A, -1),
-             _objects(obstacles, obstacles_mask, x, p_dot).reshape(A, -1)]
-    return np.concatenate(parts, -1).astype(np.float32)
+    out[:, :S] = state
+    ego = out[:, S:S + EGO_DIM]
+    ego[:, 0], ego[:, 1], ego[:, 2], ego[:, 3] = x[:, 1] / width, x[:, 2], x[:, 3] / 20.0, 10.0 * x[:, 4]
+    road = out[:, S + EGO_DIM:S + EGO_DIM + ROAD_DIM]
+    road[:, 0:2] = np.clip(edges / 10.0, -3, 3)
+    road[:, 2:4] = marked
+    road[:, 4:6] = lane[:, 0:2] / 4.0
+    road[:, 6] = np.minimum(speed_limit, 30.0) / 20.0
+    road[:, 7] = np.minimum(lane_end, 50.0) / 50.0
+    at = S + EGO_DIM + ROAD_DIM
+    _objects(out[:, at:at + OBJECT_DIM * K].reshape(A, K, OBJECT_DIM), others, others_mask, x, p_dot)
+    at += OBJECT_DIM * K
+    _objects(out[:, at:].reshape(A, O, OBJECT_DIM), obstacles, obstacles_mask, x, p_dot)
+    return out.astype(np.float32)
