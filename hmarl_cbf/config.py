@@ -304,10 +304,19 @@ def load_config(path: str | Path | None = None, overrides: list[str] | dict | No
     """Defaults ← YAML file ← overrides; validated."""
     cfg = TrainConfig()
     if path is not None:
-        data = yaml.safe_load(Path(path).read_text()) or {}
+        try:
+            data = yaml.safe_load(Path(path).read_text()) or {}
+        except yaml.YAMLError as err:
+            mark = getattr(err, "problem_mark", None)
+            where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+            problem = getattr(err, "problem", None) or str(err).splitlines()[0]
+            raise ConfigError(f"{path}: not valid YAML{where} ({problem}); fix the file") from None
         if not isinstance(data, dict):
             raise ConfigError(f"{path}: the config file must be a mapping")
-        _apply(cfg, data)
+        try:
+            _apply(cfg, data)
+        except ConfigError as err:
+            raise ConfigError(f"{path}: {err}") from None
     over = overrides if isinstance(overrides, dict) else parse_overrides(overrides)
     if "env_args" in over:
         cfg.env_args = {**cfg.env_args, **over.pop("env_args")}

@@ -117,3 +117,78 @@ def test_one_ppo_update_moves_every_network_and_lowers_its_loss_on_the_batch():
         keys = [k for k in before if k.startswith(net + ".")]
         assert keys and any(not torch.equal(before[k], agent.state_dict()[k]) for k in keys), net
     assert loss1["high"] < loss0["high"] and loss1["low"] < loss0["low"], (loss0, loss1)
+
+
+def _fake_run(path, env, algo, seed, metrics, curve):
+    """A finished run directory written by hand: ``eval.json`` with ``metrics``, ``progress.csv``
+    with the evaluations ``curve`` = ``[(env_steps, success_rate)]``."""
+    path.mkdir(parents=True)
+    (path / "eval.json").write_text(json.dumps({**metrics, "config": {"env": env}, "run": {
+        "config": {"env": env, "algo": algo, "seed": seed, "grouping": {"enabled": False}}, "env_steps": 400}}))
+    with (path / "progress.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["env_steps", "eval/success_rate", "eval/reward"])
+        for step, success in curve:
+            w.writerow([step, success, 0.0])
+    return str(path)
+
+
+def test_a_report_cell_is_the_mean_and_std_of_its_runs(tmp_path):
+    """Three seeds of one configuration with success 0.8, 0.9, 1.0: mean 0.900, population std
+    sqrt((0.01 + 0 + 0.01) / 3) = 0.0816 -> "0.900 ± 0.082". Rewards −1, −2, −3: "-2.000 ±
+    0.816". Steps to final success: curves (100: 0.2, 200: 0.9, 300: 0.95, 400: 0.9) reach
+    0.95 × 0.9 = 0.855 first at 200; (100: 0.5, 200: 1.0) at 200; (100: 0.8, 200: 0.8, 300: 0.8)
+    at 100 -> mean 166.667, std 47.140."""
+    curves = [[(100, 0.2), (200, 0.9), (300, 0.95), (400, 0.9)], [(100, 0.5), (200, 1.0)],
+              [(100, 0.8), (200, 0.8), (300, 0.8)]]
+    base = {"safety_rate": 1.0, "safety_rate_exact": 1.0, "min_barrier": 0.1, "qp_infeasible_rate": 0.0}
+    runs = [_fake_run(tmp_path / f"s{k}", "lidar-target", "hmarl-cbf", k,
+                      {**base, "success_rate": s, "reward": r}, curves[k])
+            for k, (s, r) in enumerate(((0.8, -1.0), (0.9, -2.0), (1.0, -3.0)))]
+    assert main(["report", *runs, "--out", str(tmp_path / "rep")]) == 0
+    head, _, row = (tmp_path / "rep" / "table.md").read_text().strip().splitlines()
+    cells = dict(zip([c.strip() for c in head.strip("|").split("|")], [c.strip() for c in row.strip("|").split("|")],
+                     strict=True))
+    assert cells["seeds"] == "3"
+    assert cells["success_rate"] == "0.900 ± 0.082"
+    assert cells["reward"] == "-2.000 ± 0.816"
+    assert cells["steps_to_final_success"] == "166.667 ± 47.140"
+    assert cells["safety_rate"] == "1.000 ± 0.000"
+
+
+def test_the_shipped_configs_load_and_bad_files_get_one_clear_line(tmp_path, capsys):
+    """Every YAML under hmarl_cbf/configs loads into a validated config with the values it
+    writes; a malformed file and a wrong type each fail with one line naming the problem, and
+    ``hmarl train`` exits with code 2 on them."""
+    from pathlib import Path
+
+    import yaml
+
+    from hmarl_cbf.config import ConfigError
+
+    shipped = sorted((Path(__file__).parents[1] / "hmarl_cbf" / "configs").glob("*.yaml"))
+    assert shipped
+    for path in shipped:
+        cfg = load_config(path)
+        for key, value in yaml.safe_load(path.read_text()).items():
+            if not isinstance(value, dict):
+                assert getattr(cfg, key) == value, (path.name, key)
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("env: lidar-target\nnum_envs: [2\n")
+    try:
+        load_config(bad)
+        raise AssertionError("malformed YAML loaded")
+    except ConfigError as err:
+        assert "not valid YAML at line" in str(err) and "\n" not in str(err)
+    typed = tmp_path / "typed.yaml"
+    typed.write_text("num_envs: many\n")
+    try:
+        load_config(typed)
+        raise AssertionError("a string loaded as num_envs")
+    except ConfigError as err:
+        assert "num_envs" in str(err) and "integer" in str(err)
+    for path in (bad, typed):
+        capsys.readouterr()
+        assert main(["train", "--config", str(path), "--run-dir", str(tmp_path / "r")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and str(path) in err[0], err
