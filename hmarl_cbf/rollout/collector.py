@@ -25,6 +25,30 @@ def spatial_groups(positions: torch.Tensor, area_size: float, group_size: int) -
     return gid.unsqueeze(-1) == gid.unsqueeze(-2)
 
 
+def high_level_reward(reward: torch.Tensor, clearances: dict[str, torch.Tensor], switched: torch.Tensor, rc,
+                      members: torch.Tensor | None = None, agent_reward: torch.Tensor | None = None) -> torch.Tensor:
+    """``[B, N]`` high-level reward of one step (paper eq. ``stage_cost``): the team's env
+    reward ``[B]`` plus ``cbf_penalty · Σ_i Σ_families min(c_i, 0)`` over every agent's true
+    clearances ``[B, N]`` (NaN and ±inf count as 0), minus ``skill_switch_cost`` times the
+    fraction of agents that ``switched`` to another skill, the same for every agent. With
+    grouping (``members [B, N, N]``, eq. ``policy_grouping``) each agent gets its group's sum of
+    ``agent_reward [B, N] + cbf_penalty · Σ_families min(c, 0) − skill_switch_cost · switched / N``."""
+    B, N = switched.shape
+    penalty = sum(c.clamp(max=0.0).nan_to_num(0.0, 0.0, 0.0) for c in clearances.values())
+    switched = switched.to(reward.dtype)
+    if members is not None:
+        per_agent = agent_reward + rc.cbf_penalty * penalty - rc.skill_switch_cost * switched / N
+        return (members.to(reward.dtype) @ per_agent.unsqueeze(-1)).squeeze(-1)
+    team = reward + rc.cbf_penalty * penalty.sum(-1) - rc.skill_switch_cost * switched.mean(-1)
+    return team.unsqueeze(-1).expand(B, N)
+
+
+def low_level_reward(intrinsic: torch.Tensor, infeasible: torch.Tensor, rc) -> torch.Tensor:
+    """``[B, N]`` low-level reward: the env's intrinsic reward minus ``infeasible_penalty`` for
+    each agent whose hard QP was infeasible this step."""
+    return intrinsic - rc.infeasible_penalty * infeasible.to(intrinsic.dtype)
+
+
 def rollout_steps(env, skills, layer, agent, cfg, generator: torch.Generator):
     """Run one episode of every env with the agent's (exploring) policy.
 
@@ -78,19 +102,10 @@ def rollout_steps(env, skills, layer, agent, cfg, generator: torch.Generator):
                 r_agents = res.info["agent_reward"]
             terminal = res.info.get("agent_done", torch.zeros_like(alive)) & alive
             recorder.record_step(res, info)
-            pen_agents = sum(c.clamp(max=0.0).nan_to_num(0.0, 0.0, 0.0) for c in recorder.clearances.values())
-            switched = (decide & (skills.skill != prev_skill)).to(obs.dtype)
-            if grouping:  # the group's reward: the sum over its members (eq. policy_grouping)
-                m = members.to(obs.dtype)
-                r_h = m @ (r_agents + rc.cbf_penalty * pen_agents - rc.skill_switch_cost * switched
-                           / env.n_agents).unsqueeze(-1)
-                r_h = r_h.squeeze(-1)
-            else:
-                r_h = (res.reward + rc.cbf_penalty * pen_agents.sum(-1)
-                       - rc.skill_switch_cost * switched.mean(-1)).unsqueeze(-1).expand(B, N)
-            buf["r_h"].append(r_h)
-            r_l = env.intrinsic_reward(u, target, pre, rc) - rc.infeasible_penalty * info.infeasible.to(obs.dtype)
-            buf["r_l"].append(r_l)
+            switched = decide & (skills.skill != prev_skill)
+            buf["r_h"].append(high_level_reward(res.reward, recorder.clearances, switched, rc,
+                                                members if grouping else None, r_agents))
+            buf["r_l"].append(low_level_reward(env.intrinsic_reward(u, target, pre, rc), info.infeasible, rc))
             buf["terminal"].append(terminal)
             prev_skill = skills.skill.clone()
             decide = skills.advance(env) | env.respawned
