@@ -24,7 +24,7 @@ lint: setup
 
 test: setup lint
 	$(VENV)/bin/hmarl verify-install
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n auto
 
 demo: setup
 	$(VENV)/bin/hmarl demo

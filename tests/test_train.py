@@ -24,8 +24,17 @@ def tiny(env="lidar-target", **over):
     return load_config(overrides=pairs)
 
 
-@pytest.mark.parametrize("algo", sorted(ALGORITHMS))
-@pytest.mark.parametrize("name", env_names())
+def _env_algo_pairs():
+    """Every registered env with an algorithm: each LiDAR env with every algorithm; the
+    MetaDrive scenarios (a minute or two each) take the algorithms in turn, so that every
+    algorithm trains on both suites and every scenario trains once."""
+    algos = sorted(ALGORITHMS)
+    pairs = [(name, algo) for name in env_names() if not name.startswith("metadrive-") for algo in algos]
+    driving = [name for name in env_names() if name.startswith("metadrive-")]
+    return pairs + [(name, algos[k % len(algos)]) for k, name in enumerate(driving)]
+
+
+@pytest.mark.parametrize("name,algo", _env_algo_pairs())
 def test_every_registered_env_trains_one_iteration(name, algo, tmp_path):
     metrics = train(tiny(name, algo=algo), tmp_path / "run", progress=False)
     assert 0.0 <= metrics["safety_rate_exact"] <= 1.0 and "reward" in metrics
