@@ -272,6 +272,11 @@ def _coerce(value, current, name: str):
         if not isinstance(value, bool):
             raise ConfigError(f"config key {name!r} must be true or false, got {value!r}")
         return value
+    if isinstance(current, int | float) and isinstance(value, str):  # YAML 1.1 reads "1e-3" as a string
+        try:
+            value = float(value)
+        except ValueError:
+            pass
     if isinstance(current, int) and not isinstance(current, bool):
         if isinstance(value, float) and value.is_integer():
             value = int(value)

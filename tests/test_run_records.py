@@ -173,6 +173,12 @@ def test_the_shipped_configs_load_and_bad_files_get_one_clear_line(tmp_path, cap
         for key, value in yaml.safe_load(path.read_text()).items():
             if not isinstance(value, dict):
                 assert getattr(cfg, key) == value, (path.name, key)
+    # numbers in exponent notation, which YAML 1.1 reads as strings, are numbers
+    cfg = load_config(overrides=["ppo.lr_high=1e-3", "total_env_steps=3e5"])
+    assert cfg.ppo.lr_high == 0.001 and cfg.total_env_steps == 300000
+    exp = tmp_path / "exp.yaml"
+    exp.write_text("ppo: {lr_low: 3e-4}\n")
+    assert load_config(exp).ppo.lr_low == 0.0003
     bad = tmp_path / "bad.yaml"
     bad.write_text("env: lidar-target\nnum_envs: [2\n")
     try:
