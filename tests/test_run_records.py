@@ -7,6 +7,7 @@ from __future__ import annotations
 import csv
 import json
 
+import pytest
 import torch
 
 from hmarl_cbf.algos.ppo import clipped_policy_loss, normalize, value_loss
@@ -179,20 +180,13 @@ def test_the_shipped_configs_load_and_bad_files_get_one_clear_line(tmp_path, cap
     exp = tmp_path / "exp.yaml"
     exp.write_text("ppo: {lr_low: 3e-4}\n")
     assert load_config(exp).ppo.lr_low == 0.0003
-    bad = tmp_path / "bad.yaml"
+    bad, typed = tmp_path / "bad.yaml", tmp_path / "typed.yaml"
     bad.write_text("env: lidar-target\nnum_envs: [2\n")
-    try:
-        load_config(bad)
-        raise AssertionError("malformed YAML loaded")
-    except ConfigError as err:
-        assert "not valid YAML at line" in str(err) and "\n" not in str(err)
-    typed = tmp_path / "typed.yaml"
     typed.write_text("num_envs: many\n")
-    try:
-        load_config(typed)
-        raise AssertionError("a string loaded as num_envs")
-    except ConfigError as err:
-        assert "num_envs" in str(err) and "integer" in str(err)
+    for path, says in ((bad, r"not valid YAML at line 3"), (typed, r"'num_envs' must be an integer")):
+        with pytest.raises(ConfigError, match=says) as err:
+            load_config(path)
+        assert "\n" not in str(err.value) and str(path) in str(err.value)
     for path in (bad, typed):
         capsys.readouterr()
         assert main(["train", "--config", str(path), "--run-dir", str(tmp_path / "r")]) == 2

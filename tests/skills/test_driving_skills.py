@@ -28,26 +28,14 @@ class Road:
         self.states[..., 1] = torch.as_tensor(d, dtype=torch.float32)
         self.alive = torch.ones(1, N, dtype=torch.bool)
 
-    def speed(self):
-        return self.v
+    #: the env's view methods the skills call, and the attribute each one returns here
+    VIEWS = {"speed": "v", "lane_index": "lane", "lane_count": "lanes", "odometer": "odo",
+             "on_marked_road": "marked", "lane_escape": "escape", "lane_change_room": "room"}
 
-    def lane_index(self):
-        return self.lane
-
-    def lane_count(self):
-        return self.lanes
-
-    def odometer(self):
-        return self.odo
-
-    def on_marked_road(self):
-        return self.marked
-
-    def lane_escape(self):
-        return self.escape
-
-    def lane_change_room(self):
-        return self.room
+    def __getattr__(self, name):
+        if name in Road.VIEWS:
+            return lambda: getattr(self, Road.VIEWS[name])
+        raise AttributeError(name)
 
 
 def started(skill, road, config=None):
