@@ -506,3 +506,49 @@ def test_the_tollgates_booth_lanes_are_closed_so_paths_into_them_end():
                 assert math.isinf(end_at)
     finally:
         w.close()
+
+
+def test_true_clearances_are_the_nearest_body_distance_over_every_vehicle():
+    """On real intersection traffic (30 vehicles, 80 steps at a constant throttle, a snapshot
+    every 20 steps), each vehicle's reported ``clearance_vehicles`` is its smallest distance to
+    any other vehicle's body, found by brute force: every other vehicle of the scene, MetaDrive's
+    own positions, headings, lengths and widths, and the distance between densely sampled body
+    outlines (2 cm; negative clearances: the outlines cross). It is ``inf`` for no vehicle."""
+    from metadrive.component.vehicle.base_vehicle import BaseVehicle
+
+    def outline(v, n=120):  # [4n, 2] points on the body's edges
+        c, s = math.cos(v.heading_theta), math.sin(v.heading_theta)
+        hl, hw = v.LENGTH / 2, v.WIDTH / 2
+        corners = [np.array(v.position[:2]) + np.array([c * a - s * b, s * a + c * b])
+                   for a, b in ((hl, hw), (hl, -hw), (-hl, -hw), (-hl, hw))]
+        t = np.linspace(0.0, 1.0, n)[:, None]
+        return np.concatenate([corners[k] + t * (corners[(k + 1) % 4] - corners[k]) for k in range(4)])
+
+    w = SlotWorker("intersection", 30)
+    try:
+        w.reset(11)
+        checked = 0
+        for step in range(1, 81):
+            out = w.step(np.tile([0.0, 1.0], (30, 1)))
+            if step % 20:
+                continue
+            scene = [o for o in w.env.engine.get_objects().values() if isinstance(o, BaseVehicle)]
+            for s, aid in enumerate(w.vehicle_in):
+                if aid is None or not out["alive"][s]:
+                    continue
+                ego = w.env.agents[aid]
+                others = [v for v in scene if v is not ego]
+                centre = np.array([np.hypot(*(np.array(v.position[:2]) - np.array(ego.position[:2]))) for v in others])
+                near = [others[k] for k in np.argsort(centre)[:8]]  # (the nearest bodies are among these)
+                a = outline(ego)
+                sampled = min(float(np.linalg.norm(a[:, None] - outline(v)[None], axis=-1).min()) for v in near)
+                got = out["clearance_vehicles"][s]
+                assert np.isfinite(got)
+                if got > 0:
+                    assert got == pytest.approx(sampled, abs=0.02), (step, s)
+                else:
+                    assert sampled < 0.02, (step, s)
+                checked += 1
+        assert checked > 60
+    finally:
+        w.close()
