@@ -28,8 +28,9 @@ def features_dim(state_dim: int, max_neighbors: int, max_obstacles: int) -> int:
     return state_dim + EGO_DIM + ROAD_DIM + OBJECT_DIM * (max_neighbors + max_obstacles)
 
 
-def _objects(out: np.ndarray, objects: np.ndarray, mask: np.ndarray, x: np.ndarray, p_dot: np.ndarray) -> None:
-    """Relative object features ``[A, K, 7]`` (see the module docstring) into ``out``."""
+def _objects(objects: np.ndarray, mask: np.ndarray, x: np.ndarray, p_dot: np.ndarray) -> np.ndarray:
+    """``[A, K · 7]`` relative object features, flat per vehicle (see the module docstring)."""
+    out = np.empty((*objects.shape[:2], OBJECT_DIM))
     out[..., 0] = (objects[..., 0] - x[:, None, 0]) / 30.0
     out[..., 1] = (objects[..., 1] - x[:, None, 1]) / 10.0
     out[..., 2] = (objects[..., 2] - p_dot[:, None]) / 20.0
@@ -37,6 +38,7 @@ def _objects(out: np.ndarray, objects: np.ndarray, mask: np.ndarray, x: np.ndarr
     out[..., 4:6] = objects[..., 4:6] / 5.0
     out[..., 6] = 1.0
     out[~mask] = 0.0
+    return out.reshape(len(out), objects.shape[1] * OBJECT_DIM)
 
 
 def feature_observation(state: np.ndarray, x: np.ndarray, lane: np.ndarray, edges: np.ndarray,
@@ -64,7 +66,6 @@ def feature_observation(state: np.ndarray, x: np.ndarray, lane: np.ndarray, edge
     road[:, 6] = np.minimum(speed_limit, 30.0) / 20.0
     road[:, 7] = np.minimum(lane_end, 50.0) / 50.0
     at = S + EGO_DIM + ROAD_DIM
-    _objects(out[:, at:at + OBJECT_DIM * K].reshape(A, K, OBJECT_DIM), others, others_mask, x, p_dot)
-    at += OBJECT_DIM * K
-    _objects(out[:, at:].reshape(A, O, OBJECT_DIM), obstacles, obstacles_mask, x, p_dot)
+    out[:, at:at + OBJECT_DIM * K] = _objects(others, others_mask, x, p_dot)
+    out[:, at + OBJECT_DIM * K:] = _objects(obstacles, obstacles_mask, x, p_dot)
     return out.astype(np.float32)
