@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from hmarl_cbf.envs import EnvArgumentError, make_env
-from hmarl_cbf.envs.metadrive.route import CHANGE_ROOM, STOP_MARGIN, RouteProfiles
+from hmarl_cbf.envs.metadrive.route import BOOTH_ROOM, CHANGE_ROOM, STOP_MARGIN, RouteProfiles
 from hmarl_cbf.envs.metadrive.worker import (
     DONE_FLAGS,
     OUT_OF_ROAD_CAUSES,
@@ -193,6 +193,43 @@ def test_the_bottleneck_road_narrows_to_the_lane_that_goes_on_into_the_neck():
             lo1, hi1, _, _ = w._edges(lane1, lanes, lane1.position(float(p), 0.0), curve)
             assert lo1 == pytest.approx(-8.75 if left >= CHANGE_ROOM else -1.75 - part, abs=1e-6), p
             assert hi1 == pytest.approx(5.25 if left >= CHANGE_ROOM else 1.75 + part, abs=1e-6), p
+    finally:
+        w.close()
+
+
+def test_the_road_before_a_tollgate_booth_is_the_lanes_that_go_through():
+    """The tollgate's eastbound approach has three unmarked lanes; the middle one leads into a
+    booth (its path ends 37 m from its start: 35 m here, 2 m to the booth lane), the outer two
+    go through. Seen from an outer lane, the drivable road stops at the outer lane's own line
+    towards the middle lane (1.75 m), all along the approach; the middle lane escapes to the
+    left (lane 0): its road reaches over lane 0 and stops at its own right line; a vehicle that
+    keeps it stops BOOTH_ROOM earlier than before other lane ends. Elsewhere an unmarked side
+    ends at the group's outermost lane (a junction's lanes)."""
+    w = SlotWorker("tollgate", 2)
+    try:
+        w.reset(0)
+        lanes = w.env.current_map.road_network.graph[">>>"]["1Y0_0_"]
+        route = (">>", ">>>", "1Y0_0_", "1Y0_1_", "2$0_0_", "3y0_0_", "3y0_1_")
+        assert route in set(w.route_of.values())  # a route MetaDrive gives its vehicles
+        ends = [w.routes.profile(lane, route)[3] for lane in lanes]
+        assert ends[0] == ends[2] == math.inf and ends[1] == pytest.approx(37.0)
+        assert w.routes.escape(lanes[1], route) == -1
+        for p in np.arange(0.0, lanes[0].length, 2.5):
+            at = [lane.position(float(p), 0.0) for lane in lanes]
+            assert w._edges(lanes[0], lanes, at[0], None, route)[:2] == pytest.approx((-1.75, 1.75), abs=1e-6)
+            assert w._edges(lanes[2], lanes, at[2], None, route)[:2] == pytest.approx((-1.75, 1.75), abs=1e-6)
+            assert w._edges(lanes[1], lanes, at[1], None, route)[:2] == pytest.approx((-1.75, 5.25), abs=1e-6)
+        # the middle lane's stop points: keeping it, CHANGE_ROOM + BOOTH_ROOM before its stop
+        # point STOP_MARGIN before the booth lane; changing lanes out of it, at that stop point
+        keep_stop = ends[1] - STOP_MARGIN - CHANGE_ROOM - BOOTH_ROOM
+        p = np.array([keep_stop - 5.0, keep_stop, ends[1] - STOP_MARGIN])
+        v_lim, _, lane_end, side, v_change, _ = w.routes.limits([lanes[1]] * 3, [route] * 3, p)
+        assert v_lim[0] > 0.0 and v_lim[1] == pytest.approx(0.0, abs=1e-6) and v_lim[2] == pytest.approx(0.0, abs=1e-6)
+        assert v_change[1] > 0.0 and v_change[2] == pytest.approx(0.0, abs=1e-6)
+        assert np.allclose(lane_end, ends[1] - p) and (side == -1).all()
+        w.booths = np.zeros((0, 5))  # without booths: the group's edges, as in a junction
+        assert w._edges(lanes[1], lanes, lanes[1].position(10.0, 0.0), None, route)[:2] == \
+            pytest.approx((-5.25, 5.25), abs=1e-6)
     finally:
         w.close()
 

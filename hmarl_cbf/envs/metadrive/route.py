@@ -45,6 +45,11 @@ LOOKAHEAD = 120.0
 MIN_TURN_RADIUS = 4.0
 
 
+#: A vehicle that keeps a lane that leads into one of the tollgate's booths stops this much earlier
+#: still [m]: the booth's barrier (a super-ellipse that hugs the booth's sides, reaching far along the
+#: lane) holds a vehicle that reaches it off its lane's centre or at an angle, so a lane change out of
+#: that lane, started from a standstill, needs more room than elsewhere.
+BOOTH_ROOM = 10.0
 #: The speed through the tollgate's booth lanes [m/s] (10 m in at least 30 steps: ≤ 3.3 m/s).
 TOLL_SPEED = 2.5
 
@@ -123,12 +128,14 @@ class RouteProfiles:
         lateral_accel: ``a_lat`` [m/s²]; brake: ``a_brake`` [m/s²] (see the module docstring).
         closed: indices of lanes no vehicle can drive through (the tollgate's lanes with a booth
             in them, :func:`closed_lanes`), besides the :func:`tight_lanes`, always closed: no
-            path continues into one, so the path before it ends.
+            path continues into one, so the path before it ends (:data:`BOOTH_ROOM` before a
+            booth).
     """
 
     def __init__(self, network, lateral_accel: float, brake: float, closed: frozenset = frozenset()):
         self.net, self.lateral_accel, self.brake = network, lateral_accel, brake
-        self.closed = frozenset(closed) | tight_lanes(network)
+        self.booth_lanes = frozenset(closed)
+        self.closed = self.booth_lanes | tight_lanes(network)
         self._cache: dict[tuple, tuple[np.ndarray, np.ndarray, float, float]] = {}
         self._paths: dict[tuple, list[tuple[object, float]]] = {}
         self._escape: dict[tuple, int] = {}
@@ -140,6 +147,14 @@ class RouteProfiles:
         end = _end(lane)
         gap, best = min((float(np.linalg.norm(_start(c) - end)), k) for k, c in enumerate(lanes))
         return lanes[best] if gap <= CONTINUATION_GAP else None
+
+    def _into_booth(self, lane) -> bool:
+        """Whether ``lane`` leads into a booth lane (one begins where it ends)."""
+        if not self.booth_lanes:
+            return False
+        end = _end(lane)
+        return any(c.index in self.booth_lanes and float(np.linalg.norm(_start(c) - end)) <= CONTINUATION_GAP
+                   for group in self.net.graph.get(lane.index[1], {}).values() for c in group)
 
     def _next_lanes(self, lane, route: tuple[str, ...], at: int) -> tuple[list, int]:
         """The lanes that continue ``lane`` (whose end node is ``route[at]``; ``at = −1``: off the
@@ -236,23 +251,26 @@ class RouteProfiles:
         envelope, else 0), the distance to the end of the path ahead [m] (``inf`` for both where
         there is none), :meth:`escape`, and the limit of a vehicle changing lanes towards the
         escape side. Where an ending lane has an escape, a vehicle that keeps its lane stops
-        :data:`CHANGE_ROOM` before the ending lane's stop point (``v_lim``); one that changes
-        lanes may drive on to it (``v_change``: the two are the same elsewhere)."""
+        :data:`CHANGE_ROOM` before the ending lane's stop point (``v_lim``; :data:`BOOTH_ROOM`
+        more before a booth); one that changes lanes may drive on to it (``v_change``: the two
+        are the same elsewhere)."""
         n = len(lanes)
         v_lim, slope, lane_end, side = np.full(n, math.inf), np.zeros(n), np.full(n, math.inf), np.zeros(n)
         profiles = [self.profile(lane, route) for lane, route in zip(lanes, routes, strict=True)]
+        booth = np.zeros(n)
         for i, (lane, route) in enumerate(zip(lanes, routes, strict=True)):
             _, _, v_lim[i], end_at = profiles[i]
             lane_end[i] = end_at - p[i]
             if math.isfinite(end_at):
                 side[i] = self.escape(lane, route)
+                booth[i] = BOOTH_ROOM if self._into_booth(self.path(lane, route)[-1][0]) else 0.0
         counts = [len(S) for S, _, _, _ in profiles]
         if sum(counts):  # every vehicle's envelope in one pass; its lowest point is its limit
             owner = np.repeat(np.arange(n), counts)
             S, V = np.concatenate([S for S, _, _, _ in profiles]), np.concatenate([V for _, V, _, _ in profiles])
             _lowest_envelope(owner, S, V, np.ascontiguousarray(p, dtype=float), float(self.brake), v_lim, slope)
         v_change, slope_change = v_lim.copy(), slope.copy()
-        early, rate = braking_envelope(0.0, lane_end - STOP_MARGIN - CHANGE_ROOM, self.brake)
+        early, rate = braking_envelope(0.0, lane_end - STOP_MARGIN - CHANGE_ROOM - booth, self.brake)
         keep = (side != 0) & (early < v_lim)
         v_lim, slope = np.where(keep, early, v_lim), np.where(keep, rate, slope)
         return v_lim, slope, lane_end, side, v_change, slope_change

@@ -467,7 +467,7 @@ class SlotWorker:
             paths.append(path)
             frenet_rows.append((p, -lat, ego_head[r] - lane.heading_theta_at(p), lane.length))  # ψ wrapped below
             lane_rows.append((lane.index[2], len(lanes), lane.width, self._road_code(start, end)))
-            frames[r], edges = self._lane_geometry(lane, lanes, where, path[1][0] if len(path) > 1 else None)
+            frames[r], edges = self._lane_geometry(lane, lanes, where, path[1][0] if len(path) > 1 else None, route)
             edge_rows.append(edges)
             if aid in obs:
                 out["obs"][s] = obs[aid]
@@ -593,33 +593,34 @@ class SlotWorker:
         if key + "_beside" in out:
             out[key + "_beside"][idx] = beside
 
-    def _lane_geometry(self, lane, lanes, position, next_lane=None) -> tuple[np.ndarray, tuple]:
+    def _lane_geometry(self, lane, lanes, position, next_lane=None, route: tuple = ()) -> tuple[np.ndarray, tuple]:
         """``(frame, (d_lo, d_hi, lo_marked, hi_marked))`` of ``lane`` at ``position``, cached per
-        (lane, next lane of the route) (reset clears it): the frame always; the edges where they
-        do not depend on where along the lane the vehicle is (parallel straight or concentric
-        circular lanes of the same extent: checked at its start, middle and end on first use),
-        else recomputed every time."""
-        key = (id(lane), id(next_lane))
+        (lane, next lane of the route; in the tollgate the route itself) (reset clears it): the
+        frame always; the edges where they do not depend on where along the lane the vehicle is
+        (parallel straight or concentric circular lanes of the same extent: checked at its start,
+        middle and end on first use), else recomputed every time."""
+        key = (id(lane), id(next_lane), route if len(self.booths) else ())
         hit = self._lane_cache.get(key)
         if hit is None:
-            edges = self._edges(lane, lanes, position, next_lane)
+            edges = self._edges(lane, lanes, position, next_lane, route)
             constant = True
             for at in (0.01, 0.5, 0.99):  # (a lane beside may end, or begin, part-way)
-                there = self._edges(lane, lanes, lane.position(at * lane.length, 0.0), next_lane)
+                there = self._edges(lane, lanes, lane.position(at * lane.length, 0.0), next_lane, route)
                 constant &= np.allclose(edges[:2], there[:2], rtol=0.0, atol=1e-9) and edges[2:] == there[2:]
             self._lane_cache[key] = (frenet.lane_frame(lane), edges if constant else None)
             return self._lane_cache[key][0], edges
         frame, edges = hit
-        return frame, edges if edges is not None else self._edges(lane, lanes, position, next_lane)
+        return frame, edges if edges is not None else self._edges(lane, lanes, position, next_lane, route)
 
-    def _edges(self, lane, lanes, position, next_lane=None) -> tuple[float, float, bool, bool]:
+    def _edges(self, lane, lanes, position, next_lane=None, route: tuple = ()) -> tuple[float, float, bool, bool]:
         """``(d_lo, d_hi, lo_marked, hi_marked)``: the right and left edges of the drivable part
         of the road around ``lane``, as lateral offsets (left-positive) in ``lane``'s frame at
         the vehicle's position: from ``lane`` outwards across broken lines, up to the first
         continuous line or road edge (crossing either is out of road for MetaDrive; the
         tollgate's booth lanes are walled in by them). A side without a line of its own
         (junction and roundabout lanes: the nearby lines belong to other roads) is reported as
-        unmarked and ends at the group's outermost lane edge. A lane beside that ends within
+        unmarked and ends at the group's outermost lane edge, except before the tollgate's
+        booths (:meth:`_booth_edge`). A lane beside that ends within
         :data:`~.route.CHANGE_ROOM` ahead counts in proportion to the length it has left (its
         part of the road narrows to nothing at its end, so a vehicle straddling into it is
         brought back in time: the road edge past an acceleration lane is a continuous line),
@@ -655,6 +656,8 @@ class SlotWorker:
             k = next((i for i, other in enumerate(lanes) if other is lane), 0)
             step = -1 if side > 0 else 1  # lane 0 is the leftmost
             if all("BROKEN" in line(lanes[j], side) or not offset(lanes[j], side)[1] for j in range(len(lanes))):
+                if len(self.booths):
+                    return self._booth_edge(lane, lanes, k, side, position, route, offset)
                 return offset(lanes[0 if side > 0 else len(lanes) - 1], side)  # no line on this side: the group's edge
             while 0 <= k + step < len(lanes) and "BROKEN" in line(lanes[k], side):
                 room = ahead(lanes[k + step], side)
@@ -666,3 +669,20 @@ class SlotWorker:
 
         (lo, lo_marked), (hi, hi_marked) = edge(-1), edge(+1)
         return lo, hi, lo_marked, hi_marked
+
+    def _booth_edge(self, lane, lanes, k, side, position, route, offset) -> tuple[float, bool]:
+        """The edge on ``side`` (+1 left) of the unmarked lanes before the tollgate's booths
+        (``lanes``, the ego's ``lanes[k]``): the group's lanes outwards up to the first one
+        that leads into a booth (its path on ``route`` ends), which is not part of the road
+        for a vehicle beside it. A vehicle that swerved into that lane round a slower one
+        reached the booth off its own lane's centre, crooked, where the booth's barrier and the
+        heading limit held it for good (no control moves a car sideways without moving it on).
+        A vehicle whose own lane leads into a booth keeps to its lane on the side away from its
+        escape (:meth:`.RouteProfiles.escape`, −1 left): it may leave the lane only towards
+        the lane that goes on."""
+        step = -1 if side > 0 else 1  # lane 0 is the leftmost
+        if math.isfinite(self.routes.profile(lane, route)[3]) and -self.routes.escape(lane, route) != side:
+            return offset(lane, side)
+        while 0 <= k + step < len(lanes) and not math.isfinite(self.routes.profile(lanes[k + step], route)[3]):
+            k += step
+        return offset(lanes[k], side)
