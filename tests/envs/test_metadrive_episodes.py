@@ -589,3 +589,65 @@ def test_true_clearances_are_the_nearest_body_distance_over_every_vehicle():
         assert checked > 60
     finally:
         w.close()
+
+
+@pytest.mark.parametrize("scenario, n, seed", [("bottleneck", 25, 5), ("intersection", 30, 11)])
+def test_neighbour_features_are_the_nearest_vehicles_not_behind_in_the_egos_lane_frame(scenario, n, seed):
+    """On real traffic (a snapshot every 15 steps of 60 at a constant throttle), each ego's
+    neighbour rows are, recomputed from MetaDrive's own vehicles and lane objects alone: vehicles
+    within the sensing radius (centre distance), nearest first, none wholly behind the ego along
+    its lane (the follower keeps clear of it), at their positions in the ego's lane frame
+    (``lane.local_coordinates``, 1 mm), with both bodies' rotated half extents along and across
+    the lane. A nearer vehicle not behind may be missing only by the right of way: it is on
+    another road, or it gives way to the ego at a conflict zone."""
+    w = SlotWorker(scenario, n)
+    try:
+        w.reset(seed)
+        rows = 0
+        for step in range(1, 61):
+            out = w.step(np.tile([0.0, 0.6], (n, 1)))
+            if step % 15:
+                continue
+            vehicles = dict(w.env.agents)
+            for s, aid in enumerate(w.vehicle_in):
+                if aid is None or not out["alive"][s]:
+                    continue
+                ego, lane = vehicles[aid], w.lane_of[s]
+                at = np.array(ego.position[:2])
+                p_ego = lane.local_coordinates(at)[0]
+                lane_heading = lane.heading_theta_at(p_ego)
+                rel_e = ego.heading_theta - lane_heading
+                near = []
+                for oid, o in vehicles.items():
+                    where = np.array(o.position[:2])
+                    dist = float(np.linalg.norm(where - at))
+                    if oid == aid or dist > w.sensing_radius:
+                        continue
+                    p, lat = lane.local_coordinates(where)
+                    rel = o.heading_theta - lane_heading
+                    along = 0.5 * (o.LENGTH * abs(math.cos(rel)) + o.WIDTH * abs(math.sin(rel))
+                                   + ego.LENGTH * abs(math.cos(rel_e)) + ego.WIDTH * abs(math.sin(rel_e)))
+                    across = 0.5 * (o.LENGTH * abs(math.sin(rel)) + o.WIDTH * abs(math.cos(rel))
+                                    + ego.LENGTH * abs(math.sin(rel_e)) + ego.WIDTH * abs(math.cos(rel_e)))
+                    near.append({"id": oid, "dist": dist, "p": p, "d": -lat, "along": along, "across": across,
+                                 "ahead": p - p_ego > -along, "same_road": o.lane.index[:2] == lane.index[:2]})
+                feats, mask = out["others"][s], out["others_mask"][s]
+                got = []
+                for k in np.flatnonzero(mask):
+                    match = min(near, key=lambda c: math.hypot(c["p"] - feats[k, 0], c["d"] - feats[k, 1]))
+                    assert math.hypot(match["p"] - feats[k, 0], match["d"] - feats[k, 1]) < 1e-3
+                    assert match["ahead"]
+                    assert feats[k, 4:] == pytest.approx([match["along"], match["across"]], abs=1e-6)
+                    got.append(match)
+                assert mask[:len(got)].all()  # masked rows first, nearest first
+                assert all(a["dist"] <= b["dist"] + 1e-9 for a, b in zip(got, got[1:], strict=False))
+                taken = {g["id"] for g in got}
+                reach = got[-1]["dist"] if len(got) == len(mask) else math.inf
+                for c in near:
+                    if c["ahead"] and c["dist"] < reach and c["id"] not in taken:
+                        gives_way = w.conflicts.yields.get(c["id"], (None, None, None))[2] == aid
+                        assert gives_way or not c["same_road"], (step, s, c)
+                rows += len(got)
+        assert rows > 200  # the checks saw real neighbours
+    finally:
+        w.close()
