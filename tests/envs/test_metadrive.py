@@ -11,7 +11,7 @@ import torch
 from hmarl_cbf.envs import EnvArgumentError, env_names, make_env
 from hmarl_cbf.envs.metadrive.assets import MetaDriveMissingError, asset_mode, require_render_assets
 from hmarl_cbf.envs.metadrive.frenet import wrap_angle
-from hmarl_cbf.envs.metadrive.worker import DONE_FLAGS, SlotWorker
+from hmarl_cbf.envs.metadrive.worker import DONE_FLAGS, VEHICLE_LENGTH, VEHICLE_WIDTH, SlotWorker
 from hmarl_cbf.metrics import driving_rates
 from hmarl_cbf.rollout import UniformSkillPolicy
 
@@ -154,9 +154,15 @@ def test_frenet_features_match_metadrive_lane_geometry(scenario):
             # the cached road edges equal MetaDrive's geometry at this very place
             start, end, _ = v.lane_index
             lanes = w.env.current_map.road_network.graph[start][end]
-            fresh = w._edges(lane, lanes, v.position)
+            route = w.route_of.get(aid, ())
+            path = w.routes.path(lane, route)
+            fresh = w._edges(lane, lanes, v.position, path[1][0] if len(path) > 1 else None, route)
             assert out["edges"][s] == pytest.approx(fresh[:2], abs=1e-6)
-            assert tuple(out["marked"][s]) == fresh[2:]
+            assert tuple(out["marked"][s]) == fresh[2:4]
+            psi = out["x"][s, 2]
+            half = 0.5 * (VEHICLE_WIDTH * abs(math.cos(psi)) + VEHICLE_LENGTH * abs(math.sin(psi)))
+            road = min(fresh[5] - out["x"][s, 1], out["x"][s, 1] - fresh[4]) - half  # to the road's own edges
+            assert out["clearance_road"][s] == pytest.approx(road, abs=1e-6)
         assert checked > 5
     finally:
         w.close()

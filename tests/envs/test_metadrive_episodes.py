@@ -152,7 +152,7 @@ def test_the_road_beside_an_ending_lane_narrows_to_nothing_at_its_end():
         main, acc = lanes[1], lanes[2]
         assert w.dead_ends == {acc.index}
         for p in np.arange(0.0, main.length, 2.5):
-            lo, hi, _, _ = w._edges(main, lanes, main.position(float(p), 0.0))
+            lo, hi = w._edges(main, lanes, main.position(float(p), 0.0))[:2]
             left = acc.length - p  # both lanes start together
             expected = -5.25 if left >= CHANGE_ROOM else -1.75 - 3.5 * max(left, 0.0) / CHANGE_ROOM
             assert lo == pytest.approx(expected, abs=1e-6), p
@@ -184,13 +184,13 @@ def test_the_bottleneck_road_narrows_to_the_lane_that_goes_on_into_the_neck():
         lane0, lane1 = lanes[0], lanes[1]
         for p in np.arange(0.0, lane0.length + 0.1, 2.5):
             at = lane0.position(float(p), 0.0)
-            lo, hi, _, _ = w._edges(lane0, lanes, at, neck)
+            lo, hi = w._edges(lane0, lanes, at, neck)[:2]
             left = lane0.length - p
             part = 3.5 * max(left, 0.0) / CHANGE_ROOM  # what is left of the lane beside
             assert lo == pytest.approx(-12.25 if left >= CHANGE_ROOM else -1.75 - part, abs=1e-6), p
             assert hi == pytest.approx(1.75, abs=1e-6)  # a continuous line on its left
             assert w._edges(lane0, lanes, at)[0] == pytest.approx(-12.25, abs=1e-6)
-            lo1, hi1, _, _ = w._edges(lane1, lanes, lane1.position(float(p), 0.0), curve)
+            lo1, hi1 = w._edges(lane1, lanes, lane1.position(float(p), 0.0), curve)[:2]
             assert lo1 == pytest.approx(-8.75 if left >= CHANGE_ROOM else -1.75 - part, abs=1e-6), p
             assert hi1 == pytest.approx(5.25 if left >= CHANGE_ROOM else 1.75 + part, abs=1e-6), p
     finally:
@@ -203,8 +203,9 @@ def test_the_road_before_a_tollgate_booth_is_the_lanes_that_go_through():
     go through. Seen from an outer lane, the drivable road stops at the outer lane's own line
     towards the middle lane (1.75 m), all along the approach; the middle lane escapes to the
     left (lane 0): its road reaches over lane 0 and stops at its own right line; a vehicle that
-    keeps it stops BOOTH_ROOM earlier than before other lane ends. Elsewhere an unmarked side
-    ends at the group's outermost lane (a junction's lanes)."""
+    keeps it stops BOOTH_ROOM earlier than before other lane ends. The drivable road's own
+    edges stay the three lanes'. Elsewhere an unmarked side ends at the group's outermost lane
+    (a junction's lanes)."""
     w = SlotWorker("tollgate", 2)
     try:
         w.reset(0)
@@ -219,6 +220,9 @@ def test_the_road_before_a_tollgate_booth_is_the_lanes_that_go_through():
             assert w._edges(lanes[0], lanes, at[0], None, route)[:2] == pytest.approx((-1.75, 1.75), abs=1e-6)
             assert w._edges(lanes[2], lanes, at[2], None, route)[:2] == pytest.approx((-1.75, 1.75), abs=1e-6)
             assert w._edges(lanes[1], lanes, at[1], None, route)[:2] == pytest.approx((-1.75, 5.25), abs=1e-6)
+            # the drivable road is all three lanes (the true road clearance is measured to it)
+            assert w._edges(lanes[0], lanes, at[0], None, route)[4:] == pytest.approx((-8.75, 1.75), abs=1e-6)
+            assert w._edges(lanes[2], lanes, at[2], None, route)[4:] == pytest.approx((-1.75, 8.75), abs=1e-6)
         # the middle lane's stop points: keeping it, CHANGE_ROOM + BOOTH_ROOM before its stop
         # point STOP_MARGIN before the booth lane; changing lanes out of it, at that stop point
         keep_stop = ends[1] - STOP_MARGIN - CHANGE_ROOM - BOOTH_ROOM

@@ -332,7 +332,7 @@ class SlotWorker:
         if lane is not None:
             net = self.env.current_map.road_network
             lanes = net.graph.get(lane.index[0], {}).get(lane.index[1], [lane])
-            marked = self._edges(lane, lanes, end["position"])[2:]
+            marked = self._edges(lane, lanes, end["position"])[2:4]
             route = self.route_of.get(aid, ())
             end["junction"] = not (marked[0] or marked[1])
             end["lane_end"] = self.routes.profile(lane, route)[3] - lane.local_coordinates(end["position"])[0]
@@ -475,7 +475,7 @@ class SlotWorker:
         self.lane_left[idx] = frenet_rows[:, 3] - frenet_rows[:, 0]
         out["x"][idx, :3], out["x"][idx, 3] = frenet_rows[:, :3], ego_speed
         out["lane"][idx] = lane_rows
-        out["edges"][idx], out["marked"][idx] = edge_rows[:, :2], edge_rows[:, 2:] != 0.0
+        out["edges"][idx], out["marked"][idx] = edge_rows[:, :2], edge_rows[:, 2:4] != 0.0
         out["alive"][idx] = True
         out["x"][idx, 2] = frenet.wrap_angle(out["x"][idx, 2])
         out["x"][idx, 4] = frenet.curvature(frames)
@@ -509,7 +509,8 @@ class SlotWorker:
         priority = np.where(np.isfinite(keys), keys, 1e6 + self.lane_left[idx])
         # road margin of the body: lateral half-extent of the rotated rectangle
         half = 0.5 * (VEHICLE_WIDTH * np.abs(np.cos(x[:, 2])) + VEHICLE_LENGTH * np.abs(np.sin(x[:, 2])))
-        out["clearance_road"][idx] = np.minimum(out["edges"][idx, 1] - x[:, 1], x[:, 1] - out["edges"][idx, 0]) - half
+        road = edge_rows[:, 4:]  # the drivable road's edges (the corridor's, except before the booths)
+        out["clearance_road"][idx] = np.minimum(road[:, 1] - x[:, 1], x[:, 1] - road[:, 0]) - half
         self._fill_objects(out, "others", "clearance_vehicles", idx, frames, x, ego, ego_head, self_index,
                            pos, vel, head, np.full(len(pos), VEHICLE_LENGTH), np.full(len(pos), VEHICLE_WIDTH),
                            priority, gives_way)
@@ -594,7 +595,7 @@ class SlotWorker:
             out[key + "_beside"][idx] = beside
 
     def _lane_geometry(self, lane, lanes, position, next_lane=None, route: tuple = ()) -> tuple[np.ndarray, tuple]:
-        """``(frame, (d_lo, d_hi, lo_marked, hi_marked))`` of ``lane`` at ``position``, cached per
+        """``(frame, edges)`` of ``lane`` at ``position`` (:meth:`_edges`), cached per
         (lane, next lane of the route; in the tollgate the route itself) (reset clears it): the
         frame always; the edges where they do not depend on where along the lane the vehicle is
         (parallel straight or concentric circular lanes of the same extent: checked at its start,
@@ -606,16 +607,20 @@ class SlotWorker:
             constant = True
             for at in (0.01, 0.5, 0.99):  # (a lane beside may end, or begin, part-way)
                 there = self._edges(lane, lanes, lane.position(at * lane.length, 0.0), next_lane, route)
-                constant &= np.allclose(edges[:2], there[:2], rtol=0.0, atol=1e-9) and edges[2:] == there[2:]
+                constant &= (np.allclose(edges[:2], there[:2], rtol=0.0, atol=1e-9) and edges[2:4] == there[2:4]
+                             and np.allclose(edges[4:], there[4:], rtol=0.0, atol=1e-9))
             self._lane_cache[key] = (frenet.lane_frame(lane), edges if constant else None)
             return self._lane_cache[key][0], edges
         frame, edges = hit
         return frame, edges if edges is not None else self._edges(lane, lanes, position, next_lane, route)
 
-    def _edges(self, lane, lanes, position, next_lane=None, route: tuple = ()) -> tuple[float, float, bool, bool]:
-        """``(d_lo, d_hi, lo_marked, hi_marked)``: the right and left edges of the drivable part
-        of the road around ``lane``, as lateral offsets (left-positive) in ``lane``'s frame at
-        the vehicle's position: from ``lane`` outwards across broken lines, up to the first
+    def _edges(self, lane, lanes, position, next_lane=None, route: tuple = ()) -> tuple:
+        """``(d_lo, d_hi, lo_marked, hi_marked, road_lo, road_hi)``: the right and left edges of
+        the vehicle's road corridor around ``lane``, as lateral offsets (left-positive) in
+        ``lane``'s frame at the vehicle's position, whether each is a line, and the drivable
+        road's own edges (the same, except before the tollgate's booths, where the corridor
+        leaves out the lanes into booths: the true road clearance is measured to the road's).
+        The corridor runs from ``lane`` outwards across broken lines, up to the first
         continuous line or road edge (crossing either is out of road for MetaDrive; the
         tollgate's booth lanes are walled in by them). A side without a line of its own
         (junction and roundabout lanes: the nearby lines belong to other roads) is reported as
@@ -652,25 +657,28 @@ class SlotWorker:
                 return -np.inf
             return other.length - long_o if other.index in self.dead_ends or not continues(side) else np.inf
 
-        def edge(side):
+        def edge(side):  # (corridor edge, marked, the road's edge)
             k = next((i for i, other in enumerate(lanes) if other is lane), 0)
             step = -1 if side > 0 else 1  # lane 0 is the leftmost
             if all("BROKEN" in line(lanes[j], side) or not offset(lanes[j], side)[1] for j in range(len(lanes))):
+                road, marked = offset(lanes[0 if side > 0 else len(lanes) - 1], side)  # no line: the group's edge
                 if len(self.booths):
-                    return self._booth_edge(lane, lanes, k, side, position, route, offset)
-                return offset(lanes[0 if side > 0 else len(lanes) - 1], side)  # no line on this side: the group's edge
+                    return *self._booth_edge(lane, lanes, k, side, route, offset), road
+                return road, marked, road
             while 0 <= k + step < len(lanes) and "BROKEN" in line(lanes[k], side):
                 room = ahead(lanes[k + step], side)
                 if room < CHANGE_ROOM:  # a lane beside that ends (or has not begun): its part drops out
                     inner, (outer, marked) = offset(lanes[k], side)[0], offset(lanes[k + step], side)
-                    return inner + (outer - inner) * float(np.clip(room / CHANGE_ROOM, 0.0, 1.0)), marked
+                    at = inner + (outer - inner) * float(np.clip(room / CHANGE_ROOM, 0.0, 1.0))
+                    return at, marked, at
                 k += step
-            return offset(lanes[k], side)
+            at, marked = offset(lanes[k], side)
+            return at, marked, at
 
-        (lo, lo_marked), (hi, hi_marked) = edge(-1), edge(+1)
-        return lo, hi, lo_marked, hi_marked
+        (lo, lo_marked, road_lo), (hi, hi_marked, road_hi) = edge(-1), edge(+1)
+        return lo, hi, lo_marked, hi_marked, road_lo, road_hi
 
-    def _booth_edge(self, lane, lanes, k, side, position, route, offset) -> tuple[float, bool]:
+    def _booth_edge(self, lane, lanes, k, side, route, offset) -> tuple[float, bool]:
         """The edge on ``side`` (+1 left) of the unmarked lanes before the tollgate's booths
         (``lanes``, the ego's ``lanes[k]``): the group's lanes outwards up to the first one
         that leads into a booth (its path on ``route`` ends), which is not part of the road
