@@ -187,6 +187,7 @@ def train(cfg: TrainConfig | None = None, run_dir: str | Path = "runs/run", resu
 
         bar = tqdm(total=cfg.total_env_steps, initial=min(state["env_steps"], cfg.total_env_steps),
                    desc=f"{cfg.env} {cfg.algo}", unit="step")
+    final = None  # the last iteration's evaluation: the final one (the same greedy episodes)
     try:
         while state["env_steps"] < cfg.total_env_steps:
             it = state["iteration"]
@@ -206,7 +207,8 @@ def train(cfg: TrainConfig | None = None, run_dir: str | Path = "runs/run", resu
             last = state["env_steps"] >= cfg.total_env_steps
             is_best = False
             if (cfg.eval_every and state["iteration"] % cfg.eval_every == 0) or last:
-                ev = evaluate_agent(agent, cfg, cfg.eval_episodes).metrics
+                result = evaluate_agent(agent, cfg, cfg.eval_episodes)
+                ev, final = result.metrics, result if last else None
                 stats.update({f"eval/{k}": v for k, v in ev.items()})
                 is_best = ev["reward"] > state["best_reward"]
                 state["best_reward"] = max(state["best_reward"], ev["reward"])
@@ -223,7 +225,8 @@ def train(cfg: TrainConfig | None = None, run_dir: str | Path = "runs/run", resu
             bar.close()
         logger.close()
         env.close()
-    final = evaluate_agent(agent, cfg, cfg.eval_episodes)
+    if final is None:  # resumed after the last iteration
+        final = evaluate_agent(agent, cfg, cfg.eval_episodes)
     out = final.to_json()
     out["run"] = {"dir": str(run_dir), "config": to_dict(cfg), "iterations": state["iteration"],
                   "env_steps": state["env_steps"]}
