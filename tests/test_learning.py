@@ -1,4 +1,4 @@
-"""Learning happens: on a tiny task the trained policy's success rises well above uniform skills'."""
+"""Learning happens: on a tiny task the trained policy's success rises well above uniform skills', on- and off-policy."""
 
 from __future__ import annotations
 
@@ -24,3 +24,16 @@ def test_on_policy_hmarl_cbf_learns_a_tiny_reaching_task(tmp_path):
                            batch=64).metrics
     assert uniform["success_rate"] < 0.2
     assert learned["success_rate"] >= 0.3, (learned["success_rate"], uniform["success_rate"])
+
+
+def test_off_policy_hmarl_cbf_learns_the_same_tiny_task(tmp_path):
+    """The off-policy variant (QMIX high level, SAC low level) on the same task and evaluation
+    episodes: 41k env steps (16 envs, ε-greedy skills decayed over 20k steps, every learning
+    rate 1e-3, one thread; about 3.5 min on one core) reach 0.34 (seed 0; measured). The test
+    asks for 0.2, twice the uniform level of 0.094 (asserted below 0.2 by the test above)."""
+    pairs = [f"env_args.{k}={v}" for k, v in TINY_TASK.items()] + [
+        "env=lidar-target", "algo=hmarl-cbf-offpolicy", "num_envs=16", "total_env_steps=40960", "eval_every=0",
+        "eval_episodes=64", "seed=0", "threads=1", "offpolicy.eps_decay_steps=20000", "offpolicy.lr_q=1e-3",
+        "offpolicy.lr_actor=1e-3", "offpolicy.lr_critic=1e-3"]
+    learned = train(load_config(overrides=pairs), tmp_path / "run", progress=False)
+    assert learned["success_rate"] >= 0.2, learned["success_rate"]
