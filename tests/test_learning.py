@@ -1,4 +1,5 @@
-"""Learning happens: on a tiny task the trained policy's success rises well above uniform skills', on- and off-policy."""
+"""Learning happens: on a tiny task the trained policy's success rises well above uniform
+skills', on- and off-policy."""
 
 from __future__ import annotations
 
