@@ -139,6 +139,7 @@ class RouteProfiles:
         self._cache: dict[tuple, tuple[np.ndarray, np.ndarray, float, float]] = {}
         self._paths: dict[tuple, list[tuple[object, float]]] = {}
         self._escape: dict[tuple, int] = {}
+        self._booth_ends: dict[tuple, bool] = {}
 
     def _continuation(self, lane, road: tuple[str, str]):
         lanes = [c for c in self.net.graph.get(road[0], {}).get(road[1], []) if c.index not in self.closed]
@@ -149,12 +150,15 @@ class RouteProfiles:
         return lanes[best] if gap <= CONTINUATION_GAP else None
 
     def _into_booth(self, lane) -> bool:
-        """Whether ``lane`` leads into a booth lane (one begins where it ends)."""
+        """Whether ``lane`` leads into a booth lane (one begins where it ends), cached per lane."""
         if not self.booth_lanes:
             return False
-        end = _end(lane)
-        return any(c.index in self.booth_lanes and float(np.linalg.norm(_start(c) - end)) <= CONTINUATION_GAP
-                   for group in self.net.graph.get(lane.index[1], {}).values() for c in group)
+        if lane.index not in self._booth_ends:
+            end = _end(lane)
+            self._booth_ends[lane.index] = any(
+                c.index in self.booth_lanes and float(np.linalg.norm(_start(c) - end)) <= CONTINUATION_GAP
+                for group in self.net.graph.get(lane.index[1], {}).values() for c in group)
+        return self._booth_ends[lane.index]
 
     def _next_lanes(self, lane, route: tuple[str, ...], at: int) -> tuple[list, int]:
         """The lanes that continue ``lane`` (whose end node is ``route[at]``; ``at = −1``: off the
