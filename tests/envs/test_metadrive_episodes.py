@@ -231,7 +231,10 @@ def test_the_road_before_a_tollgate_booth_is_the_lanes_that_go_through():
         assert v_lim[0] > 0.0 and v_lim[1] == pytest.approx(0.0, abs=1e-6) and v_lim[2] == pytest.approx(0.0, abs=1e-6)
         assert v_change[1] > 0.0 and v_change[2] == pytest.approx(0.0, abs=1e-6)
         assert np.allclose(lane_end, ends[1] - p) and (side == -1).all()
+        flags = [w._edges(lane, lanes, lane.position(10.0, 0.0), None, route)[2:4] for lane in lanes]
         w.booths = np.zeros((0, 5))  # without booths: the group's edges, as in a junction
+        # the line flags are the road's, booths or not (a corridor edge is no painted line)
+        assert flags == [w._edges(lane, lanes, lane.position(10.0, 0.0), None, route)[2:4] for lane in lanes]
         assert w._edges(lanes[1], lanes, lanes[1].position(10.0, 0.0), None, route)[:2] == \
             pytest.approx((-5.25, 5.25), abs=1e-6)
     finally:

@@ -662,8 +662,8 @@ class SlotWorker:
             step = -1 if side > 0 else 1  # lane 0 is the leftmost
             if all("BROKEN" in line(lanes[j], side) or not offset(lanes[j], side)[1] for j in range(len(lanes))):
                 road, marked = offset(lanes[0 if side > 0 else len(lanes) - 1], side)  # no line: the group's edge
-                if len(self.booths):
-                    return *self._booth_edge(lane, lanes, k, side, route, offset), road
+                if len(self.booths):  # the corridor's edge, the road's own line flag and edge
+                    return self._booth_edge(lane, lanes, k, side, route, offset)[0], marked, road
                 return road, marked, road
             while 0 <= k + step < len(lanes) and "BROKEN" in line(lanes[k], side):
                 room = ahead(lanes[k + step], side)
