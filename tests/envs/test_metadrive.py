@@ -309,10 +309,69 @@ def test_a_vehicle_alongside_is_a_corridor_edge_not_a_vehicle_barrier():
             d_j, d = a["others"][b, i, k, 1], a["x"][b, i, 1]
             reach = 2.0 ** 0.25 * a["others"][b, i, k, 5] + c.lateral_margin
             lo, hi = inputs.context["road"][b, i].numpy()
-            if d_j > d:
-                assert hi <= d_j - reach + 1e-5
+            if d_j > d:  # (or where the ego already is, if nearer: the next test)
+                assert hi <= max(d_j - reach, d) + 1e-5
             else:
-                assert lo >= d_j + reach - 1e-5
+                assert lo >= min(d_j + reach, d) - 1e-5
+    finally:
+        env.close()
+
+
+def test_a_neighbour_nearer_than_the_barrier_reach_holds_the_ego_where_it_is():
+    """A vehicle beside that is nearer than the vehicle barrier's lateral half axis (after a
+    squeeze) bounds the corridor at the ego's own position, not beyond it: the road barrier is
+    0 there (no nearer), not negative. A car at rest cannot move sideways: asked to, its QP was
+    infeasible, the fallback braked, and it stood for good."""
+    from hmarl_cbf.envs.metadrive.env import body_extent
+
+    env = make_env("metadrive-bottleneck", processes=False, n_agents=20, max_steps=100)
+    try:
+        _uniform_steps(env, 10)
+        a, c = env._np, env.cfg
+        body = body_extent(c.heading_limit) + c.road_margin
+        beside = a["others_beside"] & a["others_mask"] & a["alive"][..., None]
+        checked = 0
+        for b, i, k in zip(*np.nonzero(beside), strict=True):
+            d, d_j = float(a["x"][b, i, 1]), float(a["others"][b, i, k, 1])
+            side = 1 if d_j > d else -1
+            edge = a["edges"][b, i, 1] - body if side > 0 else a["edges"][b, i, 0] + body
+            if side * (edge - d) < 0.5:  # the road's own edge bounds it there: not this case
+                continue
+            reach = 2.0 ** 0.25 * a["others"][b, i, k, 5] + c.lateral_margin
+            kept = a["others"][b, i, k, 1]
+            a["others"][b, i, k, 1] = d + side * (reach - 0.3)  # 0.3 m nearer than the reach
+            lo, hi = env.safety_inputs().context["road"][b, i].numpy()
+            assert (hi if side > 0 else lo) == pytest.approx(d, abs=1e-5)
+            a["others"][b, i, k, 1] = kept
+            checked += 1
+        assert checked, "no vehicle beside another inside its road corridor"
+    finally:
+        env.close()
+
+
+def test_a_finished_vehicle_frozen_in_place_reads_as_standing():
+    """MetaDrive keeps a vehicle that has finished (crash, out of road, its own timeout) frozen
+    where it stopped for a few steps (``set_static``), and its Bullet body keeps its last
+    velocity. The worker's scene reads such a vehicle as standing still: with the stale
+    velocity, the vehicle barriers of those behind it took it for one driving away."""
+    env = make_env("metadrive-merging", processes=False, n_agents=10, max_steps=100)
+    try:
+        _uniform_steps(env, 30)
+        w = env.pool._local[0]
+        manager = w.env.agent_manager
+        vehicles, _, vel, _ = w._scene_vehicles()
+        moving = [v.name for v, u in zip(vehicles, vel, strict=True) if np.hypot(*u) > 1.0]
+        assert len(moving) >= 2
+        agent = next(a for a, v in w.env.agents.items() if v.name == moving[0])
+        manager._finish(agent)  # MetaDrive's own end of a vehicle, with its delayed removal
+        assert moving[0] in manager._dying_objects
+        vehicles, _, vel, _ = w._scene_vehicles()
+        by_name = {v.name: (v, u) for v, u in zip(vehicles, vel, strict=True)}
+        frozen, u = by_name[moving[0]]
+        stale = frozen.body.get_linear_velocity()
+        assert math.hypot(stale[0], stale[1]) > 1.0  # Bullet's stale velocity
+        assert np.hypot(*u) == 0.0
+        assert np.hypot(*by_name[moving[1]][1]) > 0.0  # the others as before
     finally:
         env.close()
 

@@ -449,25 +449,29 @@ def _crossing(priority, road, gap: float, speed: float = 5.0, gives_way=(-1, -1)
 def test_a_vehicle_alongside_in_another_lane_of_the_road_is_flagged_beside():
     """Two parallel cars 3.5 m apart across the lane, overlapping along it: each is *beside*
     the other on one road (the env turns that into a corridor edge), not on different roads,
-    not once one is a body length ahead, and not when they are not parallel."""
+    not once one is a body length ahead, and not when they are not parallel. Alongside, one
+    that gives way to the other at a conflict zone stays in the other's barrier set."""
     from hmarl_cbf.envs.metadrive import frenet
     from hmarl_cbf.envs.metadrive.worker import VEHICLE_LENGTH, VEHICLE_WIDTH
 
-    def flags(dp, road, turn=0.0):
-        frames = np.array([[frenet.STRAIGHT, -50.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]] * 2)
+    def flags(dp, road, turn=0.0, gives_way=(-1, -1)):
+        frames = np.array([[frenet.STRAIGHT, -50.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],  # two lanes, 3.5 m apart
+                           [frenet.STRAIGHT, -50.0, 3.5, 1.0, 0.0, 0.0, 0.0, 1.0]])
         ego = np.array([[0.0, 0.0], [dp, 3.5]])
         head = np.array([0.0, turn])
-        x = np.array([[50.0, 0.0, 0.0, 3.0, 0.0], [50.0 + dp, 3.5, turn, 3.0, 0.0]])
+        x = np.array([[50.0, 0.0, 0.0, 3.0, 0.0], [50.0 + dp, 0.0, turn, 3.0, 0.0]])
         vel = np.array([[3.0, 0.0], [3.0 * math.cos(turn), 3.0 * math.sin(turn)]])
         feats, mask, beside = np.empty((2, 3, 6)), np.empty((2, 3), np.bool_), np.empty((2, 3), np.bool_)
         frenet.object_features(frames, ego, head, x, ego, vel, head, np.full(2, VEHICLE_LENGTH),
                                np.full(2, VEHICLE_WIDTH), np.array([0, 1]), 30.0, VEHICLE_LENGTH, VEHICLE_WIDTH, 4,
                                feats, mask, np.empty(2), np.array([0, 1]), np.asarray(road, float),
-                               np.zeros(2), np.full(2, -1, np.int64), beside)
+                               np.zeros(2), np.asarray(gives_way, np.int64), beside)
         return [bool((beside[i] & mask[i]).any()) for i in range(2)], mask.any(-1).tolist()
 
     assert flags(0.3, [1, 1]) == ([True, True], [True, True])
     assert flags(0.3, [1, 2])[0] == [False, False]
+    # alongside on another road, the one it gives way to still keeps it in its barrier set
+    assert flags(0.3, [1, 2], gives_way=(1, -1))[1] == [True, True]
     assert flags(VEHICLE_LENGTH + 0.5, [1, 1])[0] == [False, False]
     assert flags(0.3, [1, 1], turn=0.6)[0] == [False, False]
 
@@ -476,14 +480,15 @@ def test_right_of_way_leaves_a_crossing_conflict_to_the_vehicle_that_yields():
     """On different roads, each ahead of the other: the vehicle with priority (lower key; a
     tie: the lower index) drops the other from its barrier set, the other keeps it; on the
     same road, or when the other could no longer stop a car length short (4 m/s²), both keep it;
-    one that gives way at a conflict zone is left out by the one it gives way to, on any road."""
+    one on another road that gives way at a conflict zone is left out by the one it gives way to."""
     assert _crossing([0.0, 1.0], [1, 2], 15.0).tolist() == [False, True]  # ego 0 goes first
     assert _crossing([1.0, 0.0], [1, 2], 15.0).tolist() == [True, False]
     assert _crossing([0.0, 0.0], [1, 2], 15.0).tolist() == [False, True]  # a tie: the lower index
     assert _crossing([0.0, 1.0], [1, 1], 15.0).tolist() == [True, True]  # one road: both responsible
-    # ... unless one gives way to the other at a conflict zone (whatever the keys)
-    assert _crossing([0.0, 1.0], [1, 1], 15.0, gives_way=(1, -1)).tolist() == [True, False]
-    assert _crossing([0.0, 1.0], [1, 1], 5.0, gives_way=(1, -1)).tolist() == [True, False]  # however near
+    # ... even when one gives way to the other at a conflict zone ahead (a lane change would close on it)
+    assert _crossing([0.0, 1.0], [1, 1], 15.0, gives_way=(1, -1)).tolist() == [True, True]
+    # on different roads, one that gives way is left out however near (here it could not stop)
+    assert _crossing([0.0, 1.0], [1, 2], 5.0, gives_way=(1, -1)).tolist() == [True, False]
     # 7 m apart: at 5 m/s the other needs 4.5 + 3.1 m, at 1 m/s 4.6 m
     assert _crossing([0.0, 1.0], [1, 2], 5.0).tolist() == [True, True]
     assert _crossing([0.0, 1.0], [1, 2], 5.0, speed=1.0).tolist() == [False, True]

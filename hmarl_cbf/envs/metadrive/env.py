@@ -484,6 +484,10 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         left, right = beside & (d_rel > 0), beside & (d_rel < 0)
         upper = np.min(np.where(left, a["others"][..., 1] - reach, np.inf), -1, initial=np.inf)
         lower = np.max(np.where(right, a["others"][..., 1] + reach, -np.inf), -1, initial=-np.inf)
+        # a neighbour already nearer than that holds the ego where it is (no nearer): asked to move
+        # away, a car at rest cannot (no control moves it sideways), and the QP would be infeasible
+        d = a["x"][..., 1]
+        upper, lower = np.maximum(upper, d), np.minimum(lower, d)
         edges = np.stack([np.maximum(edges[..., 0], lower), np.minimum(edges[..., 1], upper)], -1)
         bounded = np.isfinite(edges) & alive[..., None]
         edges = np.where(bounded, edges, 0.0).astype(float_type)

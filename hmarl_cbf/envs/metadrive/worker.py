@@ -375,14 +375,19 @@ class SlotWorker:
     def _scene_vehicles(self):
         """Every vehicle of the scene, with its position, velocity [m/s] and heading [rad]: MetaDrive's
         ``position``, ``velocity`` and ``heading_theta``, read from the scene graph in one pass (the
-        same numbers, without three property calls per vehicle)."""
+        same numbers, without three property calls per vehicle), except that a finished vehicle
+        frozen in place until MetaDrive removes it stands still (velocity 0)."""
         from metadrive.component.vehicle.base_vehicle import BaseVehicle
 
         vehicles = [o for o in self.env.engine.get_objects().values() if isinstance(o, BaseVehicle)]
+        # a finished vehicle stands frozen (MetaDrive's set_static) until it is removed; its body
+        # keeps its last velocity, which would read as a vehicle driving away
+        frozen = getattr(self.env.agent_manager, "_dying_objects", None) or {}
         rows = []
         for v in vehicles:
             at, vel = v.origin.getPos(), v.body.get_linear_velocity()
-            rows.append((at[0], at[1], vel[0], vel[1], v.origin.getH()))
+            moving = v.name not in frozen
+            rows.append((at[0], at[1], vel[0] * moving, vel[1] * moving, v.origin.getH()))
         state = np.array(rows, dtype=float).reshape(-1, 5)
         # BaseVehicle.heading_theta: the node's heading [deg] wrapped, plus a quarter turn, wrapped
         head = _wrap_to_pi(_wrap_to_pi(state[:, 4] / 180 * math.pi) + np.pi / 2)
