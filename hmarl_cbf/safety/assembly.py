@@ -135,6 +135,13 @@ class TorchBackend:
     def amin(a: torch.Tensor) -> torch.Tensor:
         return a.amin(1)
 
+    @staticmethod
+    def scale_by_value(G: torch.Tensor, h: torch.Tensor, b: torch.Tensor):
+        """Rows ``G [A, K, n], h [A, K]`` divided by ``1 + max(b, 0)`` (``b`` detached; padding: 1)."""
+        b = b.detach()
+        w = 1.0 + torch.where(torch.isfinite(b), b.clamp(min=0.0), torch.zeros_like(b))
+        return G / w.unsqueeze(-1), h / w
+
     # the parts
     def barrier_rows(self, index: int, group: list[Barrier], x, y, shape, gains, mask):
         """``G [A, K, nu], h [A, K], b [A, K]`` of a group, masked."""
@@ -228,6 +235,11 @@ class CompiledBackend:
     def amin(a: np.ndarray) -> np.ndarray:
         return a.min(1)
 
+    @staticmethod
+    def scale_by_value(G: np.ndarray, h: np.ndarray, b: np.ndarray):
+        w = 1.0 + np.where(np.isfinite(b), np.maximum(b, 0.0), 0.0)
+        return G / w[..., None], h / w
+
     def barrier_rows(self, index: int, group: list[Barrier], x, y, shape, gains, mask):
         return self.rows[index](x, y, np.ascontiguousarray(shape), gains, mask)
 
@@ -241,8 +253,10 @@ class CompiledBackend:
 class QPAssembly:
     """Builds the safety QPs of one dynamics model, barrier families and CLFs (see the module docstring)."""
 
-    def __init__(self, dynamics: ControlAffineDynamics, barriers: list[Barrier], clfs: list[CLF]):
+    def __init__(self, dynamics: ControlAffineDynamics, barriers: list[Barrier], clfs: list[CLF],
+                 relax_by_value: bool = False):
         self.dynamics, self.barriers, self.clfs = dynamics, barriers, clfs
+        self.relax_by_value = relax_by_value
         self.groups = fuse(barriers)
         self._plans: dict[int, tuple | None] = {}
         self._default_bounds: dict[tuple[int, int], tuple] = {}  # compiled backend
@@ -308,6 +322,8 @@ class QPAssembly:
             G, h, b = be.barrier_rows(index, group, x, y, self.shape(bar, p, be), gains, mask)
             if bar.share != 1.0:
                 h = bar.share * h
+            if self.relax_by_value and bar.relaxable and not bar.as_bounds:
+                G, h = be.scale_by_value(G, h, b)  # the same hard rows; relaxed in proportion to 1 + b
             if bar.as_bounds:
                 check_bound_rows(G)
             blocks.append((bar.as_bounds, bar.relaxable, G, h))

@@ -133,6 +133,11 @@ class SafetyLayer(torch.nn.Module):
             faster there with two CLFs (MetaDrive), slower with one (LiDAR), see
             docs/benchmarks.md. On the CPU the compiled solver's joint QP is faster, gradients
             included. Not warm-started.
+        relax_by_value: the relaxation of an infeasible QP softens each relaxable row in
+            proportion to ``1 + b`` (its barrier value at the current state; the row is divided
+            by it, which leaves the hard QP as it was): a row far from its boundary (a vehicle
+            20 m away whose quartic barrier asks for a hard swerve) gives way before one near
+            it (the vehicle just ahead). ``False``: one shared slack for every relaxable row.
     """
 
     def __init__(
@@ -146,6 +151,7 @@ class SafetyLayer(torch.nn.Module):
         h_default: float = 1.0,
         warm_start: bool = True,
         eliminate_slacks: bool = False,
+        relax_by_value: bool = False,
     ):
         super().__init__()
         if eliminate_slacks and dynamics.control_dim != 2:
@@ -155,7 +161,7 @@ class SafetyLayer(torch.nn.Module):
         if len(set(names)) != len(names):
             raise ValueError(f"barrier / CLF names must be unique, got {names}")
         self.dynamics, self.barriers, self.clfs = dynamics, list(barriers), list(clfs or [])
-        self.assembly = QPAssembly(dynamics, self.barriers, self.clfs)
+        self.assembly = QPAssembly(dynamics, self.barriers, self.clfs, relax_by_value)
         self.phi_max, self.relax_weight, self.method = phi_max, relax_weight, method
         self.warm_start, self.eliminate_slacks, self._last = warm_start, eliminate_slacks, {}
         nu = dynamics.control_dim

@@ -100,7 +100,7 @@ def test_frenet_agent_barrier_matches_paper_cbf_constraint():
     assert math.isclose(h.item(), lf + alpha * bval, rel_tol=1e-12)
 
 
-def _lidar_like_layer():
+def _lidar_like_layer(**kwargs):
     dyn = DoubleIntegrator()
     barriers = [
         agent_distance("agents", min_distance=0.1, alpha_default=3.0),
@@ -108,7 +108,7 @@ def _lidar_like_layer():
         corridor("arena_x", index=0, lower=0.0, upper=1.5),
         corridor("arena_y", index=1, lower=0.0, upper=1.5),
     ]
-    return SafetyLayer(dyn, barriers, [state_tracking("velocity", (2, 3))], phi_max=10.0)
+    return SafetyLayer(dyn, barriers, [state_tracking("velocity", (2, 3))], phi_max=10.0, **kwargs)
 
 
 def _random_inputs(B, N, seed, dtype=D64):
@@ -143,6 +143,36 @@ def test_controls_satisfy_every_cbf_row_when_feasible():
     if bad.any():
         assert info.relaxed[bad].all()
         assert (resid[bad] <= info.relaxation[bad].unsqueeze(-1) + 1e-6).all()
+
+
+def test_the_relaxation_by_value_softens_rows_in_proportion_to_their_barrier_value():
+    """``relax_by_value``: every row divided by ``1 + b``, so the hard QPs (and their solutions)
+    are the same, and an infeasible QP's relaxed row ``k`` is violated by at most ``(1 + b_k) σ``:
+    the rows nearest their boundary give way least. On the compiled path and the torch path."""
+    inputs = _random_inputs(64, 5, seed=1)
+    spec = _lidar_like_layer().spec
+    phi = spec.squash(3.0 * torch.randn(64, 5, spec.dim, generator=torch.Generator().manual_seed(2), dtype=D64))
+    for method in ("auto", "active_set"):
+        plain, by_value = _lidar_like_layer(method=method), _lidar_like_layer(method=method, relax_by_value=True)
+        u0, i0 = plain(inputs, phi)
+        u1, i1 = by_value(inputs, phi)
+        ok = i0.status == QPStatus.OPTIMAL
+        assert torch.equal(ok, i1.status == QPStatus.OPTIMAL) and ok.any() and (~ok).any()
+        assert (u0 - u1)[ok].abs().max() < 1e-7  # the same hard QPs
+        G, h, _ = plain.constraint_rows(inputs, plain.spec.split(phi))
+        resid = (G @ u1.unsqueeze(-1)).squeeze(-1) - h
+        b = torch.cat([i1.barrier_values[k] for k in ("agents", "obstacles")], -1)  # the relaxable rows, in order
+        K = b.shape[-1]
+        bad = ~ok
+        assert i1.relaxed[bad].all()
+        w = 1.0 + b.clamp(min=0.0).where(torch.isfinite(b), torch.zeros_like(b))
+        assert (resid[..., :K][bad] <= w[bad] * i1.relaxation[bad].unsqueeze(-1) + 1e-6).all()
+        # the row nearest its boundary is violated less than with one shared slack
+        near = b.where(torch.isfinite(b), torch.full_like(b, torch.inf)).argmin(-1, keepdim=True)
+        resid0 = (G @ u0.unsqueeze(-1)).squeeze(-1) - h
+        worse0 = resid0[..., :K].gather(-1, near).squeeze(-1)[bad]
+        worse1 = resid[..., :K].gather(-1, near).squeeze(-1)[bad]
+        assert worse1.clamp(min=0).sum() < worse0.clamp(min=0).sum(), method
 
 
 def test_parameters_stay_in_range_and_gradients_reach_them():

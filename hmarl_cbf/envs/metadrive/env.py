@@ -137,6 +137,9 @@ class MetaDriveEnvConfig:
             roundabout's entries): the one that goes first by a fixed order, the others brake
             to a stop line before the zone through the speed limit (:mod:`.conflicts`);
             ``False``: the vehicle barriers alone decide.
+        relax_by_value: the safety layer's relaxation of an infeasible QP softens each vehicle /
+            booth row in proportion to ``1 + b`` (:class:`~hmarl_cbf.safety.SafetyLayer`);
+            ``False`` (default): one shared slack for all of them.
         torch_threads: torch threads of this (the main) process while the env exists; the
             workers use the other cores, and the per-step tensors are tiny (``0``: leave as is).
         metadrive: extra MetaDrive config entries (advanced; passed through unchecked; 3D
@@ -164,6 +167,7 @@ class MetaDriveEnvConfig:
     route_brake: float = 3.0
     speed_gain: float = 2.0
     right_of_way: bool = True
+    relax_by_value: bool = False
     torch_threads: int = 1
     metadrive: dict[str, Any] = field(default_factory=dict)
 
@@ -414,6 +418,7 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         # 2 controls + 2 CLF slacks: where the torch methods solve (off the CPU), four two-variable
         # QPs per vehicle beat one four-variable QP; the CPU's compiled solver ignores the flag
         kwargs.setdefault("eliminate_slacks", True)
+        kwargs.setdefault("relax_by_value", c.relax_by_value)
         return SafetyLayer(self.model, barriers, clfs, **kwargs)
 
     def make_skills(self, config=None):

@@ -129,15 +129,15 @@ def object_features(frames, ego, ego_head, x, pos, vel, head, length, width, sel
             v_r = max(x[r, 3], 0.0) if r >= 0 else 0.0
             can_stop = dist[j] >= ego_length + v_r * v_r / (2.0 * YIELD_BRAKE)
             # (one that gives way at a conflict zone brakes to its stop line: however near)
-            yields = r >= 0 and (gives_way[r] == i or (road[r] != road[i] and first and can_stop))
-            alongside = abs(rel[j, 0]) < rel[j, 4]  # the bodies overlap along the lane
-            if eligible and r >= 0 and r != i and yields and off_path and road[r] != road[i] and not alongside:
-                # right of way: the one it gives way to at a conflict zone, or on another road,
-                # each ahead of the other (a crossing or merging conflict), the one with priority
-                # (ties: the lower index) leaves the barrier to the one that yields — while that
-                # one is not yet on its path and can still stop a car length short of it (else
-                # both keep it), and is on another road and not alongside (on one road, or
-                # alongside, a lane change would close on it)
+            yields = r >= 0 and (gives_way[r] == i or (first and can_stop))
+            apart = r >= 0 and road[r] != road[i] and abs(rel[j, 0]) >= rel[j, 4]  # not alongside
+            if eligible and r >= 0 and r != i and yields and off_path and apart:
+                # right of way between vehicles on different roads: the one it gives way to at a
+                # conflict zone, or, each ahead of the other (a crossing or merging conflict), the
+                # one with priority (ties: the lower index) leaves the barrier to the one that
+                # yields — while that one is not yet on its path and can still stop a car length
+                # short of it (else both keep it). Never on one road, nor alongside: a lane change
+                # would close on it
                 if not _behind(frames, ego, ego_head, x, r, ego[i, 0], ego[i, 1], ego_head[i], ego_length, ego_width):
                     eligible = False
             key[j] = dist[j] if eligible else math.inf
