@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import csv
 import json
+import pickle
 import time
 from pathlib import Path
 
@@ -75,13 +76,28 @@ def latest_checkpoint(run_dir: Path) -> Path | None:
     return found[-1] if found else None
 
 
+def _safe_load(path: Path, device) -> dict:
+    """A checkpoint file read with torch's safe loader (``weights_only``: tensors, numbers,
+    strings and containers of them; no pickled objects, so a run directory from elsewhere
+    cannot run code here). Our checkpoints hold nothing else."""
+    try:
+        return torch.load(path, map_location=device, weights_only=True)
+    except pickle.UnpicklingError as err:
+        reason = next((line for line in str(err).splitlines() if "Unsupported global" in line), "")
+        detail = f" ({reason.strip()})" if reason else ""
+        raise ValueError(f"{path}: refused, it holds pickled objects other than plain data (tensors, numbers, "
+                         f"strings, lists, dicts), which could run code when loaded{detail}; load only "
+                         "checkpoints written by hmarl train") from err
+
+
 def load_checkpoint(path: Path, agent, cfg: TrainConfig, actors_only: bool = False) -> dict:
     """Restore a checkpoint into ``agent`` (and its optimisers and extra state). ``actors_only``:
     load just the acting networks — enough to act, and their inputs do not depend on the agent
     count when ``obs_neighbors`` is fixed, so a policy can be evaluated with other ``n_agents``."""
-    payload = torch.load(path, map_location=cfg.device, weights_only=False)
-    if payload.get("version") != CHECKPOINT_VERSION:
-        raise ValueError(f"{path}: checkpoint format {payload.get('version')} is not {CHECKPOINT_VERSION}")
+    payload = _safe_load(path, cfg.device)
+    version = payload.get("version") if isinstance(payload, dict) else None
+    if version != CHECKPOINT_VERSION:
+        raise ValueError(f"{path}: checkpoint format {version} is not {CHECKPOINT_VERSION}")
     if payload.get("env") != cfg.env:
         raise ValueError(f"{path} was trained on {payload.get('env')!r}, not {cfg.env!r}; "
                          "evaluate it on its own env (or pass the matching run directory)")
@@ -102,7 +118,7 @@ def load_checkpoint(path: Path, agent, cfg: TrainConfig, actors_only: bool = Fal
         extra = path.with_name(f"state_{path.name}")
         if not extra.exists():
             raise FileNotFoundError(f"{extra} is missing: {path} cannot be resumed without its replay buffers")
-        agent.load_extra_state(torch.load(extra, map_location=cfg.device, weights_only=False))
+        agent.load_extra_state(_safe_load(extra, cfg.device))
     return payload
 
 

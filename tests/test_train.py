@@ -115,6 +115,28 @@ def test_eval_needs_only_the_run_dir_and_rejects_foreign_checkpoints(tmp_path):
         evaluate_run(run)
 
 
+class _NotPlainData:
+    """Any pickled object: unpickling it could run code (its class's ``__reduce__``)."""
+
+
+def test_a_checkpoint_with_pickled_objects_is_refused_with_one_line(tmp_path):
+    """Checkpoints load with torch's safe loader: a run directory from someone else whose
+    checkpoint holds a pickled object (not tensors, numbers, strings or containers of them) is
+    refused with one clear line, by the API and by ``hmarl eval``; our own load as before."""
+    run = tmp_path / "run"
+    train(tiny(), run, progress=False)
+    assert main(["eval", str(run), "--episodes", "1"]) == 0
+    ck = sorted((run / "checkpoints").glob("iter_*.pt"))[-1]
+    payload = torch.load(ck, weights_only=True)
+    torch.save({**payload, "note": _NotPlainData()}, ck)
+    from hmarl_cbf.evaluate import evaluate_run
+
+    with pytest.raises(ValueError, match="refused, it holds pickled objects other than plain data") as err:
+        evaluate_run(run, checkpoint="last")
+    assert "\n" not in str(err.value)
+    assert main(["eval", str(run), "--checkpoint", "last"]) == 2
+
+
 def test_report_writes_tables_and_plots(tmp_path):
     runs = []
     for seed in (0, 1):
