@@ -32,6 +32,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from .base import Skill, SkillSet
@@ -63,40 +64,125 @@ class DrivingSkillConfig:
     t_max: int = 30
 
 
-def driving_skills(config: DrivingSkillConfig | None = None) -> SkillSet:
-    """The skill set of every MetaDrive env (its CLF targets feed ``speed`` and ``heading``)."""
-    c = config or DrivingSkillConfig()
+#: The views the skills read (the env's methods of these names, and ``alive``), plus ``d``, the
+#: lateral offset from the lane centre (``states[..., 1]``).
+VIEWS = ("speed", "lane_index", "lane_count", "odometer", "on_marked_road", "lane_escape", "lane_change_room")
 
-    def target(v_des, lane_shift, distance):
-        def fn(env):
-            v, lane, odo = env.speed(), env.lane_index().to(env.dtype), env.odometer()
-            lane = lane + lane_shift if lane_shift else torch.full_like(lane, KEEP_LANE)
-            return torch.stack([v_des(v).clamp(0.0, c.v_max), lane, odo + distance], -1)
-        return fn
 
-    def moving(v):
-        return v.clamp(min=c.v_min)
+def _np(t) -> np.ndarray:
+    return t.detach().cpu().numpy() if isinstance(t, torch.Tensor) else np.asarray(t)
 
-    keep = target(moving, 0.0, c.cruise_distance)
-    faster = target(lambda v: moving(v) + c.delta_v, 0.0, 0.0)
-    slower = target(lambda v: v - c.delta_v, 0.0, 0.0)
-    left, right = target(moving, -1.0, 0.0), target(moving, 1.0, 0.0)
 
-    def lane_reached(env, tgt):
-        in_lane = env.lane_index().to(env.dtype) == tgt[..., 1]
-        off_road = ~env.on_marked_road() & (env.lane_escape() == 0)  # a junction, not a lane that ends
-        return (in_lane & (env.states[..., 1].abs() <= c.lane_tolerance)) | off_road
+def skill_views(env) -> dict[str, np.ndarray]:
+    """The env's views the skills read, as numpy arrays ``[B, N]`` (``lane_change_room``
+    ``[B, N, 2]``): the env's own ``skill_arrays()`` where it has them (no tensors made),
+    else its view methods."""
+    if hasattr(env, "skill_arrays"):
+        return env.skill_arrays()
+    out = {name: _np(getattr(env, name)()) for name in VIEWS}
+    out["alive"], out["d"] = _np(env.alive), _np(env.states)[..., 1]
+    return out
 
-    always = lambda env: env.alive  # noqa: E731
-    skills = [
-        Skill("cruise", always, keep, lambda env, t: env.odometer() >= t[..., 2]),
-        Skill("accelerate", lambda env: env.alive & (env.speed() < c.v_max - c.tolerance), faster,
-              lambda env, t: env.speed() >= t[..., 0] - c.tolerance),
-        Skill("yield", lambda env: env.alive & (env.speed() > c.tolerance), slower,
-              lambda env, t: env.speed() <= t[..., 0] + c.tolerance),
-        Skill("left_lane_change", lambda env: (env.on_marked_road() | (env.lane_escape() < 0)) & (env.lane_index() > 0)
-              & env.lane_change_room()[..., 0], left, lane_reached),
-        Skill("right_lane_change", lambda env: (env.on_marked_road() | (env.lane_escape() > 0))
-              & (env.lane_index() < env.lane_count() - 1) & env.lane_change_room()[..., 1], right, lane_reached),
-    ]
-    return SkillSet(skills, "drive", c.t_max)
+
+class DrivingSkills:
+    """The five skills' sets and targets for all skills at once, on numpy views (see the
+    module docstring): ``[B, N, 5]`` per call, indexed like :data:`NAMES`."""
+
+    NAMES = ("cruise", "accelerate", "yield", "left_lane_change", "right_lane_change")
+
+    def __init__(self, config: DrivingSkillConfig):
+        self.c = config
+
+    def available(self, v: dict[str, np.ndarray]) -> np.ndarray:
+        c, alive, speed, lane, escape = self.c, v["alive"], v["speed"], v["lane_index"], v["lane_escape"]
+        marked, room = v["on_marked_road"], v["lane_change_room"]
+        return np.stack([
+            alive,
+            alive & (speed < c.v_max - c.tolerance),
+            alive & (speed > c.tolerance),  # it slows down, it never holds a vehicle at rest
+            (marked | (escape < 0)) & (lane > 0) & room[..., 0],
+            (marked | (escape > 0)) & (lane < v["lane_count"] - 1) & room[..., 1],
+        ], -1)
+
+    def targets(self, v: dict[str, np.ndarray]) -> np.ndarray:
+        """``[B, N, 5, 3]``: each skill's target ``[v_des, lane, odometer_end]`` if it started now."""
+        c, speed, odo = self.c, v["speed"], v["odometer"]
+        moving = np.maximum(speed, c.v_min)
+        lane = v["lane_index"].astype(speed.dtype)
+        keep = np.full_like(speed, KEEP_LANE)
+        v_des = np.clip(np.stack([moving, moving + c.delta_v, speed - c.delta_v, moving, moving], -1), 0.0, c.v_max)
+        lanes = np.stack([keep, keep, keep, lane - 1.0, lane + 1.0], -1)
+        ends = np.stack([odo + c.cruise_distance, odo, odo, odo, odo], -1)
+        return np.stack([v_des, lanes, ends], -1).astype(speed.dtype, copy=False)
+
+    def reached(self, v: dict[str, np.ndarray], target: np.ndarray) -> np.ndarray:
+        """``[B, N, 5]``: each skill's termination set, for ``target [B, N, 3]``."""
+        c, speed = self.c, v["speed"]
+        in_lane = v["lane_index"] == target[..., 1]
+        off_road = ~v["on_marked_road"] & (v["lane_escape"] == 0)  # a junction, not a lane that ends
+        lane_done = (in_lane & (np.abs(v["d"]) <= c.lane_tolerance)) | off_road
+        return np.stack([v["odometer"] >= target[..., 2], speed >= target[..., 0] - c.tolerance,
+                         speed <= target[..., 0] + c.tolerance, lane_done, lane_done], -1)
+
+
+class DrivingSkillSet(SkillSet):
+    """:class:`SkillSet` whose bookkeeping runs in numpy, all skills in one pass: a MetaDrive
+    env's few dozen vehicles live on the CPU, where one torch call costs as much as ten numpy
+    ones (the generic per-skill loop cost about 2 ms of a 30-vehicle step on this project's
+    VM). Same results as the generic loop over :attr:`skills` (tested)."""
+
+    def __init__(self, skills: list[Skill], clf_name: str, t_max: int, sets: DrivingSkills):
+        super().__init__(skills, clf_name, t_max)
+        self.sets = sets
+        self._state: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # skill, elapsed, target
+
+    def _publish(self, skill: np.ndarray, elapsed: np.ndarray, target: np.ndarray, device) -> None:
+        """New arrays each time (tensors handed out before stay as they were)."""
+        self._state = skill, elapsed, target
+        self.skill, self.elapsed, self.target = (torch.from_numpy(a).to(device) for a in (skill, elapsed, target))
+
+    def availability(self, env) -> torch.Tensor:
+        avail = self.sets.available(skill_views(env))
+        return torch.from_numpy(avail | ~avail.any(-1, keepdims=True)).to(env.alive.device)
+
+    def start(self, env, skill: torch.Tensor, mask: torch.Tensor | None = None) -> None:
+        z = _np(skill).astype(np.int64, copy=False)
+        B, N = z.shape
+        on = np.ones((B, N), bool) if mask is None else _np(mask).astype(bool, copy=False)
+        if z.size and (z.min() < 0 or z.max() >= len(self.skills)):
+            raise ValueError(f"skill indices must lie in [0, {len(self.skills) - 1}]")
+        fresh = self._state is None or self._state[0].shape != (B, N)
+        if not fresh and not on.any():
+            return
+        new = np.take_along_axis(self.sets.targets(skill_views(env)), z[..., None, None], 2)[..., 0, :]
+        if fresh:
+            old = (np.zeros((B, N), np.int64), np.zeros((B, N), np.int64), np.zeros_like(new))
+        else:
+            old = self._state
+        self._publish(np.where(on, z, old[0]), np.where(on, 0, old[1]), np.where(on[..., None], new, old[2]),
+                      skill.device)
+
+    def advance(self, env) -> torch.Tensor:
+        skill, elapsed, target = self._state
+        elapsed = elapsed + 1
+        self._publish(skill, elapsed, target, self.skill.device)
+        reached = np.take_along_axis(self.sets.reached(skill_views(env), target), skill[..., None], -1)[..., 0]
+        return torch.from_numpy(reached | (elapsed >= self.t_max)).to(self.skill.device)
+
+
+def driving_skills(config: DrivingSkillConfig | None = None) -> DrivingSkillSet:
+    """The skill set of every MetaDrive env (its CLF targets feed ``speed`` and ``heading``).
+
+    Each :class:`~.base.Skill`'s functions are its column of :class:`DrivingSkills` (tensors
+    on the env's device); the set's bookkeeping evaluates all of them at once."""
+    sets = DrivingSkills(config or DrivingSkillConfig())
+
+    def column(fn, k, *extra):
+        def call(env, *args):
+            out = fn(skill_views(env), *(_np(a) for a in args))[..., k, *extra]
+            return torch.from_numpy(np.ascontiguousarray(out)).to(env.alive.device)
+        return call
+
+    skills = [Skill(name, column(sets.available, k), column(sets.targets, k, slice(None)), column(sets.reached, k))
+              for k, name in enumerate(DrivingSkills.NAMES)]
+    return DrivingSkillSet(skills, "drive", sets.c.t_max, sets)

@@ -111,3 +111,45 @@ def test_availability_masks():
     assert avail[:, YIELD].tolist() == [True] * 5 + [False, True]
     assert avail[:, ACCELERATE].tolist() == [True] * 6 + [False]
     assert avail[:, CRUISE].all()
+
+
+def test_the_numpy_bookkeeping_matches_the_generic_skill_loop():
+    """The driving set's one-pass numpy bookkeeping against :class:`SkillSet`'s generic loop over
+    the same five skills: 40 steps of 12 vehicles with random speeds, lanes, offsets, odometers,
+    markings, escapes and lane-change room, random skills started on random masks; availability,
+    the started skill / elapsed / target and the ended flags agree at every step (every skill
+    ends at least once, so all five termination sets are compared)."""
+    from hmarl_cbf.skills import SkillSet
+
+    gen = torch.Generator().manual_seed(3)
+    fast = driving_skills(DrivingSkillConfig(t_max=6))
+    slow = SkillSet(fast.skills, "drive", 6)
+    road = Road([0.0] * 12, lane=0)
+
+    def shuffle():
+        r = lambda *shape: torch.rand(*shape, generator=gen)  # noqa: E731
+        road.v[:] = 18 * r(1, 12)
+        road.lanes[:] = torch.randint(1, 4, (1, 12), generator=gen)
+        road.lane[:] = (r(1, 12) * road.lanes).long()
+        road.states[..., 1] = r(1, 12) - 0.5
+        road.odo[:] = road.odo + 8 * r(1, 12)
+        road.marked[:], road.room[:] = r(1, 12) < 0.7, r(1, 12, 2) < 0.8
+        road.escape[:] = torch.randint(-1, 2, (1, 12), generator=gen)
+
+    shuffle()
+    ends = torch.zeros(5, dtype=torch.long)
+    mask = None
+    for _ in range(40):
+        avail = fast.availability(road)
+        assert torch.equal(avail, slow.availability(road))
+        z = torch.randint(0, 5, (1, 12), generator=gen)
+        fast.start(road, z, mask)
+        slow.start(road, z, mask)
+        for a, b in ((fast.skill, slow.skill), (fast.elapsed, slow.elapsed), (fast.target, slow.target)):
+            assert torch.equal(a, b)
+        shuffle()
+        done = fast.advance(road)
+        assert torch.equal(done, slow.advance(road))
+        ends += torch.bincount(fast.skill[done & (fast.elapsed < 6)], minlength=5)
+        mask = done | (torch.rand(1, 12, generator=gen) < 0.2)
+    assert (ends > 0).all(), ends

@@ -44,6 +44,7 @@ from ...safety import (
     state_tracking,
     superellipse_axes,
 )
+from ...skills.driving import VIEWS as SKILL_VIEWS
 from ..base import BatchedMultiAgentEnv, EnvArgumentError, StepResult, build_config
 from .action_map import ActionMap
 from .observation import OBSERVATIONS
@@ -367,6 +368,16 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         """``[B, N]`` distance driven by the slot's vehicle since it spawned [m]."""
         return self._t["odometer"]
 
+    def skill_arrays(self) -> dict[str, np.ndarray]:
+        """The driving skills' views (:func:`~hmarl_cbf.skills.driving.skill_views`) as the
+        workers' numpy arrays, no tensors made (computed once a step)."""
+        out = self._t.arrays
+        if not out:
+            a = self._np
+            out.update({name: _DERIVED[name](a) if name in _DERIVED else a[name] for name in SKILL_VIEWS})
+            out["alive"], out["d"] = a["alive"], a["x"][..., 1]
+        return out
+
     def positions(self) -> torch.Tensor:
         return self._t["position"]
 
@@ -551,6 +562,12 @@ class _Tensors(dict):
     def __init__(self, arrays: dict[str, np.ndarray], device):
         super().__init__()
         self._arrays, self._device = arrays, device
+        self.arrays: dict[str, np.ndarray] = {}  # derived numpy views (MetaDriveEnv.skill_arrays)
+
+    def clear(self) -> None:
+        """Forget every conversion (after the arrays were changed in place)."""
+        super().clear()
+        self.arrays.clear()
 
     def __missing__(self, key: str) -> torch.Tensor:
         array = _DERIVED[key](self._arrays) if key in _DERIVED else self._arrays[key]
