@@ -248,6 +248,15 @@ def _cmd_report(args) -> int:
             (Path(args.out) / "rollouts.md").write_text(table)
             print(f"wrote {Path(args.out) / 'rollouts.md'}")
         return 0
+    if args.layout == "table1":
+        from .report.table1 import write_table1
+
+        rollouts = [p for p in args.run_dirs if p.endswith(".json")]
+        paths = write_table1([p for p in args.run_dirs if not p.endswith(".json")], rollouts, args.out)
+        print(open(paths["markdown"]).read())
+        for v in paths.values():
+            print(f"wrote {v}")
+        return 0
     command = "hmarl " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if args.doc else None
     paths = write_report(args.run_dirs, args.out, uniform=args.uniform, doc=args.doc, command=args.command or command)
     print(open(paths["markdown"]).read())
@@ -379,7 +388,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(fn=_cmd_eval)
 
     p = sub.add_parser("report", help="tables (mean ± std over seeds, Markdown + LaTeX) and plots of runs")
-    p.add_argument("run_dirs", nargs="+", help="run directories (with --rollouts: rollout JSON files)")
+    p.add_argument("run_dirs", nargs="+", help="run directories (with --rollouts: rollout JSON files; with "
+                   "--layout table1 also rollout JSON files, as extra columns)")
+    p.add_argument("--layout", choices=["runs", "table1"], default="runs",
+                   help="runs: one row per (env, algo, variant); table1: the paper's Table 1 for the MetaDrive "
+                        "scenarios (rows scenario × metric, columns the variants, then the rollouts' policies)")
     p.add_argument("--rollouts", action="store_true",
                    help="tabulate driving-suite `hmarl rollout --json` files instead (paper's uniform ablation beside)")
     p.add_argument("--out", default="results/report", help="output directory")

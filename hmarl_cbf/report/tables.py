@@ -1,7 +1,8 @@
 """``hmarl report``: paper-format tables (mean ± std over seeds) and learning-curve plots.
 
-Runs are grouped by ``(env, algo)`` (the seeds of one configuration); every number comes
-from the runs' own ``eval.json`` and ``progress.csv`` (METRICS.md names).
+Runs are grouped by ``(env, algo, variant)`` (the seeds of one configuration; the variant names
+what distinguishes runs of one algorithm, :func:`run_variant`); every number comes from the
+runs' own ``eval.json`` and ``progress.csv`` (METRICS.md names).
 """
 
 from __future__ import annotations
@@ -35,6 +36,28 @@ def steps_to_final_success(curve: list[dict]) -> int | None:
     return next(step for step, v in pts if v >= FINAL_SUCCESS_FRACTION * pts[-1][1])
 
 
+def run_variant(cfg: dict) -> str:
+    """What distinguishes a run from other runs of its algorithm, from its config: ``"grouping"``
+    (``grouping.enabled``; with its ``group_size`` where that is not the default), and any
+    setting of :data:`VARIANT_KEYS` off its default, joined by ``" + "``; ``""`` for the
+    algorithm as it comes."""
+    from ..config import GroupingConfig
+
+    grouping, parts = cfg.get("grouping", {}), []
+    if grouping.get("enabled"):
+        size = grouping.get("group_size", GroupingConfig.group_size)
+        parts.append("grouping" if size == GroupingConfig.group_size else f"grouping(group_size={size})")
+    for key, default in VARIANT_KEYS.items():
+        value = cfg.get(key, default)
+        if value != default:
+            parts.append(f"{key}={value}")
+    return " + ".join(parts)
+
+
+#: Top-level config keys that make a variant when off their default (their default here).
+VARIANT_KEYS = {"low_level_gradient": "score"}
+
+
 def load_run(run_dir: str | Path) -> dict:
     run_dir = Path(run_dir)
     path = run_dir / "eval.json"
@@ -47,16 +70,19 @@ def load_run(run_dir: str | Path) -> dict:
         with (run_dir / "progress.csv").open() as f:
             curve = list(csv.DictReader(f))
     cfg = data.get("run", {}).get("config", {})
-    algo = cfg.get("algo", "?") + (" + grouping" if cfg.get("grouping", {}).get("enabled") else "")
+    variant = run_variant(cfg)
     data = {**data, "steps_to_final_success": steps_to_final_success(curve)}
-    return {"dir": str(run_dir), "env": cfg.get("env", data["config"]["env"]), "algo": algo,
+    return {"dir": str(run_dir), "env": cfg.get("env", data["config"]["env"]), "algo": cfg.get("algo", "?"),
+            "variant": variant, "label": cfg.get("algo", "?") + (f" + {variant}" if variant else ""),
             "seed": cfg.get("seed"), "metrics": data, "curve": curve}
 
 
 def group_runs(runs: list[dict]) -> dict[tuple[str, str], list[dict]]:
+    """Runs by ``(env, label)``: the label is the algorithm and its variant (one per
+    ``(env, algo, variant)``)."""
     groups: dict[tuple[str, str], list[dict]] = {}
     for r in runs:
-        groups.setdefault((r["env"], r["algo"]), []).append(r)
+        groups.setdefault((r["env"], r["label"]), []).append(r)
     return groups
 
 
