@@ -102,7 +102,8 @@ def _cmd_render(args) -> int:
         print("hmarl: error: nothing to do; pass --picture FILE.png and/or --gif FILE.gif", file=sys.stderr)
         return 2
     if args.picture:
-        trajectory_picture(traj, args.picture, episode=args.episode, t=args.t, history=args.history)
+        trajectory_picture(traj, args.picture, episode=args.episode, t=args.t, history=args.history,
+                           color_by=args.color_by)
         print(f"wrote {args.picture}")
     if args.gif:
         render_episode_gif(traj, args.gif, episode=args.episode)
@@ -219,7 +220,7 @@ def _write_media(result, args) -> None:
                 render_episode_gif(result.trajectories, args.gif, episode=0)
             print(f"wrote {args.gif}")
         if args.picture:
-            trajectory_picture(result.trajectories, args.picture, episode=0)
+            trajectory_picture(result.trajectories, args.picture, episode=0, color_by=args.color_by)
             print(f"wrote {args.picture}")
     if getattr(args, "failures", None):
         from .report.render import failure_map
@@ -305,6 +306,8 @@ def _add_output_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--trajectories", help="write the trajectories to this .npz file")
     p.add_argument("--gif", help="write episode 0 as an animated GIF")
     p.add_argument("--picture", help="write the trajectory picture of episode 0 (PNG)")
+    p.add_argument("--color-by", choices=["agent", "skill"], default="agent",
+                   help="the picture's trails: each agent's own hue, or the skill it ran at each step")
     p.add_argument("--failures", help="driving suite: write a map of where each vehicle failed, all episodes (PNG)")
 
 
@@ -348,6 +351,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episode", type=int, default=0)
     p.add_argument("--t", type=int, help="last step of the trail (default: the episode's end)")
     p.add_argument("--history", type=int, default=10, help="steps of trail")
+    p.add_argument("--color-by", choices=["agent", "skill"], default="agent",
+                   help="trails in each agent's own hue, or in the hue of the skill it ran at each step")
     p.set_defaults(fn=_cmd_render)
 
     p = sub.add_parser("metadrive-setup", help="prepare MetaDrive: its real assets, or else the physics-only mode")

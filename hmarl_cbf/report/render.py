@@ -131,48 +131,98 @@ def render_episode_gif(traj, path: str | Path, episode: int = 0, fps: int = 20, 
     plt.close(fig)
 
 
+#: Fading trails: lightness from the oldest step (light) to the newest (dark).
+TRAIL_LIGHT, TRAIL_DARK = 0.85, 0.30
+
+
+def skill_colors(n: int) -> list[tuple[float, float, float]]:
+    """``n`` skill colours (matplotlib's qualitative ``tab10``, then evenly spaced hues)."""
+    base = [tuple(c) for c in plt.get_cmap("tab10").colors]
+    return base[:n] if n <= len(base) else base + agent_colors(n - len(base))
+
+
+def trail_colors(traj, episode: int, steps: list[int], color_by: str = "agent") -> np.ndarray:
+    """``[len(steps), N, 3]`` RGB of each agent at each of ``steps``: its own hue
+    (``color_by="agent"``) or the hue of the skill it ran at that step (``"skill"``), fading
+    from light (the first step) to dark (the last)."""
+    if color_by not in ("agent", "skill"):
+        raise ValueError(f"color_by must be 'agent' or 'skill', got {color_by!r}")
+    n = traj["positions"].shape[2]
+    if color_by == "agent":
+        hues = np.broadcast_to(np.array(agent_colors(n)), (len(steps), n, 3))
+    else:
+        palette = np.array(skill_colors(len(skill_labels(traj))))
+        hues = palette[np.clip(traj["skills"][episode][steps], 0, len(palette) - 1)]
+    out = np.empty((len(steps), n, 3))
+    for j in range(len(steps)):
+        w = (j + 1) / len(steps)  # 0 → light, 1 → dark
+        for i in range(n):
+            h, _, sat = colorsys.rgb_to_hls(*hues[j, i])
+            out[j, i] = colorsys.hls_to_rgb(h, TRAIL_LIGHT - (TRAIL_LIGHT - TRAIL_DARK) * w, sat)
+    return out
+
+
+def skill_labels(traj) -> list[str]:
+    """The skills' names (``skill_names`` of the trajectories), else ``skill 0 .. skill K``."""
+    if "skill_names" in traj:
+        return [str(x) for x in np.atleast_1d(traj["skill_names"])]
+    return [f"skill {k}" for k in range(int(np.max(traj["skills"])) + 1)]
+
+
+def _skill_legend(ax, traj) -> None:
+    from matplotlib.patches import Patch
+
+    names = skill_labels(traj)
+    ax.legend(handles=[Patch(color=c, label=name) for c, name in zip(skill_colors(len(names)), names, strict=True)],
+              fontsize=7, loc="upper right", framealpha=0.8)
+
+
 def trajectory_picture(traj, path: str | Path, episode: int = 0, t: int | None = None, history: int = 10,
-                       dpi: int = 120) -> None:
+                       dpi: int = 120, color_by: str = "agent") -> None:
     """The paper's picture: each agent's last ``history`` positions up to step ``t`` (default
-    the last) in its own hue, fading from light (earlier) to dark (later)."""
+    the last), fading from light (earlier) to dark (later), in the agent's own hue or, with
+    ``color_by="skill"``, in the hue of the skill it ran at each step (with a legend)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     if "lane_polylines" in traj:
-        _driving_trails(traj, path, episode, t, history, dpi)
+        _driving_trails(traj, path, episode, t, history, dpi, color_by)
         return
     pos = np.concatenate([traj["positions"][episode], traj["final_positions"][episode][None]], 0)
     t = pos.shape[0] - 1 if t is None else t
     fig, ax = plt.subplots(figsize=(5, 5), dpi=dpi)
-    colors, r = _scene(ax, traj, episode)
+    _, r = _scene(ax, traj, episode)
     steps = list(range(max(0, t - history + 1), t + 1))
-    for i, c in enumerate(colors):
-        h, l, s = colorsys.rgb_to_hls(*c)
-        for j, k in enumerate(steps):
-            w = (j + 1) / len(steps)  # 0 → light, 1 → dark
-            shade = colorsys.hls_to_rgb(h, 0.85 - 0.55 * w, s)
-            ax.add_patch(Circle(pos[k, i], r, color=shade, lw=0))
+    # the final positions (step T) ran the last step's skill
+    shades = trail_colors(traj, episode, [min(k, traj["skills"].shape[1] - 1) for k in steps], color_by)
+    for j, k in enumerate(steps):
+        for i in range(pos.shape[1]):
+            ax.add_patch(Circle(pos[k, i], r, color=shades[j, i], lw=0))
+    if color_by == "skill":
+        _skill_legend(ax, traj)
     ax.set_title(f"last {len(steps)} positions up to t = {t}")
     fig.savefig(path, bbox_inches="tight")
     plt.close(fig)
 
 
-def _driving_trails(traj, path: Path, episode: int, t: int | None, history: int, dpi: int) -> None:
+def _driving_trails(traj, path: Path, episode: int, t: int | None, history: int, dpi: int,
+                    color_by: str = "agent") -> None:
     """Fading trails of the vehicles alive at ``t`` over the lane edges (a slot that got a new
     vehicle is drawn from its spawn on)."""
     pos, head, alive = traj["positions"][episode], traj["headings"][episode], traj["alive"][episode]
     t = pos.shape[0] - 1 if t is None else t
     fig, ax = plt.subplots(figsize=(6, 6), dpi=dpi)
-    colors = _driving_scene(ax, traj)
+    _driving_scene(ax, traj)
     steps = list(range(max(0, t - history + 1), t + 1))
-    for i, c in enumerate(colors):
+    shades = trail_colors(traj, episode, steps, color_by)
+    for i in range(pos.shape[1]):
         if not alive[t, i]:
             continue
-        h, _, s = colorsys.rgb_to_hls(*c)
         for j, k in enumerate(steps):
             if not alive[k, i] or np.linalg.norm(pos[k, i] - pos[t, i]) > 2 * history:  # another vehicle
                 continue
-            w = (j + 1) / len(steps)
-            _vehicle(ax, pos[k, i], head[k, i], traj, color=colorsys.hls_to_rgb(h, 0.85 - 0.55 * w, s), lw=0)
+            _vehicle(ax, pos[k, i], head[k, i], traj, color=shades[j, i], lw=0)
+    if color_by == "skill":
+        _skill_legend(ax, traj)
     ax.set_title(f"last {len(steps)} steps up to t = {t}")
     fig.savefig(path, bbox_inches="tight")
     plt.close(fig)

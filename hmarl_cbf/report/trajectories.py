@@ -2,6 +2,7 @@
 
 Keys: ``positions [E, T, N, 2]``, ``headings [E, T, N]``, ``alive [E, T, N]``,
 ``skills [E, T, N]``, ``qp_feasible [E, T, N]`` (pre-step states ``s_0..s_{T−1}``),
+``skill_names [S]`` (the skills' names, by index),
 ``final_positions [E, N, 2]``, ``goals [E, N, 2]``, ``obstacle_centers [E, O, 2]``,
 ``obstacle_sizes [E, O, 2]``, ``obstacle_angles [E, O]``, ``agent_radius``, ``area_size``
 (LiDAR suite); ``lane_polylines [P, 2]`` (lane edges, NaN-separated), ``vehicle_length``,

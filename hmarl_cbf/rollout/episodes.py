@@ -191,4 +191,5 @@ def run_episodes(
         for name in ("agent_radius", "area_size"):
             if hasattr(env.cfg, name):
                 trajectories[name] = np.array(getattr(env.cfg, name))
+        trajectories["skill_names"] = np.array(skills.names)
     return RolloutResult(metrics, std, per_episode, config, trajectories, info)

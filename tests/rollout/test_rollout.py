@@ -64,3 +64,34 @@ def test_cli_rollout_writes_metrics_trajectories_and_pictures(tmp_path):
     assert gif.stat().st_size > 1000 and png.stat().st_size > 1000
     assert main(["rollout", "--env", "lidar-target", "--env-arg", "n_agnts=3"]) == 2
     assert main(["rollout", "--env", "lidar-target", "--policy", "greedy"]) == 2
+
+
+def test_trails_coloured_by_skill_follow_the_skill_each_agent_ran(tmp_path):
+    """Two agents over three steps; agent 0 runs skill 0, 0, 2 and agent 1 runs skill 1
+    throughout. Coloured by skill, agent 0's last shade has skill 2's hue and its first skill
+    0's; agent 1 keeps skill 1's hue, darker step by step. Coloured by agent, each agent keeps
+    its own hue. A rollout's trajectory file holds the skills' names, and `hmarl render
+    --color-by skill` draws from it."""
+    import colorsys
+
+    from hmarl_cbf.report.render import skill_colors, trail_colors
+
+    traj = {"positions": np.zeros((1, 3, 2, 2)), "skills": np.array([[[0, 1], [0, 1], [2, 1]]])}
+    shades = trail_colors(traj, 0, [0, 1, 2], "skill")
+    hue = lambda c: colorsys.rgb_to_hls(*c)[0]  # noqa: E731
+    palette = skill_colors(3)
+    assert abs(hue(shades[2, 0]) - hue(palette[2])) < 1e-6 and abs(hue(shades[0, 0]) - hue(palette[0])) < 1e-6
+    assert all(abs(hue(shades[j, 1]) - hue(palette[1])) < 1e-6 for j in range(3))
+    light = [colorsys.rgb_to_hls(*shades[j, 1])[1] for j in range(3)]
+    assert light[0] > light[1] > light[2]
+    by_agent = trail_colors(traj, 0, [0, 1, 2], "agent")
+    assert abs(hue(by_agent[0, 0]) - hue(by_agent[2, 0])) < 1e-6
+    assert abs(hue(by_agent[0, 0]) - hue(by_agent[0, 1])) > 0.1
+
+    npz, png = tmp_path / "t.npz", tmp_path / "skills.png"
+    assert main(["rollout", "--env", "lidar-target", "--episodes", "1", "--env-arg", "n_agents=3",
+                 "--env-arg", "max_steps=12", "--trajectories", str(npz)]) == 0
+    saved = load_trajectories(npz)
+    assert list(saved["skill_names"]) == ["speed_up", "slow_down", "turn_left", "turn_right"]
+    assert main(["render", str(npz), "--picture", str(png), "--color-by", "skill"]) == 0
+    assert png.stat().st_size > 1000
