@@ -174,7 +174,7 @@ def _skill_legend(ax, traj) -> None:
 
     names = skill_labels(traj)
     ax.legend(handles=[Patch(color=c, label=name) for c, name in zip(skill_colors(len(names)), names, strict=True)],
-              fontsize=7, loc="upper right", framealpha=0.8)
+              fontsize=7, loc="upper center", bbox_to_anchor=(0.5, 0.0), ncol=min(len(names), 5), frameon=False)
 
 
 def trajectory_picture(traj, path: str | Path, episode: int = 0, t: int | None = None, history: int = 10,
@@ -210,7 +210,10 @@ def _driving_trails(traj, path: Path, episode: int, t: int | None, history: int,
     vehicle is drawn from its spawn on)."""
     pos, head, alive = traj["positions"][episode], traj["headings"][episode], traj["alive"][episode]
     t = pos.shape[0] - 1 if t is None else t
-    fig, ax = plt.subplots(figsize=(6, 6), dpi=dpi)
+    lanes = traj["lane_polylines"]
+    span = np.nanmax(lanes, 0) - np.nanmin(lanes, 0) + 10.0
+    width = 9.0 if span[0] > 1.5 * span[1] else 6.0  # long maps (merging, bottleneck) wider
+    fig, ax = plt.subplots(figsize=(width, max(2.0, width * span[1] / span[0])), dpi=dpi)
     _driving_scene(ax, traj)
     steps = list(range(max(0, t - history + 1), t + 1))
     shades = trail_colors(traj, episode, steps, color_by)
