@@ -449,8 +449,9 @@ def _crossing(priority, road, gap: float, speed: float = 5.0, gives_way=(-1, -1)
 def test_a_vehicle_alongside_in_another_lane_of_the_road_is_flagged_beside():
     """Two parallel cars 3.5 m apart across the lane, overlapping along it: each is *beside*
     the other on one road (the env turns that into a corridor edge), not on different roads,
-    not once one is a body length ahead, and not when they are not parallel. Alongside, one
-    that gives way to the other at a conflict zone stays in the other's barrier set."""
+    not once one is a body length ahead, and not when they are not parallel. Alongside on
+    another road, one that gives way to the other at a conflict zone is left out of the other's
+    barrier set (it is off its path); on one road both keep each other."""
     from hmarl_cbf.envs.metadrive import frenet
     from hmarl_cbf.envs.metadrive.worker import VEHICLE_LENGTH, VEHICLE_WIDTH
 
@@ -470,8 +471,9 @@ def test_a_vehicle_alongside_in_another_lane_of_the_road_is_flagged_beside():
 
     assert flags(0.3, [1, 1]) == ([True, True], [True, True])
     assert flags(0.3, [1, 2])[0] == [False, False]
-    # alongside on another road, the one it gives way to still keeps it in its barrier set
-    assert flags(0.3, [1, 2], gives_way=(1, -1))[1] == [True, True]
+    # alongside on another road, the one it gives way to leaves it out (it is off its path)
+    assert flags(0.3, [1, 2], gives_way=(1, -1))[1] == [True, False]
+    assert flags(0.3, [1, 1], gives_way=(1, -1))[1] == [True, True]  # on one road both keep it
     assert flags(VEHICLE_LENGTH + 0.5, [1, 1])[0] == [False, False]
     assert flags(0.3, [1, 1], turn=0.6)[0] == [False, False]
 

@@ -101,8 +101,7 @@ def object_features(frames, ego, ego_head, x, pos, vel, head, length, width, sel
         the nearest objects the clearance checks; object_ego ``[M]`` the ego each object is
         (``−1``: not an ego); road, priority ``[n]`` each ego's road id and right-of-way key
         (lower goes first); gives_way ``[n]`` the ego each ego gives way to at a conflict zone
-        (:mod:`.conflicts`; ``−1``: none; it counts between vehicles on different roads, not
-        alongside).
+        (:mod:`.conflicts`; ``−1``: none; it counts between vehicles on different roads).
     Writes ``feats [n, K, 6]`` (``(p_j, d_j, ṗ_j, ḋ_j, ℓ, w)``, zero where unmasked), ``mask
     [n, K]`` (nearest eligible first), ``beside [n, K]`` (a vehicle alongside in another lane of
     the ego's road: bodies overlapping along the lane, apart across it, headings within
@@ -131,13 +130,13 @@ def object_features(frames, ego, ego_head, x, pos, vel, head, length, width, sel
             can_stop = dist[j] >= ego_length + v_r * v_r / (2.0 * YIELD_BRAKE)
             # (one that gives way at a conflict zone brakes to its stop line: however near)
             yields = r >= 0 and (gives_way[r] == i or (first and can_stop))
-            apart = r >= 0 and road[r] != road[i] and abs(rel[j, 0]) >= rel[j, 4]  # not alongside
+            apart = r >= 0 and road[r] != road[i]
             if eligible and r != i and yields and off_path and apart:
                 # right of way between vehicles on different roads: the one it gives way to at a
                 # conflict zone, or, each ahead of the other (a crossing or merging conflict), the
                 # one with priority (ties: the lower index) leaves the barrier to the one that
                 # yields — while that one is not yet on its path and can still stop a car length
-                # short of it (else both keep it). Never on one road, nor alongside: a lane change
+                # short of it (else both keep it). Never on one road: a lane change
                 # would close on it
                 if not _behind(frames, ego, ego_head, x, r, ego[i, 0], ego[i, 1], ego_head[i], ego_length, ego_width):
                     eligible = False

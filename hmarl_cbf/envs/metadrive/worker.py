@@ -577,12 +577,11 @@ class SlotWorker:
         lane frame (a crossing or merging conflict: in a junction, at a merge), would each hold
         a barrier to the other and could wait for each other for ever. The one with priority
         leaves that barrier to the other while the other is not yet on its path (bodies apart
-        across the lane) and can still stop a car length short of it braking at 4 m/s², and
-        while the two are not alongside (bodies overlapping along the lane): on one road, or
-        alongside, a lane change would close on the one left out.
+        across the lane) and can still stop a car length short of it braking at 4 m/s²; never
+        on one road, where a lane change would close on the one left out.
         ``priority [n]``: lower goes first (the conflict zones' keys, :mod:`.conflicts`), ties by
         slot; ``gives_way [n]``: the row each ego gives way to at a conflict zone (``−1``: none),
-        which the one it gives way to leaves out however near (on another road, not alongside)."""
+        which the one it gives way to leaves out however near (on another road)."""
         cap, n, M = out[key].shape[1], len(idx), len(pos)
         if M == 0 or cap == 0:
             return
