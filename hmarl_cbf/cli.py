@@ -237,6 +237,9 @@ def _cmd_report(args) -> int:
 
     from .report.tables import write_report
 
+    if args.layout == "table1" and (args.rollouts or args.uniform or args.doc):
+        raise ValueError("--layout table1 takes run directories and rollout JSON files only (no --rollouts, "
+                         "--uniform or --doc: pass `hmarl rollout --json` files for the rules / uniform columns)")
     if args.rollouts:
         from pathlib import Path
 
@@ -300,14 +303,18 @@ def _cmd_demo(args) -> int:
     return 0
 
 
+def _add_color_by(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--color-by", choices=["agent", "skill"], default="agent",
+                   help="the picture's trails in each agent's own hue, or in the hue of the skill it ran at each step")
+
+
 def _add_output_args(p: argparse.ArgumentParser) -> None:
     """The outputs of an episode-running command (written by :func:`_write_media` and ``--json``)."""
     p.add_argument("--json", help="write the metrics (METRICS.md names) to this JSON file")
     p.add_argument("--trajectories", help="write the trajectories to this .npz file")
     p.add_argument("--gif", help="write episode 0 as an animated GIF")
     p.add_argument("--picture", help="write the trajectory picture of episode 0 (PNG)")
-    p.add_argument("--color-by", choices=["agent", "skill"], default="agent",
-                   help="the picture's trails: each agent's own hue, or the skill it ran at each step")
+    _add_color_by(p)
     p.add_argument("--failures", help="driving suite: write a map of where each vehicle failed, all episodes (PNG)")
 
 
@@ -351,8 +358,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episode", type=int, default=0)
     p.add_argument("--t", type=int, help="last step of the trail (default: the episode's end)")
     p.add_argument("--history", type=int, default=10, help="steps of trail")
-    p.add_argument("--color-by", choices=["agent", "skill"], default="agent",
-                   help="trails in each agent's own hue, or in the hue of the skill it ran at each step")
+    _add_color_by(p)
     p.set_defaults(fn=_cmd_render)
 
     p = sub.add_parser("metadrive-setup", help="prepare MetaDrive: its real assets, or else the physics-only mode")

@@ -92,6 +92,9 @@ def test_table1_refuses_a_lidar_run_and_a_json_that_is_no_rollout(tmp_path, caps
     assert main(["report", "--layout", "table1", lidar, "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "MetaDrive scenarios" in err[0] and "lidar-target" in err[0]
+    assert main(["report", "--layout", "table1", "--rollouts", lidar, "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--layout table1 takes" in err[0]
     bad = tmp_path / "x.json"
     bad.write_text(json.dumps({"success_rate": 1.0}))
     assert main(["report", "--layout", "table1", str(bad), "--out", str(tmp_path / "o")]) == 2

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .tables import _cell, _fmt, group_runs, load_run
+from .tables import _cell, _fmt, curve_band, group_runs, load_run
 
 #: The scenarios in the paper's order, with its agent counts.
 SCENARIOS = {"merging": 15, "intersection": 30, "roundabout": 30, "bottleneck": 25, "tollgate": 40}
@@ -50,9 +50,9 @@ def load_rollout(path: str | Path) -> dict:
     return {"env": cfg["env"], "policy": cfg["policy"], "metrics": data}
 
 
-def table1(run_dirs: list[str], rollout_paths: list[str] = ()) -> tuple[list[str], list[list[str]]]:
-    """``(header, rows)`` of the Table 1 layout (see the module docstring)."""
-    runs = [load_run(d) for d in run_dirs]
+def table1(runs: list[dict], rollout_paths: list[str] = ()) -> tuple[list[str], list[list[str]]]:
+    """``(header, rows)`` of the Table 1 layout (see the module docstring) for ``runs``
+    (:func:`~.tables.load_run`) and rollout JSON files."""
     rollouts = [load_rollout(p) for p in rollout_paths]
     for r in runs + rollouts:
         if not r["env"].startswith("metadrive-"):
@@ -105,7 +105,7 @@ def latex(header: list[str], rows: list[list[str]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def plot_success_curves(run_dirs: list[str], path: str | Path) -> None:
+def plot_success_curves(runs: list[dict], path: str | Path) -> None:
     """One panel per scenario: evaluation success against env steps, one line per variant
     (mean over its seeds, ± std band)."""
     import matplotlib
@@ -113,22 +113,18 @@ def plot_success_curves(run_dirs: list[str], path: str | Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    groups = group_runs([load_run(d) for d in run_dirs])
+    groups = group_runs(runs)
     fig, axes = plt.subplots(1, len(SCENARIOS), figsize=(3.2 * len(SCENARIOS), 3.0), sharey=True)
     for ax, scenario in zip(axes, SCENARIOS, strict=True):
         for (env, label), group in sorted(groups.items()):
             if env != f"metadrive-{scenario}":
                 continue
-            series = [np.array([(float(r["env_steps"]), float(r["eval/success_rate"])) for r in g["curve"]
-                                if r.get("eval/success_rate") not in (None, "")]) for g in group]
-            series = [s for s in series if len(s)]
-            if not series:
+            band = curve_band(group, "eval/success_rate")
+            if band is None:
                 continue
-            n = min(len(s) for s in series)
-            ys = np.stack([s[:n, 1] for s in series])
-            m, sd = ys.mean(0), ys.std(0)
-            ax.plot(series[0][:n, 0], m, label=f"{VARIANT_COLUMNS.get(label, label)} ({len(series)})")
-            ax.fill_between(series[0][:n, 0], m - sd, m + sd, alpha=0.25)
+            x, m, sd, seeds = band
+            ax.plot(x, m, label=f"{VARIANT_COLUMNS.get(label, label)} ({seeds})")
+            ax.fill_between(x, m - sd, m + sd, alpha=0.25)
         ax.set_title(scenario)
         ax.set_xlabel("env steps")
         ax.grid(alpha=0.3)
@@ -145,9 +141,10 @@ def write_table1(run_dirs: list[str], rollout_paths: list[str], out_dir: str | P
     """``table1.md``, ``table1.tex`` and ``table1_curves.png`` under ``out_dir``; returns the paths."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    header, rows = table1(run_dirs, rollout_paths)
+    runs = [load_run(d) for d in run_dirs]
+    header, rows = table1(runs, rollout_paths)
     paths = {"markdown": out / "table1.md", "latex": out / "table1.tex", "curves": out / "table1_curves.png"}
     paths["markdown"].write_text(markdown(header, rows))
     paths["latex"].write_text(latex(header, rows))
-    plot_success_curves(run_dirs, paths["curves"])
+    plot_success_curves(runs, paths["curves"])
     return {k: str(v) for k, v in paths.items()}

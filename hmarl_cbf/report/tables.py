@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..config import GroupingConfig
+
 LIDAR_COLUMNS = ["success_rate", "safety_rate", "safety_rate_exact", "reward", "min_barrier", "qp_infeasible_rate",
                  "steps_to_final_success"]
 #: Driving-suite runs: METRICS.md's driving metrics (the paper's Table 1 "Time" / "Energy" are
@@ -41,8 +43,6 @@ def run_variant(cfg: dict) -> str:
     (``grouping.enabled``; with its ``group_size`` where that is not the default), and any
     setting of :data:`VARIANT_KEYS` off its default, joined by ``" + "``; ``""`` for the
     algorithm as it comes."""
-    from ..config import GroupingConfig
-
     grouping, parts = cfg.get("grouping", {}), []
     if grouping.get("enabled"):
         size = grouping.get("group_size", GroupingConfig.group_size)
@@ -130,6 +130,21 @@ def latex_table(rows: list[dict], columns=LIDAR_COLUMNS) -> str:
     return "\n".join(lines)
 
 
+def curve_band(group: list[dict], key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, int] | None:
+    """``(x, mean, std, seeds)`` of column ``key`` of ``progress.csv`` over a group's runs (cut
+    to the shortest curve), against env steps; ``None`` where no run has it."""
+    series = []
+    for g in group:
+        pts = [(float(r["env_steps"]), float(r[key])) for r in g["curve"] if r.get(key) not in (None, "")]
+        if pts:
+            series.append(np.array(pts))
+    if not series:
+        return None
+    n = min(len(s) for s in series)
+    ys = np.stack([s[:n, 1] for s in series])
+    return series[0][:n, 0], ys.mean(0), ys.std(0), len(series)
+
+
 def plot_curves(runs: list[dict], path: str | Path, keys=("eval/success_rate", "eval/reward")) -> None:
     """Learning curves (mean ± std band over the seeds of each group) against env steps."""
     import matplotlib
@@ -140,18 +155,11 @@ def plot_curves(runs: list[dict], path: str | Path, keys=("eval/success_rate", "
     fig, axes = plt.subplots(1, len(keys), figsize=(5 * len(keys), 3.6))
     for ax, key in zip(np.atleast_1d(axes), keys, strict=True):
         for (env, algo), group in sorted(group_runs(runs).items()):
-            series = []
-            for g in group:
-                pts = [(float(r["env_steps"]), float(r[key])) for r in g["curve"] if r.get(key) not in (None, "")]
-                if pts:
-                    series.append(np.array(pts))
-            if not series:
+            band = curve_band(group, key)
+            if band is None:
                 continue
-            n = min(len(s) for s in series)
-            x = series[0][:n, 0]
-            ys = np.stack([s[:n, 1] for s in series])
-            m, sd = ys.mean(0), ys.std(0)
-            ax.plot(x, m, label=f"{env} {algo} ({len(series)} seeds)")
+            x, m, sd, seeds = band
+            ax.plot(x, m, label=f"{env} {algo} ({seeds} seeds)")
             ax.fill_between(x, m - sd, m + sd, alpha=0.25)
         ax.set_xlabel("env steps")
         ax.set_ylabel(key.split("/")[-1])
