@@ -134,6 +134,11 @@ class BatchedMultiAgentEnv(ABC):
     def global_state(self) -> torch.Tensor:
         """``[B, global_state_dim]`` state for centralised critics."""
 
+    def action_box(self) -> tuple[np.ndarray, np.ndarray]:
+        """``([action_dim], [action_dim])``: the widest controls any state allows (``low``,
+        ``high``; :meth:`control_bounds` is the state's own, within them)."""
+        raise NotImplementedError(f"{self.name} does not state its action box")
+
     @property
     def alive(self) -> torch.Tensor:
         """``[B, N]`` bool: which agent slots hold an agent (all, for fixed-size envs)."""

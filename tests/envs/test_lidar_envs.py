@@ -275,12 +275,13 @@ def test_observation_layout(name):
 def test_pettingzoo_api(name):
     from pettingzoo.test import parallel_api_test
 
-    from hmarl_cbf.envs.pettingzoo import LidarParallelEnv
+    from hmarl_cbf.envs.pettingzoo import make_parallel_env
 
-    parallel_api_test(LidarParallelEnv(name, n_agents=3, max_steps=40), num_cycles=60)
-    env = LidarParallelEnv(name, n_agents=3, safety_filter=True, max_steps=10)
+    parallel_api_test(make_parallel_env(name, n_agents=3, max_steps=40), num_cycles=60)
+    env = make_parallel_env(name, n_agents=3, safety_filter=True, max_steps=10)
     obs, _ = env.reset(seed=0)
     assert set(obs) == {"agent_0", "agent_1", "agent_2"} and env.state().shape == env.state_space.shape
+    assert all(o[-1] == 1.0 for o in obs.values())  # every slot alive (the last entry)
     _, rewards, _, trunc, infos = env.step({a: env.action_space(a).sample() for a in env.agents})
     assert len(set(rewards.values())) == 1 and infos["agent_0"]["cost"].shape == (2,)
     assert "qp_infeasible" in infos["agent_0"] and not any(trunc.values())

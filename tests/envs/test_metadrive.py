@@ -349,6 +349,54 @@ def test_a_neighbour_nearer_than_the_barrier_reach_holds_the_ego_where_it_is():
         env.close()
 
 
+@pytest.mark.parametrize("name", METADRIVE_ENVS)
+def test_pettingzoo_view_passes_the_parallel_api_test(name):
+    """Every MetaDrive scenario as a PettingZoo ``ParallelEnv`` (in this process, safety-
+    filtered): PettingZoo's own API test (slots stay agents: none revived)."""
+    from pettingzoo.test import parallel_api_test
+
+    from hmarl_cbf.envs.pettingzoo import make_parallel_env
+
+    env = make_parallel_env(name, safety_filter=True, n_agents=4, max_steps=20)
+    try:
+        parallel_api_test(env, num_cycles=25)
+    finally:
+        env.close()
+
+
+def test_pettingzoo_view_slots_carry_vehicles_their_rewards_and_how_they_ended():
+    """The merging scenario through the PettingZoo view, full throttle and full left steering
+    (vehicles leave the road soon): the last observation entry is the slot's alive flag (the
+    env's; an empty slot observes zeros), each agent's reward is its own vehicle's, a slot's
+    ``respawned`` is the env's, and every vehicle that finishes is reported once, in its
+    slot's ``infos``, with MetaDrive's result."""
+    from hmarl_cbf.envs.pettingzoo import make_parallel_env
+
+    env = make_parallel_env("metadrive-merging", n_agents=6, max_steps=60)
+    try:
+        obs, infos = env.reset(seed=3)
+        assert set(obs) == set(env.possible_agents) and all(i["respawned"] for i in infos.values())
+        high = env.action_space("agent_0").high
+        finished, reported = [], 0
+        while env.agents:
+            obs, rewards, _, trunc, infos = env.step({a: high for a in env.agents})
+            alive, new = env.env.alive[0].numpy(), env.env.respawned[0].numpy()
+            per_vehicle = env.env._t["reward"][0].numpy()
+            assert set(obs) == set(env.possible_agents)
+            for i, a in enumerate(env.possible_agents):
+                assert obs[a][-1] == float(alive[i]) and rewards[a] == pytest.approx(float(per_vehicle[i]))
+                assert infos[a]["respawned"] == bool(new[i]) and (alive[i] or not obs[a][:-1].any())
+                if infos[a]["finished"]:
+                    assert infos[a]["finished"]["slot"] == i
+                    reported += 1
+            finished += env.env.finished[0]
+        assert all(trunc.values()) and not env.agents
+        assert reported == len(finished) >= 6  # every vehicle of the first wave, at least
+        assert {r["result"] for r in finished} <= {"arrived", "crash", "out_of_road", "timeout"}
+    finally:
+        env.close()
+
+
 def test_a_finished_vehicle_frozen_in_place_reads_as_standing():
     """MetaDrive keeps a vehicle that has finished (crash, out of road, its own timeout) frozen
     where it stopped for a few steps (``set_static``), and its Bullet body keeps its last

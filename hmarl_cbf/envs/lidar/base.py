@@ -16,6 +16,7 @@ from abc import abstractmethod
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 
 from ...safety import SafetyInputs, SafetyLayer, nearest_neighbors
@@ -160,6 +161,11 @@ class LidarEnv(BatchedMultiAgentEnv):
     @abstractmethod
     def make_safety_layer(self, **kwargs) -> SafetyLayer:
         """The env's safety layer: its dynamics, barrier set and velocity CLF."""
+
+    def action_box(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every control within ``±control_limit``."""
+        lim = np.full(self.action_dim, self.cfg.control_limit)
+        return -lim, lim
 
     @abstractmethod
     def control_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:

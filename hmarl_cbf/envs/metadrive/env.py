@@ -398,6 +398,11 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         return torch.from_numpy(-np.stack([c[k] for k in CLEARANCES], -1)).to(self.device)
 
     # ------------------------------------------------------------------ safety
+    def action_box(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(tan δ, a)`` within the steering range at rest and ``[−max_brake, accel_gain]`` m/s²."""
+        am = self.action_map
+        return (np.array([-am.steer_limit(0.0), -am.max_brake]), np.array([am.steer_limit(0.0), am.accel_gain]))
+
     def control_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
         """``[B, N, 2]`` bounds of ``(tan δ, a)``: steering within the kinematic regime (see
         :meth:`~.action_map.ActionMap.steer_limit`), no throttle at the speed cap."""
