@@ -10,7 +10,14 @@ import pytest
 import torch
 
 from hmarl_cbf.envs import EnvArgumentError, make_env
-from hmarl_cbf.envs.metadrive.route import BOOTH_ROOM, CHANGE_ROOM, STOP_MARGIN, RouteProfiles
+from hmarl_cbf.envs.metadrive.route import (
+    BOOTH_ROOM,
+    CHANGE_ROOM,
+    FINISH_MARGIN,
+    FINISH_SHARE,
+    STOP_MARGIN,
+    RouteProfiles,
+)
 from hmarl_cbf.envs.metadrive.worker import (
     DONE_FLAGS,
     OUT_OF_ROAD_CAUSES,
@@ -107,6 +114,43 @@ def maps():
         out[scenario] = w.env.current_map.road_network
         w.close()
     return out
+
+
+def test_a_lane_change_most_of_the_way_out_of_a_lane_that_ends_at_a_junction_may_creep_to_its_end(maps):
+    """On the real intersection: a vehicle in an approach's inner lane whose route leaves from
+    the outer lane (its path ends at the junction) that is FINISH_SHARE of a lane width on its
+    way out, within the last metres, may drive on to FINISH_MARGIN before the lane's end (the
+    braking envelope to there); less far across it stops at STOP_MARGIN. Not so at the merging
+    scenario's acceleration lane, a dead end (the road narrows to nothing past it)."""
+    net = maps["intersection"]
+    routes = RouteProfiles(net, lateral_accel=2.5, brake=3.0)
+    cases = []
+    for start, ends in net.graph.items():
+        for end, lanes in ends.items():
+            if len(lanes) != 2:
+                continue
+            for after in net.graph.get(end, {}):
+                route = (start, end, after)
+                if math.isfinite(routes.profile(lanes[0], route)[3]) and routes.escape(lanes[0], route) != 0:
+                    cases.append((lanes[0], route))
+    assert cases, "no inner approach lane whose path ends at the junction"
+    lane, route = cases[0]
+    p = np.full(3, lane.length - STOP_MARGIN - 1.0)
+    _, _, lane_end, escape, change, slope = routes.limits([lane] * 3, [route] * 3, p)
+    assert change == pytest.approx(np.sqrt(2 * 3.0 * (lane_end - STOP_MARGIN)))
+    progress = np.array([FINISH_SHARE + 0.05, FINISH_SHARE - 0.05, FINISH_SHARE + 0.05])
+    lane_end[2] = STOP_MARGIN + 2.5  # farther from the end: not yet
+    v, rate = routes.finish_limits([lane] * 3, [route] * 3, lane_end, escape, progress, change, slope)
+    assert v[0] == pytest.approx(np.sqrt(2 * 3.0 * (lane_end[0] - FINISH_MARGIN)))
+    assert rate[0] == pytest.approx(-3.0 / v[0])
+    assert v[1:] == pytest.approx(change[1:]) and rate[1:] == pytest.approx(slope[1:])
+    merging = RouteProfiles(maps["merging"], lateral_accel=2.5, brake=3.0)
+    acc = maps["merging"].graph["1r0_0_"]["1r0_1_"][2]
+    ramp = ("1r0_0_", "1r0_1_", "1r0_2_", "2S0_0_")
+    assert acc.index in merging.dead_ends
+    _, _, end, side, change, slope = merging.limits([acc], [ramp], np.array([acc.length - STOP_MARGIN - 1.0]))
+    v, _ = merging.finish_limits([acc], [ramp], end, side, np.array([0.9]), change, slope)
+    assert v == pytest.approx(change)
 
 
 def test_the_merging_acceleration_lane_ends_and_a_vehicle_stops_before_its_end(maps):

@@ -30,6 +30,8 @@ import math
 import numpy as np
 from numba import njit
 
+from .conflicts import marked_line
+
 #: A lane of the next road continues ``L`` when it starts within this distance of ``L``'s end [m].
 CONTINUATION_GAP = 1.5
 #: Where a vehicle must have stopped before the end of an ending lane (its centre) [m].
@@ -40,6 +42,10 @@ STOP_MARGIN = 3.0
 CHANGE_ROOM = 20.0
 #: How far ahead the profile reaches past the current lane's start [m].
 LOOKAHEAD = 120.0
+#: A vehicle this share of a lane width on its way out of a lane whose path ends at a junction may
+#: creep on to FINISH_MARGIN [m] before the lane's end (its change limit), not STOP_MARGIN: most of
+#: the way across, a few metres more carry its centre over the line, into the lane that goes on.
+FINISH_SHARE, FINISH_MARGIN = 0.3, 0.5
 #: The tightest lane a vehicle can follow [m]: at full steering MetaDrive's vehicle turns its centre on a
 #: path of curvature ≤ 0.285 /m (measured at 0.4–2.5 m/s: radius 3.5 m), plus half a metre.
 MIN_TURN_RADIUS = 4.0
@@ -140,6 +146,8 @@ class RouteProfiles:
         self._paths: dict[tuple, list[tuple[object, float]]] = {}
         self._escape: dict[tuple, int] = {}
         self._booth_ends: dict[tuple, bool] = {}
+        self._junction_ends: dict[tuple, bool] = {}
+        self.dead_ends = dead_ends(network)
 
     def _continuation(self, lane, road: tuple[str, str]):
         lanes = [c for c in self.net.graph.get(road[0], {}).get(road[1], []) if c.index not in self.closed]
@@ -159,6 +167,17 @@ class RouteProfiles:
                 c.index in self.booth_lanes and float(np.linalg.norm(_start(c) - end)) <= CONTINUATION_GAP
                 for group in self.net.graph.get(lane.index[1], {}).values() for c in group)
         return self._booth_ends[lane.index]
+
+    def _ends_at_junction(self, lane) -> bool:
+        """Whether the lanes that begin where ``lane`` ends are all a junction's (no lines of
+        their own), cached per lane: not a dead end, nor a lane into a booth."""
+        if lane.index not in self._junction_ends:
+            end = _end(lane)
+            after = [c for group in self.net.graph.get(lane.index[1], {}).values() for c in group
+                     if float(np.linalg.norm(_start(c) - end)) <= CONTINUATION_GAP]
+            self._junction_ends[lane.index] = bool(after) and not any(
+                marked_line(t) for c in after for t in (getattr(c, "line_types", None) or ()))
+        return self._junction_ends[lane.index]
 
     def _next_lanes(self, lane, route: tuple[str, ...], at: int) -> tuple[list, int]:
         """The lanes that continue ``lane`` (whose end node is ``route[at]``; ``at = −1``: off the
@@ -278,6 +297,26 @@ class RouteProfiles:
         keep = (side != 0) & (early < v_lim)
         v_lim, slope = np.where(keep, early, v_lim), np.where(keep, rate, slope)
         return v_lim, slope, lane_end, side, v_change, slope_change
+
+
+    def finish_limits(self, lanes: list, routes: list[tuple[str, ...]], lane_end: np.ndarray, escape: np.ndarray,
+                      progress: np.ndarray, change: np.ndarray, slope: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(v_change, slope_change)`` ``[n]`` of :meth:`limits`, raised for each vehicle that is
+        ``progress [n]`` lane widths on its way out of an ending lane (towards ``escape``) and
+        within the last ``STOP_MARGIN + 2`` m of it (``lane_end [n]``), where the path ends at a
+        junction (every lane that begins there is a junction's: not at a dead end, past which
+        the road narrows to nothing, nor before a booth). From :data:`FINISH_SHARE` of the way on it may creep to
+        :data:`FINISH_MARGIN` before the end. At :data:`STOP_MARGIN` vehicles stood for good
+        centimetres short of the line (the intersection's inner lane before a U-turn or a right
+        turn), at the head of their queues: no control moves a car sideways without moving it on."""
+        near = (escape != 0) & (lane_end < STOP_MARGIN + 2.0) & (progress >= FINISH_SHARE)
+        for i in np.flatnonzero(near):
+            near[i] = self._ends_at_junction(self.path(lanes[i], routes[i])[-1][0])
+        if not near.any():
+            return change, slope
+        v, rate = braking_envelope(0.0, lane_end - FINISH_MARGIN, self.brake)
+        up = near & (v > change)
+        return np.where(up, v, change), np.where(up, rate, slope)
 
 
 @njit(cache=True)

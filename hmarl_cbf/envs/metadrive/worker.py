@@ -65,7 +65,7 @@ from . import frenet
 from .action_map import ActionMap
 from .conflicts import STOP_BRAKE, ConflictZones, marked_line
 from .observation import OBSERVATIONS, feature_observation, features_dim
-from .route import CHANGE_ROOM, CONTINUATION_GAP, RouteProfiles, braking_envelope, closed_lanes, dead_ends
+from .route import CHANGE_ROOM, CONTINUATION_GAP, RouteProfiles, braking_envelope, closed_lanes
 from .scenarios import SCENARIOS, scenario_class
 
 #: MetaDrive's per-vehicle termination flags, in the order of ``finished[...]["flags"]``.
@@ -212,7 +212,7 @@ class SlotWorker:
         self.booths = self._booths()
         net = self.env.current_map.road_network
         self.routes = RouteProfiles(net, *self.route_params, closed=closed_lanes(net, self.booths))
-        self.dead_ends = dead_ends(net)
+        self.dead_ends = self.routes.dead_ends
         if self.conflicts is None:  # the same map every episode (zones by lane index)
             self.conflicts = ConflictZones(net, self.routes.closed)
         self.conflicts.reset()
@@ -492,6 +492,9 @@ class SlotWorker:
         x = out["x"][idx]
         limit, slope, out["lane_end"][idx], out["lane_escape"][idx], change, change_slope = self.routes.limits(
             lanes_now, routes, x[:, 0])
+        progress = -out["lane_escape"][idx] * x[:, 1] / np.maximum(out["lane"][idx, 2], 1.0)  # d is left-positive
+        change, change_slope = self.routes.finish_limits(lanes_now, routes, out["lane_end"][idx],
+                                                         out["lane_escape"][idx], progress, change, change_slope)
         # right of way: the keys order the vehicle barriers' right of way too (lower goes first;
         # a vehicle that sees no zone: 10⁶ plus the distance to its lane's end)
         keys, gives_way = np.full(len(idx), np.inf), np.full(len(idx), -1, np.int64)
