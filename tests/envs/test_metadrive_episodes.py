@@ -194,7 +194,7 @@ def test_the_road_beside_an_ending_lane_narrows_to_nothing_at_its_end():
         w.reset(0)
         lanes = w.env.current_map.road_network.graph["1r0_0_"]["1r0_1_"]
         main, acc = lanes[1], lanes[2]
-        assert w.dead_ends == {acc.index}
+        assert w.routes.dead_ends == {acc.index}
         for p in np.arange(0.0, main.length, 2.5):
             lo, hi = w._edges(main, lanes, main.position(float(p), 0.0))[:2]
             left = acc.length - p  # both lanes start together

@@ -162,19 +162,20 @@ class RouteProfiles:
         if not self.booth_lanes:
             return False
         if lane.index not in self._booth_ends:
-            end = _end(lane)
-            self._booth_ends[lane.index] = any(
-                c.index in self.booth_lanes and float(np.linalg.norm(_start(c) - end)) <= CONTINUATION_GAP
-                for group in self.net.graph.get(lane.index[1], {}).values() for c in group)
+            self._booth_ends[lane.index] = any(c.index in self.booth_lanes for c in self._lanes_after(lane))
         return self._booth_ends[lane.index]
+
+    def _lanes_after(self, lane) -> list:
+        """The lanes that begin where ``lane`` ends (within :data:`CONTINUATION_GAP`)."""
+        end = _end(lane)
+        return [c for group in self.net.graph.get(lane.index[1], {}).values() for c in group
+                if float(np.linalg.norm(_start(c) - end)) <= CONTINUATION_GAP]
 
     def _ends_at_junction(self, lane) -> bool:
         """Whether the lanes that begin where ``lane`` ends are all a junction's (no lines of
         their own), cached per lane: not a dead end, nor a lane into a booth."""
         if lane.index not in self._junction_ends:
-            end = _end(lane)
-            after = [c for group in self.net.graph.get(lane.index[1], {}).values() for c in group
-                     if float(np.linalg.norm(_start(c) - end)) <= CONTINUATION_GAP]
+            after = self._lanes_after(lane)
             self._junction_ends[lane.index] = bool(after) and not any(
                 marked_line(t) for c in after for t in (getattr(c, "line_types", None) or ()))
         return self._junction_ends[lane.index]

@@ -194,7 +194,6 @@ class SlotWorker:
         self.speed = np.zeros(n_slots)  # of the last features (the state the next action acts on)
         self._lane_cache: dict[int, tuple[np.ndarray, Any]] = {}  # id(lane) -> (frame, edges or None)
         self._road_codes: dict[tuple[str, str], int] = {}
-        self.dead_ends: frozenset = frozenset()  # lanes that end inside the map (route.dead_ends)
 
     # ------------------------------------------------------------------ episode control
     def reset(self, seed: int) -> dict[str, Any]:
@@ -212,7 +211,6 @@ class SlotWorker:
         self.booths = self._booths()
         net = self.env.current_map.road_network
         self.routes = RouteProfiles(net, *self.route_params, closed=closed_lanes(net, self.booths))
-        self.dead_ends = self.routes.dead_ends
         if self.conflicts is None:  # the same map every episode (zones by lane index)
             self.conflicts = ConflictZones(net, self.routes.closed)
         self.conflicts.reset()
@@ -664,7 +662,7 @@ class SlotWorker:
             long_o, _ = other.local_coordinates(position)
             if long_o < -CONTINUATION_GAP:
                 return -np.inf
-            return other.length - long_o if other.index in self.dead_ends or not continues(side) else np.inf
+            return other.length - long_o if other.index in self.routes.dead_ends or not continues(side) else np.inf
 
         def edge(side):  # (corridor edge, marked, the road's edge)
             k = next((i for i, other in enumerate(lanes) if other is lane), 0)
