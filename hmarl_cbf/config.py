@@ -17,6 +17,9 @@ import yaml
 
 from .names import did_you_mean
 
+#: values of ``TrainConfig.low_level_gradient``
+LOW_LEVEL_GRADIENTS = ("score", "through_qp")
+
 
 class ConfigError(ValueError):
     """A config file or override names an unknown key or has a bad value."""
@@ -196,6 +199,13 @@ class TrainConfig:
         keep_checkpoints: how many recent checkpoints to keep (plus ``best.pt``).
         device: torch device.
         threads: torch CPU threads (0: torch's default).
+        low_level_gradient: how the low level learns. ``score``: PPO's action is the sampled
+            QP parameters and the QP is part of the env (no gradient through it). ``through_qp``
+            (on-policy ``hmarl-cbf``): a Gaussian over controls centred on the QP's solution
+            ``u*(φ(o))``, ``network.init_log_std`` its initial log-std in units of the control
+            box's half-width; its gradient goes through the QP's KKT backward, and each
+            exploring sample is certified by the CBFs before the env executes it
+            (:mod:`hmarl_cbf.algos.through_qp`).
     """
 
     env: str = "lidar-target"
@@ -211,6 +221,7 @@ class TrainConfig:
     keep_checkpoints: int = 3
     device: str = "cpu"
     threads: int = 0
+    low_level_gradient: str = "score"
     ppo: PPOConfig = field(default_factory=PPOConfig)
     offpolicy: OffPolicyConfig = field(default_factory=OffPolicyConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
@@ -234,6 +245,13 @@ class TrainConfig:
             (0.0 <= self.offpolicy.eps_end <= self.offpolicy.eps_start <= 1.0,
              "need 0 <= offpolicy.eps_end <= offpolicy.eps_start <= 1"),
         ]
+        if self.low_level_gradient not in LOW_LEVEL_GRADIENTS:
+            raise ConfigError(f"config: unknown low_level_gradient {self.low_level_gradient!r}"
+                              f"{did_you_mean(self.low_level_gradient, LOW_LEVEL_GRADIENTS)} "
+                              f"(choose one of: {', '.join(LOW_LEVEL_GRADIENTS)})")
+        if self.low_level_gradient == "through_qp" and self.algo != "hmarl-cbf":
+            raise ConfigError(f"config: low_level_gradient=through_qp is implemented for algo hmarl-cbf only, "
+                              f"not {self.algo}; use low_level_gradient=score")
         for ok, msg in checks:
             if not ok:
                 raise ConfigError(f"config: {msg}")

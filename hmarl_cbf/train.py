@@ -39,6 +39,7 @@ def build(cfg: TrainConfig):
     target_dim = skills.skills[0].target(env).shape[-1]  # the skills' target vector (low-level input)
     agent = algo(env.obs_dim, env.global_state_dim, len(skills), skills.t_max, layer.spec, target_dim, cfg,
                  n_agents=env.n_agents)
+    agent.bind_safety_layer(layer)
     return env, skills, layer, agent.to(cfg.device)
 
 

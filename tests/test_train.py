@@ -66,11 +66,11 @@ def _params(run_dir):
     return torch.load(ck, weights_only=False)["agent"]
 
 
-@pytest.mark.parametrize("algo", sorted(ALGORITHMS))
-def test_resume_gives_the_same_next_update(algo, tmp_path):
-    cfg = tiny(algo=algo, total_env_steps=32)  # 2 iterations
+@pytest.mark.parametrize("algo,gradient", [(a, "score") for a in sorted(ALGORITHMS)] + [("hmarl-cbf", "through_qp")])
+def test_resume_gives_the_same_next_update(algo, gradient, tmp_path):
+    cfg = tiny(algo=algo, total_env_steps=32, low_level_gradient=gradient)  # 2 iterations
     train(cfg, tmp_path / "full", progress=False)
-    half = tiny(algo=algo, total_env_steps=16)
+    half = tiny(algo=algo, total_env_steps=16, low_level_gradient=gradient)
     train(half, tmp_path / "split", progress=False)
     # extend the stopped run's budget and resume it from its last checkpoint
     text = (tmp_path / "split" / "config.yaml").read_text().replace("total_env_steps: 16", "total_env_steps: 32")

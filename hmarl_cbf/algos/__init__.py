@@ -1,4 +1,4 @@
-"""Algorithms by name (objectives and update rules; networks in ``policies``, collection in ``rollout``).
+"""Algorithms by name (objectives and update rules; networks in ``networks``, collection in ``rollout``).
 
 Capability flags: ``on_policy``, ``hierarchical``, ``safety_layer``.
 """

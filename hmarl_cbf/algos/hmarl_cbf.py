@@ -5,9 +5,11 @@ centralised critic ``V_H(s, o_i)``, trained with PPO on the semi-Markov decision
 (:func:`~hmarl_cbf.algos.smdp.smdp_gae`). The low level is a shared Gaussian over the
 unconstrained QP parameters ``Γ_ν(o, z)`` with a critic ``V_L``, trained with PPO on the
 revised reward ``λ A_H / N + (1 − λ) r_L`` (eq. ``revised_low_reward``); the safety layer
-maps its samples to certified controls. PPO treats the sampled QP parameters as the action,
-so the likelihood ratio needs no gradient through the QP. Both levels are updated
-alternately from the same collected data.
+maps its samples to certified controls. How the low level learns is the config's
+``low_level_gradient``: ``score`` (PPO's action is the sampled QP parameters, the QP is part of
+the env, no gradient through it) or ``through_qp`` (a Gaussian over controls centred on the
+QP's solution, learned through the QP's KKT backward: :mod:`.through_qp`). Both levels are
+updated alternately from the same collected data.
 """
 
 from __future__ import annotations
@@ -17,6 +19,8 @@ from torch import nn
 
 from ..config import TrainConfig
 from ..networks import QPParameterActor, SkillActor, ValueNet, gaussian_sample
+from ..safety import SafetyInputs
+from . import through_qp
 from .base import HierarchicalAgent
 from .ppo import clipped_policy_loss, normalize, value_loss
 from .smdp import gae, high_level_targets
@@ -49,8 +53,13 @@ class HMARLCBF(HierarchicalAgent):
         raw_default = spec.unsquash(spec.default(torch.float32))
         self.qp_actor = QPParameterActor(self.low_obs_dim, spec.dim, h, raw_default, cfg.network.init_log_std)
         self.low_critic = ValueNet(self.low_obs_dim, h)
+        self.low_level_gradient = cfg.low_level_gradient
         high = list(self.skill_actor.parameters()) + list(self.high_critic.parameters())
         low = list(self.qp_actor.parameters()) + list(self.low_critic.parameters())
+        if self.low_level_gradient == "through_qp":  # the control Gaussian's std (the QP parameters' is unused)
+            nu = spec.slices()["H"].stop - spec.slices()["H"].start
+            self.control_log_std = nn.Parameter(torch.full((nu,), float(cfg.network.init_log_std)))
+            low.append(self.control_log_std)
         self.opt_high = torch.optim.Adam(high, lr=cfg.ppo.lr_high, eps=1e-5)
         self.opt_low = torch.optim.Adam(low, lr=cfg.ppo.lr_low, eps=1e-5)
 
@@ -80,6 +89,27 @@ class HMARLCBF(HierarchicalAgent):
         else:
             raw = gaussian_sample(dist, generator)
         return self.spec.squash(raw), raw, dist.log_prob(raw).sum(-1)
+
+    def qp_parameters_mean(self, low_obs: torch.Tensor) -> torch.Tensor:
+        """``φ [..., dim]`` at the Gaussian's mean (differentiable)."""
+        return self.spec.squash(self.qp_actor.net(low_obs))
+
+    def act_low(self, low_obs, inputs, layer, generator=None):
+        """One exploring low-level step: ``(u, SafetyInfo, action, log π)``; ``through_qp``: the
+        action is a control sample around the QP's solution, ``u`` its certification."""
+        if self.low_level_gradient != "through_qp":
+            return super().act_low(low_obs, inputs, layer, generator)
+        return through_qp.explore(layer, inputs, self.qp_parameters_mean(low_obs), self.control_log_std, generator)
+
+    def _low_dist_terms(self, mb: dict):
+        """``(log π(action), mean entropy)`` of a low-level minibatch under the current networks."""
+        if self.low_level_gradient != "through_qp":
+            dist = self.qp_actor.dist(mb["obs"])
+            return dist.log_prob(mb["action"]).sum(-1), dist.entropy().sum(-1).mean()
+        inputs, layer = mb["inputs"], self.safety_layer
+        phi = self.qp_parameters_mean(mb["obs"]).unsqueeze(1)  # [M, 1, dim]: one QP per agent-step
+        logp = through_qp.log_prob(layer, inputs, phi, mb["action"].unsqueeze(1), self.control_log_std)
+        return logp.squeeze(1).to(mb["obs"]), through_qp.entropy(layer, inputs, self.control_log_std).mean()
 
     def set_progress(self, env_steps: int) -> None:
         """Learning rates for ``ppo.anneal_lr`` (linear decay over ``total_env_steps``)."""
@@ -120,6 +150,8 @@ class HMARLCBF(HierarchicalAgent):
             "ll_obs": S["low_obs"][live], "ll_action": S["raw"][live],
             "ll_logp": S["logp_phi"][live], "ll_adv": adv_l[live], "ll_ret": ret_l[live],
         }
+        if self.stores_qp_inputs:  # [M, 1, ...]: one QP per live agent-step
+            batch["ll_inputs"] = S["qp_inputs"].map(lambda t: t[live].unsqueeze(1))
         return batch, stats, {"hl_adv": h["adv_h"], "seg_adv": h["seg_adv"], "r_rev": h["r_rev"]}
 
     # ------------------------------------------------------------------ update
@@ -138,15 +170,15 @@ class HMARLCBF(HierarchicalAgent):
             for _ in range(c.epochs):
                 perm = torch.randperm(n, generator=generator)
                 for idx in perm.chunk(c.minibatches):
-                    mb = {k: v[idx] for k, v in data.items()}
+                    mb = {k: v.map(lambda t: t[idx]) if isinstance(v, SafetyInputs) else v[idx]  # noqa: B023
+                          for k, v in data.items()}
                     if level == "high":
                         dist = self.skill_actor.dist(mb["obs"], mb["available"])
                         logp, entropy = dist.log_prob(mb["action"]), dist.entropy().mean()
                         v = self.high_critic(mb["critic_in"])
                         ent_w = c.entropy_high
                     else:
-                        dist = self.qp_actor.dist(mb["obs"])
-                        logp, entropy = dist.log_prob(mb["action"]).sum(-1), dist.entropy().sum(-1).mean()
+                        logp, entropy = self._low_dist_terms(mb)
                         v = self.low_critic(mb["obs"])
                         ent_w = c.entropy_low
                     pi_loss, clipped = clipped_policy_loss(logp, mb["logp"], mb["adv"], c.clip)
@@ -162,5 +194,6 @@ class HMARLCBF(HierarchicalAgent):
                         acc[k] = acc.get(k, 0.0) + float(val.detach())
                     count += 1
             stats.update({f"losses/{level}_{k}": v / max(count, 1) for k, v in acc.items()})
-        stats["losses/low_log_std"] = float(self.qp_actor.log_std.detach().mean())
+        log_std = self.control_log_std if self.low_level_gradient == "through_qp" else self.qp_actor.log_std
+        stats["losses/low_log_std"] = float(log_std.detach().mean())
         return stats

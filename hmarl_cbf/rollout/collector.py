@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import torch
 
+from ..safety import SafetyInputs
+
 
 def spatial_groups(positions: torch.Tensor, area_size: float, group_size: int) -> torch.Tensor:
     """``[B, N, N]`` bool membership (``[b, i, k]``: agents ``i`` and ``k`` share a group):
@@ -58,11 +60,14 @@ def rollout_steps(env, skills, layer, agent, cfg, generator: torch.Generator):
     ``[T, B, N, ...]`` tensors: ``obs, state``
     (``[T, B, Ds]``), ``avail, z`` (the skill each agent runs at ``t``), ``elapsed`` (its steps
     so far, 0 when it starts at ``t``), ``logp_z, decide,
-    low_obs, raw, logp_phi, alive, r_h`` (extrinsic reward: the env's plus the CBF penalty minus
+    low_obs, raw`` (the low level's action, :meth:`~hmarl_cbf.algos.base.HierarchicalAgent.act_low`:
+    unconstrained QP parameters, or with ``through_qp`` the control sample), ``logp_phi`` (its
+    log-probability), ``alive, r_h`` (extrinsic reward: the env's plus the CBF penalty minus
     the switch cost; with grouping the agent's group reward), ``r_l`` (intrinsic reward minus
     the infeasible-QP penalty),
     ``terminal`` (the agent's episode ended with step ``t``); ``members [B, N, N]`` (the groups,
-    all-true without grouping); and the state after the last step: ``final_obs, final_state,
+    all-true without grouping); ``qp_inputs`` (a ``[T, B, N, ...]`` :class:`~hmarl_cbf.safety.SafetyInputs`,
+    for agents that store them); and the state after the last step: ``final_obs, final_state,
     final_low_obs, final_z, final_elapsed, final_decide, final_alive, final_avail``.
     """
     rc = cfg.reward
@@ -70,6 +75,7 @@ def rollout_steps(env, skills, layer, agent, cfg, generator: torch.Generator):
     keys = ("obs", "state", "avail", "z", "elapsed", "logp_z", "decide", "low_obs", "raw", "logp_phi", "alive", "r_h",
             "r_l", "terminal")
     buf: dict[str, list[torch.Tensor]] = {k: [] for k in keys}
+    qp_inputs: list[SafetyInputs] = []
     recorder = env.make_recorder()
     layer.reset_warm_start()
     obs = env.observation()
@@ -86,15 +92,17 @@ def rollout_steps(env, skills, layer, agent, cfg, generator: torch.Generator):
             z, logp_z = agent.select_skills(obs, avail, generator=generator)
             skills.start(env, z, decide)
             low = agent.low_obs(obs, skills)
-            phi, raw, logp_phi = agent.sample_qp_parameters(low, generator=generator)
+            target = skills.target.clone()
+            pre = env.intrinsic_pre()
+            inputs = env.safety_inputs(skills.clf_targets())
+            u, info, raw, logp_phi = agent.act_low(low, inputs, layer, generator)
+            if agent.stores_qp_inputs:
+                qp_inputs.append(inputs.map(torch.clone))  # the env may reuse its arrays
             alive = env.alive.clone()
             for k, v in (("obs", obs), ("state", env.global_state()), ("avail", avail), ("z", skills.skill.clone()),
                          ("elapsed", skills.elapsed.clone()), ("logp_z", logp_z), ("decide", decide),
                          ("low_obs", low), ("raw", raw), ("logp_phi", logp_phi), ("alive", alive)):
                 buf[k].append(v)
-            target = skills.target.clone()
-            pre = env.intrinsic_pre()
-            u, info = layer(env.safety_inputs(skills.clf_targets()), phi)
             r_agents = env.agent_rewards(u) if grouping else None  # None: the env reports them with the step
             res = env.step(u)
             obs = res.obs
@@ -114,6 +122,8 @@ def rollout_steps(env, skills, layer, agent, cfg, generator: torch.Generator):
             if bool(over.all()):  # episodes of different lengths (MetaDrive's): until the last ends
                 break
         steps = {k: torch.stack(v) for k, v in buf.items()}  # [T, B, N, ...]
+        if qp_inputs:
+            steps["qp_inputs"] = SafetyInputs.stack(qp_inputs)
         steps.update(members=members, final_obs=obs, final_state=env.global_state(),
                      final_low_obs=agent.low_obs(obs, skills), final_z=skills.skill.clone(),
                      final_elapsed=skills.elapsed.clone(), final_decide=decide,

@@ -75,6 +75,30 @@ class SafetyInputs:
     u_ub: torch.Tensor | None = None
     u_ref: torch.Tensor | None = None
 
+    def map(self, fn) -> SafetyInputs:
+        """The same inputs with ``fn`` applied to every per-agent tensor (bounds shared by all
+        agents, ``[nu]``, are kept as they are): e.g. ``lambda t: t[live]`` to pick agent-steps."""
+        def f(t):
+            return t if t is None or t.dim() == 1 else fn(t)
+        return SafetyInputs(x=f(self.x), others={k: f(v) for k, v in self.others.items()},
+                            masks={k: f(v) for k, v in self.masks.items()},
+                            context={k: f(v) for k, v in self.context.items()},
+                            targets={k: f(v) for k, v in self.targets.items()},
+                            u_lb=f(self.u_lb), u_ub=f(self.u_ub), u_ref=f(self.u_ref))
+
+    @staticmethod
+    def stack(steps: list[SafetyInputs]) -> SafetyInputs:
+        """The inputs of consecutive steps (``[B, N, ...]`` each) as one ``[T, B, N, ...]``."""
+        def st(get):
+            t = get(steps[0])
+            return t if t is None or t.dim() == 1 else torch.stack([get(s) for s in steps])
+        f = steps[0]
+        return SafetyInputs(x=st(lambda s: s.x), others={k: st(lambda s, k=k: s.others[k]) for k in f.others},
+                            masks={k: st(lambda s, k=k: s.masks[k]) for k in f.masks},
+                            context={k: st(lambda s, k=k: s.context[k]) for k in f.context},
+                            targets={k: st(lambda s, k=k: s.targets[k]) for k in f.targets},
+                            u_lb=st(lambda s: s.u_lb), u_ub=st(lambda s: s.u_ub), u_ref=st(lambda s: s.u_ref))
+
 
 @dataclass
 class SafetyInfo:
@@ -219,6 +243,14 @@ class SafetyLayer(torch.nn.Module):
         if phi is None:
             phi = self.spec.default(inputs.x.dtype).to(inputs.x.device)
         return self._filter(inputs, phi, [], u_nominal)
+
+    def control_box(self, inputs: SafetyInputs) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(u_lb, u_ub)``, each ``[B, N, nu]``: the controls' bounds (given, else the model's)."""
+        x = inputs.x
+        shape = (*x.shape[:2], self.dynamics.control_dim)
+        defaults = self.dynamics.control_bounds()
+        return tuple((given if given is not None else d).to(x).expand(shape)
+                     for given, d in ((inputs.u_lb, defaults[0]), (inputs.u_ub, defaults[1])))
 
     def _backend(self, inputs: SafetyInputs, clfs: list[CLF], *tensors):
         """The compiled backend when the call is a rollout's (the compiled solver, no gradient)

@@ -1,0 +1,99 @@
+"""``low_level_gradient = through_qp``: the control Gaussian around the QP's solution, its
+gradient through the QP's KKT backward, certified exploration, and the config's errors."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from hmarl_cbf.algos import through_qp
+from hmarl_cbf.config import ConfigError, load_config
+from hmarl_cbf.rollout.collector import collect
+from hmarl_cbf.train import build, train
+
+
+def _cfg(env="lidar-target", **over):
+    pairs = [f"env={env}", "num_envs=2", "env_args.max_steps=12", "env_args.n_agents=3", "total_env_steps=24",
+             "eval_every=1", "eval_episodes=2", "checkpoint_every=1", "ppo.epochs=1", "ppo.minibatches=2",
+             "low_level_gradient=through_qp"]
+    return load_config(overrides=pairs + [f"{k}={v}" for k, v in over.items()])
+
+
+def _double(inputs):
+    return inputs.map(lambda t: t.double() if t.is_floating_point() else t)
+
+
+@pytest.mark.parametrize("env", ["lidar-target", "lidar-bicycle-target"])
+def test_log_prob_gradient_through_the_qp_matches_finite_differences(env):
+    """d log N(a; u*(φ(o)), σ²) / dθ for the network's last layer, by autograd through the QP's
+    KKT backward against central differences of the whole composition (float64)."""
+    cfg = _cfg(env)
+    e, skills, layer, agent = build(cfg)
+    batch, _ = collect(e, skills, layer, agent, cfg, torch.Generator().manual_seed(1))
+    agent.double()
+    pick = torch.arange(0, batch["ll_obs"].shape[0], 7)[:12]
+    obs, a = batch["ll_obs"][pick].double(), batch["ll_action"][pick].double()
+    inputs = _double(batch["ll_inputs"].map(lambda t: t[pick]))
+    weight = agent.qp_actor.net[-1].weight
+    with torch.no_grad():  # move the parameters off their (symmetric) start so every entry of φ matters
+        weight.add_(0.3 * torch.randn(weight.shape, generator=torch.Generator().manual_seed(2), dtype=weight.dtype))
+
+    def f():
+        phi = agent.qp_parameters_mean(obs).unsqueeze(1)
+        return through_qp.log_prob(layer, inputs, phi, a.unsqueeze(1), agent.control_log_std).sum()
+
+    value = f()
+    (grad,) = torch.autograd.grad(value, weight)
+    assert grad.abs().max() > 1e-3  # the QP passes a gradient to the network
+    direction = torch.randn(weight.shape, generator=torch.Generator().manual_seed(3), dtype=weight.dtype)
+    eps = 1e-6
+    with torch.no_grad():
+        weight.add_(eps * direction)
+        up = f()
+        weight.sub_(2 * eps * direction)
+        down = f()
+        weight.add_(eps * direction)
+    fd, analytic = (up - down) / (2 * eps), (grad * direction).sum()
+    assert torch.isclose(analytic, fd, rtol=1e-4, atol=1e-6), (float(analytic), float(fd))
+
+
+def test_exploration_is_certified_and_centred_on_the_qp_solution():
+    """With a huge control noise, every executed control still satisfies every CBF row where the
+    certification QP is feasible; the log-probability is the Gaussian's around ``u*``."""
+    cfg = _cfg()
+    e, skills, layer, agent = build(cfg)
+    e.reset()
+    obs = e.observation()
+    z, _ = agent.select_skills(obs, skills.availability(e))
+    skills.start(e, z, torch.ones_like(z, dtype=torch.bool))
+    inputs = e.safety_inputs(skills.clf_targets())
+    phi = agent.qp_parameters_mean(agent.low_obs(obs, skills)).detach()
+    log_std = torch.full((2,), 2.0)
+    u, info, a, logp = through_qp.explore(layer, inputs, phi, log_std, torch.Generator().manual_seed(0))
+    u_star, _ = layer(inputs, phi)
+    std = through_qp.control_std(layer, inputs, log_std)
+    assert (a - u_star).abs().max() > 1.0  # the noise is large
+    expected = torch.distributions.Normal(u_star, std).log_prob(a).sum(-1)
+    assert torch.allclose(logp, expected.to(logp), atol=1e-5)
+    G, h, _ = layer.constraint_rows(inputs, layer.spec.split(phi))
+    ok = ~info.infeasible & ~info.fallback
+    slack = (G @ u.unsqueeze(-1)).squeeze(-1) - h
+    assert ok.any() and (slack[ok] <= 1e-5).all()
+    lb, ub = layer.control_box(inputs)
+    assert ((u >= lb - 1e-6) & (u <= ub + 1e-6)).all()
+
+
+def test_through_qp_trains_and_its_run_evaluates(tmp_path):
+    metrics = train(_cfg(), tmp_path / "run", progress=False)
+    assert 0.0 <= metrics["safety_rate_exact"] <= 1.0
+    header = (tmp_path / "run" / "progress.csv").read_text().splitlines()[0]
+    assert "losses/low_policy_loss" in header
+    state = torch.load(sorted((tmp_path / "run" / "checkpoints").glob("iter_*.pt"))[-1], weights_only=True)
+    assert "control_log_std" in state["agent"]
+
+
+def test_low_level_gradient_errors_name_the_fix():
+    with pytest.raises(ConfigError, match="did you mean 'through_qp'"):
+        load_config(overrides=["low_level_gradient=through-qp"])
+    with pytest.raises(ConfigError, match="hmarl-cbf only.*low_level_gradient=score"):
+        load_config(overrides=["low_level_gradient=through_qp", "algo=hmarl-cbf-offpolicy"])
