@@ -199,13 +199,14 @@ class TrainConfig:
         keep_checkpoints: how many recent checkpoints to keep (plus ``best.pt``).
         device: torch device.
         threads: torch CPU threads (0: torch's default).
-        low_level_gradient: how the low level learns. ``score``: PPO's action is the sampled
-            QP parameters and the QP is part of the env (no gradient through it). ``through_qp``
-            (on-policy ``hmarl-cbf``): a Gaussian over controls centred on the QP's solution
-            ``u*(φ(o))``, ``network.init_log_std`` its initial log-std in units of the control
-            box's half-width; its gradient goes through the QP's KKT backward, and each
-            exploring sample is certified by the CBFs before the env executes it
-            (:mod:`hmarl_cbf.algos.through_qp`).
+        low_level_gradient: how the low level learns. ``score``: the policy's action is the
+            sampled QP parameters and the QP is part of the env (no gradient through it).
+            ``through_qp`` (:mod:`hmarl_cbf.algos.through_qp`): gradients go through the QP's KKT
+            backward. On-policy, a Gaussian over controls centred on the QP's solution
+            ``u*(φ(o))`` (``network.init_log_std`` its initial log-std in units of the control
+            box's half-width), each exploring sample certified by the CBFs before the env
+            executes it; off-policy, SAC's critics take the certified control ``u*`` and the
+            actor's loss differentiates ``Q(o, u*(φ(o)))`` through the QP.
     """
 
     env: str = "lidar-target"
@@ -249,9 +250,6 @@ class TrainConfig:
             raise ConfigError(f"config: unknown low_level_gradient {self.low_level_gradient!r}"
                               f"{did_you_mean(self.low_level_gradient, LOW_LEVEL_GRADIENTS)} "
                               f"(choose one of: {', '.join(LOW_LEVEL_GRADIENTS)})")
-        if self.low_level_gradient == "through_qp" and self.algo != "hmarl-cbf":
-            raise ConfigError(f"config: low_level_gradient=through_qp is implemented for algo hmarl-cbf only, "
-                              f"not {self.algo}; use low_level_gradient=score")
         for ok, msg in checks:
             if not ok:
                 raise ConfigError(f"config: {msg}")

@@ -66,7 +66,7 @@ def _params(run_dir):
     return torch.load(ck, weights_only=False)["agent"]
 
 
-@pytest.mark.parametrize("algo,gradient", [(a, "score") for a in sorted(ALGORITHMS)] + [("hmarl-cbf", "through_qp")])
+@pytest.mark.parametrize("algo,gradient", [(a, g) for a in sorted(ALGORITHMS) for g in ("score", "through_qp")])
 def test_resume_gives_the_same_next_update(algo, gradient, tmp_path):
     cfg = tiny(algo=algo, total_env_steps=32, low_level_gradient=gradient)  # 2 iterations
     train(cfg, tmp_path / "full", progress=False)

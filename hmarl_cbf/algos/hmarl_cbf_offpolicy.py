@@ -14,6 +14,11 @@ reward ``λ A_H / N + (1 − λ) r_L`` — ``A_H`` is the SMDP advantage of the 
 ``V(s) = max Q_tot(s, ·)`` (the same estimator as the on-policy variant, with the mixer's
 values in place of the critic's), computed when the episode is collected and stored.
 
+With ``low_level_gradient = through_qp`` the critics take the certified control ``u*(φ)`` (in
+unit scale) instead of the parameters, and the actor's loss differentiates
+``Q(o, u*(φ(o)))`` through the QP (:mod:`.through_qp`); the low-level transitions then also
+hold the QP's inputs at ``s`` and ``s'`` (``qp:*``, ``next_qp:*``).
+
 Both levels learn from replay buffers (:class:`~hmarl_cbf.algos.replay.ReplayBuffer`) that are
 checkpointed with the run, so a resumed run continues with its data.
 """
@@ -27,6 +32,8 @@ from torch import nn
 
 from ..config import TrainConfig
 from ..networks import MonotonicMixer, SkillQNet, SquashedGaussianQPActor, TwinQ, gaussian_sample
+from ..safety import SafetyInputs
+from . import through_qp
 from .base import HierarchicalAgent
 from .qmix import conditional_greedy, row_inputs, skill_epochs, smdp_q_targets
 from .replay import ReplayBuffer
@@ -57,7 +64,9 @@ class HMARLCBFOffPolicy(HierarchicalAgent):
         self.q_net_target, self.mixer_target = copy.deepcopy(self.q_net), copy.deepcopy(self.mixer)
         raw_default = spec.unsquash(spec.default(torch.float32))
         self.qp_actor = SquashedGaussianQPActor(self.low_obs_dim, spec.dim, h, raw_default, cfg.network.init_log_std)
-        self.critic = TwinQ(self.low_obs_dim, spec.dim, h)
+        self.low_level_gradient = cfg.low_level_gradient
+        nu = spec.slices()["H"].stop - spec.slices()["H"].start
+        self.critic = TwinQ(self.low_obs_dim, nu if self.low_level_gradient == "through_qp" else spec.dim, h)
         self.critic_target = copy.deepcopy(self.critic)
         for target in (self.q_net_target, self.mixer_target, self.critic_target):
             target.requires_grad_(False)
@@ -177,9 +186,38 @@ class HMARLCBFOffPolicy(HierarchicalAgent):
         live = S["alive"]
         low = {"obs": S["low_obs"][live], "raw": S["raw"][live], "reward": h["r_rev"][live],
                "next_obs": shifted("low_obs", "final_low_obs")[live], "done": S["terminal"][live]}
+        if self.stores_qp_inputs:
+            low.update(self._qp_transitions(S, live))
         stats.update({"train/epochs": int(epoch.sum()), "charts/epsilon": self.epsilon})
         return {"high": high, "low": low}, stats, {"epoch": epoch, "hl_adv": h["adv_h"], "seg_adv": h["seg_adv"],
                                                    "r_rev": h["r_rev"], "v_tot": v}
+
+    def _qp_transitions(self, S: dict, live: torch.Tensor) -> dict[str, torch.Tensor]:
+        """``through_qp``: the QP's inputs of every live agent-step at ``s`` (``qp:*``) and ``s'``
+        (``next_qp:*``), and the executed control in unit scale (``control``: the QP's solution
+        for the sampled parameters, solved again as the rollout did)."""
+        now, final = S["qp_inputs"].fields(), S["final_qp_inputs"].fields()
+        out = {f"qp:{k}": v[live] for k, v in now.items()}
+        out.update({f"next_qp:{k}": torch.cat([v[1:], final[k].unsqueeze(0)], 0)[live] for k, v in now.items()})
+        inputs = self._mb_inputs(out, "qp:")
+        with torch.no_grad():
+            u, _ = self.safety_layer(inputs, self.spec.squash(S["raw"][live]).unsqueeze(1))
+        out["control"] = through_qp.unit_control(self.safety_layer, inputs, u).squeeze(1)
+        return out
+
+    @staticmethod
+    def _mb_inputs(mb: dict[str, torch.Tensor], prefix: str) -> SafetyInputs:
+        """``[M, 1, ...]`` safety inputs of a minibatch's agent-steps (one QP each)."""
+        return SafetyInputs.from_fields(mb, prefix).map(lambda t: t.unsqueeze(1))
+
+    def _critic_action(self, mb: dict, raw: torch.Tensor, prefix: str) -> torch.Tensor:
+        """The critics' action input for parameters ``raw [M, dim]``: ``sigmoid(raw)``, or with
+        ``through_qp`` the QP's solution for them in unit scale (differentiable through the QP)."""
+        if self.low_level_gradient != "through_qp":
+            return torch.sigmoid(raw)
+        inputs = self._mb_inputs(mb, prefix)
+        u, _ = self.safety_layer(inputs, self.spec.squash(raw).unsqueeze(1))
+        return through_qp.unit_control(self.safety_layer, inputs, u).squeeze(1).to(raw)
 
     # ------------------------------------------------------------------ update
     def _step(self, opt, loss, params):
@@ -208,9 +246,10 @@ class HMARLCBFOffPolicy(HierarchicalAgent):
         with torch.no_grad():
             nd = self.qp_actor.dist(mb["next_obs"])
             n_raw = gaussian_sample(nd, generator)
-            nq1, nq2 = self.critic_target(mb["next_obs"], torch.sigmoid(n_raw))
+            nq1, nq2 = self.critic_target(mb["next_obs"], self._critic_action(mb, n_raw, "next_qp:"))
             y = soft_target(mb["reward"], mb["done"], nq1, nq2, unit_log_prob(nd, n_raw), alpha, gamma)
-        q1, q2 = self.critic(mb["obs"], torch.sigmoid(mb["raw"]))
+        taken = mb["control"] if self.low_level_gradient == "through_qp" else torch.sigmoid(mb["raw"])
+        q1, q2 = self.critic(mb["obs"], taken)
         return 0.5 * ((q1 - y).pow(2).mean() + (q2 - y).pow(2).mean())
 
     def actor_losses(self, mb: dict[str, torch.Tensor], generator: torch.Generator):
@@ -218,7 +257,7 @@ class HMARLCBFOffPolicy(HierarchicalAgent):
         dist = self.qp_actor.dist(mb["obs"])
         raw = gaussian_sample(dist, generator)
         logp = unit_log_prob(dist, raw)
-        q1, q2 = self.critic(mb["obs"], torch.sigmoid(raw))
+        q1, q2 = self.critic(mb["obs"], self._critic_action(mb, raw, "qp:"))
         actor = actor_loss(q1, q2, logp, self.log_alpha.exp().detach())
         return actor, alpha_loss(self.log_alpha, logp, self.target_entropy), logp.detach()
 

@@ -18,6 +18,11 @@ KKT backward (:func:`~hmarl_cbf.qp.solve_qp`), then ``spec.squash``. Greedy eval
 ``u*(φ(o))`` itself. With ``score`` the Gaussian is over the QP parameters instead, and the QP
 is part of the env (no gradient through it).
 
+Off-policy (SAC), the policy stays a Gaussian over the QP parameters and every executed control
+is the QP's solution ``u*(φ)``; with ``through_qp`` the critics take that certified control
+(:func:`unit_control`) instead of the parameters, and the actor's loss differentiates
+``Q(o, u*(φ(o)))`` through the QP.
+
 Functions of ``[B, N, ·]`` batches; the update calls them with ``[M, 1, ·]`` agent-steps.
 """
 
@@ -59,6 +64,17 @@ def log_prob(layer, inputs, phi: torch.Tensor, a: torch.Tensor, log_std: torch.T
 def entropy(layer, inputs, log_std: torch.Tensor) -> torch.Tensor:
     """Entropy of the control Gaussian, ``[B, N]``."""
     return (control_std(layer, inputs, log_std).log() + LOG_SQRT_2PI_E).sum(-1)
+
+
+def unit_control(layer, inputs, u: torch.Tensor) -> torch.Tensor:
+    """``u [B, N, nu]`` mapped to ``[−1, 1]`` by each agent's control box (as it is where a
+    bound is infinite): the off-policy critics' control input."""
+    lb, ub = layer.control_box(inputs)
+    lb, ub = lb.to(u), ub.to(u)
+    finite = torch.isfinite(lb) & torch.isfinite(ub) & (ub > lb)
+    half = torch.where(finite, 0.5 * (ub - lb), torch.ones_like(u))
+    mid = torch.where(finite, 0.5 * (ub + lb), torch.zeros_like(u))
+    return (u - mid) / half
 
 
 def gaussian_log_prob(a: torch.Tensor, mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:

@@ -122,8 +122,9 @@ def rollout_steps(env, skills, layer, agent, cfg, generator: torch.Generator):
             if bool(over.all()):  # episodes of different lengths (MetaDrive's): until the last ends
                 break
         steps = {k: torch.stack(v) for k, v in buf.items()}  # [T, B, N, ...]
-        if qp_inputs:
+        if qp_inputs:  # and the state after the last step's (the off-policy critics' next action)
             steps["qp_inputs"] = SafetyInputs.stack(qp_inputs)
+            steps["final_qp_inputs"] = env.safety_inputs(skills.clf_targets()).map(torch.clone)
         steps.update(members=members, final_obs=obs, final_state=env.global_state(),
                      final_low_obs=agent.low_obs(obs, skills), final_z=skills.skill.clone(),
                      final_elapsed=skills.elapsed.clone(), final_decide=decide,

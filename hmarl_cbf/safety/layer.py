@@ -86,6 +86,31 @@ class SafetyInputs:
                             targets={k: f(v) for k, v in self.targets.items()},
                             u_lb=f(self.u_lb), u_ub=f(self.u_ub), u_ref=f(self.u_ref))
 
+    def fields(self, prefix: str = "") -> dict[str, torch.Tensor]:
+        """Every tensor by a flat name (``prefix + "x"``, ``"others/agent"``, ..., ``"u_lb"``), bounds
+        shared by all agents expanded to ``x``'s batch dims: a replay buffer's fields."""
+        batch = self.x.shape[:-1]
+        out = {"x": self.x}
+        for group in ("others", "masks", "context", "targets"):
+            out.update({f"{group}/{k}": v for k, v in getattr(self, group).items()})
+        out.update({k: getattr(self, k) for k in ("u_lb", "u_ub", "u_ref") if getattr(self, k) is not None})
+        return {prefix + k: (v.expand(*batch, -1) if v.dim() == 1 else v) for k, v in out.items()}
+
+    @staticmethod
+    def from_fields(fields: dict[str, torch.Tensor], prefix: str = "") -> SafetyInputs:
+        """The inverse of :meth:`fields` (keys without ``prefix`` are ignored)."""
+        inputs = SafetyInputs(x=fields[prefix + "x"])
+        for key, v in fields.items():
+            if not key.startswith(prefix) or key == prefix + "x":
+                continue
+            name = key[len(prefix):]
+            if "/" in name:
+                group, k = name.split("/", 1)
+                getattr(inputs, group)[k] = v
+            else:
+                setattr(inputs, name, v)
+        return inputs
+
     @staticmethod
     def stack(steps: list[SafetyInputs]) -> SafetyInputs:
         """The inputs of consecutive steps (``[B, N, ...]`` each) as one ``[T, B, N, ...]``."""

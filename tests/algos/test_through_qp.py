@@ -92,8 +92,56 @@ def test_through_qp_trains_and_its_run_evaluates(tmp_path):
     assert "control_log_std" in state["agent"]
 
 
-def test_low_level_gradient_errors_name_the_fix():
+def test_offpolicy_actor_gradient_through_the_qp_matches_finite_differences():
+    """SAC's actor loss ``α log π − min Q(o, u*(φ))`` with the critics on the certified control:
+    autograd through the QP against central differences (float64, the same noise)."""
+    cfg = _cfg(algo="hmarl-cbf-offpolicy", **{"offpolicy.warmup": 10**6})
+    e, skills, layer, agent = build(cfg)
+    batch, _ = collect(e, skills, layer, agent, cfg, torch.Generator().manual_seed(1))
+    low = batch["low"]
+    assert low["control"].shape == (low["obs"].shape[0], 2) and low["control"].abs().max() <= 1.0 + 1e-6
+    assert any(k.startswith("next_qp:") for k in low)
+    agent.double()
+    mb = {k: (v[:16].double() if v.is_floating_point() else v[:16]) for k, v in low.items()}
+    weight = agent.qp_actor.net[-1].weight
+
+    def f():
+        return agent.actor_losses(mb, torch.Generator().manual_seed(5))[0]
+
+    (grad,) = torch.autograd.grad(f(), weight)
+    assert grad.abs().max() > 1e-6
+    direction = torch.randn(weight.shape, generator=torch.Generator().manual_seed(3), dtype=weight.dtype)
+    eps = 1e-6
+    with torch.no_grad():
+        weight.add_(eps * direction)
+        up = f()
+        weight.sub_(2 * eps * direction)
+        down = f()
+        weight.add_(eps * direction)
+    fd, analytic = (up - down) / (2 * eps), (grad * direction).sum()
+    assert torch.isclose(analytic, fd, rtol=1e-4, atol=1e-8), (float(analytic), float(fd))
+
+
+def test_offpolicy_through_qp_trains(tmp_path):
+    metrics = train(_cfg(algo="hmarl-cbf-offpolicy", **{"offpolicy.warmup": 4, "offpolicy.updates_low": 2,
+                                                        "offpolicy.batch_low": 16}), tmp_path / "run", progress=False)
+    assert 0.0 <= metrics["safety_rate_exact"] <= 1.0
+    header = (tmp_path / "run" / "progress.csv").read_text().splitlines()[0]
+    assert "losses/low_critic_loss" in header
+
+
+def test_low_level_gradient_error_names_the_fix():
     with pytest.raises(ConfigError, match="did you mean 'through_qp'"):
         load_config(overrides=["low_level_gradient=through-qp"])
-    with pytest.raises(ConfigError, match="hmarl-cbf only.*low_level_gradient=score"):
-        load_config(overrides=["low_level_gradient=through_qp", "algo=hmarl-cbf-offpolicy"])
+
+
+@pytest.mark.parametrize("algo", ["hmarl-cbf", "hmarl-cbf-offpolicy"])
+def test_through_qp_trains_on_metadrive(algo, tmp_path):
+    """The real simulator's QP (road, lane-end and vehicle barriers, per-vehicle control boxes)
+    through both variants' updates."""
+    over = {"num_envs": 1, "env_args.max_steps": 10, "total_env_steps": 10, "eval_episodes": 1,
+            "offpolicy.warmup": 4, "offpolicy.updates_low": 2, "offpolicy.batch_low": 16, "algo": algo}
+    metrics = train(_cfg("metadrive-merging", **over), tmp_path / "run", progress=False)
+    assert 0.0 <= metrics["safety_rate_exact"] <= 1.0
+    header = (tmp_path / "run" / "progress.csv").read_text().splitlines()[0]
+    assert "losses/low_" in header
