@@ -199,6 +199,40 @@ def test_rectangle_separation_matches_sampled_boundaries():
     assert cross == pytest.approx(-(2.25 + 0.9))
 
 
+@pytest.mark.parametrize("road", [("-1X1_0_", "1X1_0_"), ("-1X0_0_", "1X1_0_"), ("-1X2_0_", "1X1_0_")])
+def test_road_clearance_counts_the_corners_reaching_out_of_a_junction_turn(road):
+    """On the intersection's U-turn (radius 5.25 m), right turn (13.5 m) and left turn (20.5 m):
+    a body along its lane's tangent, at several offsets, is as far from its corridor's edges
+    as the Frenet clearance with :func:`corner_overhang` says (densely sampled rectangle, in
+    MetaDrive's own lane coordinates); without the overhang the outer side is up to 0.4 m short."""
+    from hmarl_cbf.envs.metadrive.frenet import corner_overhang, curvature, lane_frame, rect_corners
+
+    env = make_env("metadrive-intersection", num_envs=1, n_agents=2, processes=False)
+    env.reset(seed=0)
+    worker = env.pool._local[0]
+    net = worker.env.current_map.road_network
+    lanes = net.graph[road[0]][road[1]]
+    turning_left = float(curvature(lane_frame(lanes[0])[None])[0]) > 0
+    lane = lanes[-1] if turning_left else lanes[0]  # the lane along the turn's outer edge
+    kappa = float(curvature(lane_frame(lane)[None])[0])
+    t = np.linspace(0, 1, 200)[:, None]
+    worst_without = 0.0
+    for s in np.linspace(0.35, 0.65, 3) * lane.length:
+        for d in (-0.4, 0.0, 0.4):
+            centre = np.asarray(lane.position(s, -d))  # MetaDrive's lateral is right-positive
+            lo, hi = worker._edges(lane, lanes, centre)[:2]
+            k = rect_corners(centre, lane.heading_theta_at(s), VEHICLE_LENGTH, VEHICLE_WIDTH)
+            pts = np.concatenate([k[i] + t * (k[(i + 1) % 4] - k[i]) for i in range(4)])
+            lat = -np.array([lane.local_coordinates(p)[1] for p in pts])
+            sampled = min(hi - lat.max(), lat.min() - lo)
+            over_lo, over_hi = corner_overhang(np.array([kappa]), np.array([d]), VEHICLE_LENGTH / 2, VEHICLE_WIDTH / 2)
+            model = min(hi - d - VEHICLE_WIDTH / 2 - over_hi[0], d - lo - VEHICLE_WIDTH / 2 - over_lo[0])
+            assert model == pytest.approx(sampled, abs=0.01)
+            worst_without = max(worst_without, min(hi - d, d - lo) - VEHICLE_WIDTH / 2 - sampled)
+    assert kappa != 0 and worst_without > (0.3 if lane.radius < 6 else 0.05)
+    env.close()
+
+
 def test_action_map_matches_the_simulator():
     """Commanded vs realised acceleration and yaw rate (the map identified from MetaDrive)."""
     w = SlotWorker("merging", 1, horizon=400)

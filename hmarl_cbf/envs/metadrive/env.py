@@ -47,6 +47,7 @@ from ...safety import (
 from ...skills.driving import VIEWS as SKILL_VIEWS
 from ..base import BatchedMultiAgentEnv, EnvArgumentError, StepResult, build_config
 from .action_map import ActionMap
+from .frenet import corner_overhang
 from .observation import OBSERVATIONS
 from .route import CHANGE_ROOM, STOP_MARGIN, braking_envelope
 from .scenarios import SCENARIOS
@@ -489,9 +490,11 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         a, c = self._np, self.cfg
         alive, speed, float_type = a["alive"], a["speed"], a["x"].dtype
         psi = a["x"][..., 2]
-        # the body's extent across the lane at the heading limit (the heading barrier keeps |ψ| below it)
+        # the body's extent across the lane at the heading limit (the heading barrier keeps |ψ| below it),
+        # and on a curve its corners' overhang on the outer side
         body = np.full_like(psi, body_extent(c.heading_limit) + c.road_margin)
-        edges = np.stack([a["edges"][..., 0] + body, a["edges"][..., 1] - body], -1)
+        over_lo, over_hi = corner_overhang(a["x"][..., 4], a["x"][..., 1], VEHICLE_LENGTH / 2, VEHICLE_WIDTH / 2)
+        edges = np.stack([a["edges"][..., 0] + body + over_lo, a["edges"][..., 1] - body - over_hi], -1)
         # a vehicle alongside in another lane of the road is an edge of the corridor, at the vehicle
         # barrier's lateral half axis from it (so that b ≥ 0 holds where it takes over again, once
         # the bodies no longer overlap along the lane); the vehicle barrier leaves it out: with it,

@@ -50,6 +50,23 @@ def curvature(frames: np.ndarray) -> np.ndarray:
     return np.where(circ, frames[:, 7] / np.where(circ, frames[:, 5], 1.0), 0.0)
 
 
+def corner_overhang(kappa: np.ndarray, d: np.ndarray, half_length: float, half_width: float) -> tuple:
+    """``(right, left)`` [m]: how far a body's corners reach beyond its side's offset on a curved lane.
+
+    A straight body of half extents ``half_length × half_width`` at offset ``d`` (left-positive)
+    from a lane of curvature ``κ`` (positive turning left) has its side away from the centre of
+    the curve at radius ``r = 1/|κ| − sign(κ) d + half_width``; its corners there lie at
+    ``√(r² + half_length²)``, ``√(r² + half_length²) − r`` beyond it. The side towards the
+    centre gains nothing (its middle is nearest the centre). Lanes turning left reach out on
+    the right, lanes turning right on the left; 0 on straight lanes."""
+    kappa, d = np.asarray(kappa, dtype=float), np.asarray(d, dtype=float)
+    bent = np.abs(kappa) > 1e-9
+    r = np.where(bent, 1.0 / np.where(bent, np.abs(kappa), 1.0), np.inf) - np.sign(kappa) * d + half_width
+    r = np.maximum(r, half_width)
+    out = np.where(bent, np.sqrt(np.where(bent, r, 0.0) ** 2 + half_length**2) - np.where(bent, r, 0.0), 0.0)
+    return np.where(kappa > 0, out, 0.0), np.where(kappa < 0, out, 0.0)
+
+
 @njit(cache=True)
 def _frenet_point(frame, ex, ey, px, py, vx, vy):
     """``(dp, d, p_dot, d_dot)`` of one object in one ego's lane frame: arc length ahead of the

@@ -513,10 +513,13 @@ class SlotWorker:
         out["speed_limit"][idx], out["speed_limit_slope"][idx] = limit, slope
         out["change_limit"][idx], out["change_limit_slope"][idx] = change, change_slope
         priority = np.where(np.isfinite(keys), keys, 1e6 + self.lane_left[idx])
-        # road margin of the body: lateral half-extent of the rotated rectangle
+        # road margin of the body: lateral half-extent of the rotated rectangle, and on a curve the
+        # corners' overhang on the side away from its centre
         half = 0.5 * (VEHICLE_WIDTH * np.abs(np.cos(x[:, 2])) + VEHICLE_LENGTH * np.abs(np.sin(x[:, 2])))
+        over_lo, over_hi = frenet.corner_overhang(x[:, 4], x[:, 1], VEHICLE_LENGTH / 2, VEHICLE_WIDTH / 2)
         road = edge_rows[:, 4:]  # the drivable road's edges (the corridor's, except before the booths)
-        out["clearance_road"][idx] = np.minimum(road[:, 1] - x[:, 1], x[:, 1] - road[:, 0]) - half
+        out["clearance_road"][idx] = np.minimum(road[:, 1] - x[:, 1] - half - over_hi,
+                                                x[:, 1] - road[:, 0] - half - over_lo)
         self._fill_objects(out, "others", "clearance_vehicles", idx, frames, x, ego, ego_head, self_index,
                            pos, vel, head, np.full(len(pos), VEHICLE_LENGTH), np.full(len(pos), VEHICLE_WIDTH),
                            priority, gives_way)
