@@ -82,9 +82,10 @@ class HMARLCBF(HierarchicalAgent):
         return z, dist.log_prob(z)
 
     def sample_qp_parameters(self, low_obs, deterministic: bool = False, generator=None):
-        """``(φ [B, N, dim], raw, log π)``; ``φ = spec.squash(raw)``."""
+        """``(φ [B, N, dim], raw, log π)``; ``φ = spec.squash(raw)`` (``through_qp``: the mean, its
+        exploration is in the controls, :meth:`act_low`)."""
         dist = self.qp_actor.dist(low_obs)
-        if deterministic:
+        if deterministic or self.low_level_gradient == "through_qp":
             raw = dist.mean
         else:
             raw = gaussian_sample(dist, generator)

@@ -10,7 +10,7 @@ import torch
 
 from hmarl_cbf.envs import EnvArgumentError, env_names, make_env
 from hmarl_cbf.envs.metadrive.assets import MetaDriveMissingError, asset_mode, require_render_assets
-from hmarl_cbf.envs.metadrive.frenet import wrap_angle
+from hmarl_cbf.envs.metadrive.frenet import corner_overhang, wrap_angle
 from hmarl_cbf.envs.metadrive.worker import DONE_FLAGS, VEHICLE_LENGTH, VEHICLE_WIDTH, SlotWorker
 from hmarl_cbf.metrics import driving_rates
 from hmarl_cbf.rollout import UniformSkillPolicy
@@ -161,7 +161,8 @@ def test_frenet_features_match_metadrive_lane_geometry(scenario):
             assert tuple(out["marked"][s]) == fresh[2:4]
             psi = out["x"][s, 2]
             half = 0.5 * (VEHICLE_WIDTH * abs(math.cos(psi)) + VEHICLE_LENGTH * abs(math.sin(psi)))
-            road = min(fresh[5] - out["x"][s, 1], out["x"][s, 1] - fresh[4]) - half  # to the road's own edges
+            over_lo, over_hi = corner_overhang(out["x"][s, 4], out["x"][s, 1], VEHICLE_LENGTH / 2, VEHICLE_WIDTH / 2)
+            road = min(fresh[5] - out["x"][s, 1] - over_hi, out["x"][s, 1] - fresh[4] - over_lo) - half  # road edges
             assert out["clearance_road"][s] == pytest.approx(road, abs=1e-6)
         assert checked > 5
     finally:
@@ -205,7 +206,7 @@ def test_road_clearance_counts_the_corners_reaching_out_of_a_junction_turn(road)
     a body along its lane's tangent, at several offsets, is as far from its corridor's edges
     as the Frenet clearance with :func:`corner_overhang` says (densely sampled rectangle, in
     MetaDrive's own lane coordinates); without the overhang the outer side is up to 0.4 m short."""
-    from hmarl_cbf.envs.metadrive.frenet import corner_overhang, curvature, lane_frame, rect_corners
+    from hmarl_cbf.envs.metadrive.frenet import curvature, lane_frame, rect_corners
 
     env = make_env("metadrive-intersection", num_envs=1, n_agents=2, processes=False)
     env.reset(seed=0)
