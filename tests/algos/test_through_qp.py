@@ -23,6 +23,19 @@ def _double(inputs):
     return inputs.map(lambda t: t.double() if t.is_floating_point() else t)
 
 
+def _directional_derivatives(f, weight, eps: float = 1e-6):
+    """``(∇f, ∇f · v, central difference of f along v)`` for a random direction ``v`` of ``weight``."""
+    (grad,) = torch.autograd.grad(f(), weight)
+    direction = torch.randn(weight.shape, generator=torch.Generator().manual_seed(3), dtype=weight.dtype)
+    with torch.no_grad():
+        weight.add_(eps * direction)
+        up = f()
+        weight.sub_(2 * eps * direction)
+        down = f()
+        weight.add_(eps * direction)
+    return grad, (grad * direction).sum(), (up - down) / (2 * eps)
+
+
 @pytest.mark.parametrize("env", ["lidar-target", "lidar-bicycle-target"])
 def test_log_prob_gradient_through_the_qp_matches_finite_differences(env):
     """d log N(a; u*(φ(o)), σ²) / dθ for the network's last layer, by autograd through the QP's
@@ -42,18 +55,8 @@ def test_log_prob_gradient_through_the_qp_matches_finite_differences(env):
         phi = agent.qp_parameters_mean(obs).unsqueeze(1)
         return through_qp.log_prob(layer, inputs, phi, a.unsqueeze(1), agent.control_log_std).sum()
 
-    value = f()
-    (grad,) = torch.autograd.grad(value, weight)
+    grad, analytic, fd = _directional_derivatives(f, weight)
     assert grad.abs().max() > 1e-3  # the QP passes a gradient to the network
-    direction = torch.randn(weight.shape, generator=torch.Generator().manual_seed(3), dtype=weight.dtype)
-    eps = 1e-6
-    with torch.no_grad():
-        weight.add_(eps * direction)
-        up = f()
-        weight.sub_(2 * eps * direction)
-        down = f()
-        weight.add_(eps * direction)
-    fd, analytic = (up - down) / (2 * eps), (grad * direction).sum()
     assert torch.isclose(analytic, fd, rtol=1e-4, atol=1e-6), (float(analytic), float(fd))
 
 
@@ -108,17 +111,8 @@ def test_offpolicy_actor_gradient_through_the_qp_matches_finite_differences():
     def f():
         return agent.actor_losses(mb, torch.Generator().manual_seed(5))[0]
 
-    (grad,) = torch.autograd.grad(f(), weight)
+    grad, analytic, fd = _directional_derivatives(f, weight)
     assert grad.abs().max() > 1e-6
-    direction = torch.randn(weight.shape, generator=torch.Generator().manual_seed(3), dtype=weight.dtype)
-    eps = 1e-6
-    with torch.no_grad():
-        weight.add_(eps * direction)
-        up = f()
-        weight.sub_(2 * eps * direction)
-        down = f()
-        weight.add_(eps * direction)
-    fd, analytic = (up - down) / (2 * eps), (grad * direction).sum()
     assert torch.isclose(analytic, fd, rtol=1e-4, atol=1e-8), (float(analytic), float(fd))
 
 
