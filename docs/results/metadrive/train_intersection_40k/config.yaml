@@ -12,6 +12,7 @@ checkpoint_every: 2
 keep_checkpoints: 3
 device: cpu
 threads: 0
+low_level_gradient: score
 ppo:
   lr_high: 0.0005
   lr_low: 0.0003
@@ -59,7 +60,7 @@ reward:
   infeasible_penalty: 0.5
 network:
   hidden: 64
-  init_log_std: -1.0
+  init_log_std: -3.0
 grouping:
   enabled: false
   group_size: 2
