@@ -57,8 +57,7 @@ class HMARLCBF(HierarchicalAgent):
         high = list(self.skill_actor.parameters()) + list(self.high_critic.parameters())
         low = list(self.qp_actor.parameters()) + list(self.low_critic.parameters())
         if self.low_level_gradient == "through_qp":  # the control Gaussian's std (the QP parameters' is unused)
-            nu = spec.slices()["H"].stop - spec.slices()["H"].start
-            self.control_log_std = nn.Parameter(torch.full((nu,), float(cfg.network.init_log_std)))
+            self.control_log_std = nn.Parameter(torch.full((spec.size("H"),), float(cfg.network.init_log_std)))
             low.append(self.control_log_std)
         self.opt_high = torch.optim.Adam(high, lr=cfg.ppo.lr_high, eps=1e-5)
         self.opt_low = torch.optim.Adam(low, lr=cfg.ppo.lr_low, eps=1e-5)

@@ -65,7 +65,7 @@ class HMARLCBFOffPolicy(HierarchicalAgent):
         raw_default = spec.unsquash(spec.default(torch.float32))
         self.qp_actor = SquashedGaussianQPActor(self.low_obs_dim, spec.dim, h, raw_default, cfg.network.init_log_std)
         self.low_level_gradient = cfg.low_level_gradient
-        nu = spec.slices()["H"].stop - spec.slices()["H"].start
+        nu = spec.size("H")  # the controls
         self.critic = TwinQ(self.low_obs_dim, nu if self.low_level_gradient == "through_qp" else spec.dim, h)
         self.critic_target = copy.deepcopy(self.critic)
         for target in (self.q_net_target, self.mixer_target, self.critic_target):

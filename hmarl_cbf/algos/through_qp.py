@@ -35,12 +35,18 @@ import torch
 LOG_SQRT_2PI_E = 0.5 * math.log(2 * math.pi * math.e)
 
 
-def control_std(layer, inputs, log_std: torch.Tensor) -> torch.Tensor:
-    """``σ [B, N, nu]``: ``exp(log_std [nu])`` in units of the half-width of each agent's control
-    box (1 where a bound is infinite)."""
+def _box(layer, inputs) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(centre, half-width) [B, N, nu]`` of each agent's control box (``(0, 1)`` where a bound
+    is infinite)."""
     lb, ub = layer.control_box(inputs)
-    half = 0.5 * (ub - lb)
-    half = torch.where(torch.isfinite(half) & (half > 0), half, torch.ones_like(half))
+    bounded = torch.isfinite(lb) & torch.isfinite(ub) & (ub > lb)
+    return (torch.where(bounded, 0.5 * (ub + lb), torch.zeros_like(lb)),
+            torch.where(bounded, 0.5 * (ub - lb), torch.ones_like(lb)))
+
+
+def control_std(layer, inputs, log_std: torch.Tensor) -> torch.Tensor:
+    """``σ [B, N, nu]``: ``exp(log_std [nu])`` in units of the half-width of each agent's control box."""
+    half = _box(layer, inputs)[1]
     return log_std.exp().to(half) * half
 
 
@@ -69,12 +75,8 @@ def entropy(layer, inputs, log_std: torch.Tensor) -> torch.Tensor:
 def unit_control(layer, inputs, u: torch.Tensor) -> torch.Tensor:
     """``u [B, N, nu]`` mapped to ``[−1, 1]`` by each agent's control box (as it is where a
     bound is infinite): the off-policy critics' control input."""
-    lb, ub = layer.control_box(inputs)
-    lb, ub = lb.to(u), ub.to(u)
-    finite = torch.isfinite(lb) & torch.isfinite(ub) & (ub > lb)
-    half = torch.where(finite, 0.5 * (ub - lb), torch.ones_like(u))
-    mid = torch.where(finite, 0.5 * (ub + lb), torch.zeros_like(u))
-    return (u - mid) / half
+    mid, half = _box(layer, inputs)
+    return (u - mid.to(u)) / half.to(u)
 
 
 def gaussian_log_prob(a: torch.Tensor, mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:

@@ -75,20 +75,9 @@ class SafetyInputs:
     u_ub: torch.Tensor | None = None
     u_ref: torch.Tensor | None = None
 
-    def map(self, fn) -> SafetyInputs:
-        """The same inputs with ``fn`` applied to every per-agent tensor (bounds shared by all
-        agents, ``[nu]``, are kept as they are): e.g. ``lambda t: t[live]`` to pick agent-steps."""
-        def f(t):
-            return t if t is None or t.dim() == 1 else fn(t)
-        return SafetyInputs(x=f(self.x), others={k: f(v) for k, v in self.others.items()},
-                            masks={k: f(v) for k, v in self.masks.items()},
-                            context={k: f(v) for k, v in self.context.items()},
-                            targets={k: f(v) for k, v in self.targets.items()},
-                            u_lb=f(self.u_lb), u_ub=f(self.u_ub), u_ref=f(self.u_ref))
-
     def fields(self, prefix: str = "") -> dict[str, torch.Tensor]:
         """Every tensor by a flat name (``prefix + "x"``, ``"others/agent"``, ..., ``"u_lb"``), bounds
-        shared by all agents expanded to ``x``'s batch dims: a replay buffer's fields."""
+        shared by all agents (``[nu]``) expanded to ``x``'s batch dims: e.g. a replay buffer's fields."""
         batch = self.x.shape[:-1]
         out = {"x": self.x}
         for group in ("others", "masks", "context", "targets"):
@@ -111,18 +100,16 @@ class SafetyInputs:
                 setattr(inputs, name, v)
         return inputs
 
+    def map(self, fn) -> SafetyInputs:
+        """The same inputs with ``fn`` applied to every tensor of :meth:`fields` (e.g.
+        ``lambda t: t[live]`` to pick agent-steps)."""
+        return SafetyInputs.from_fields({k: fn(v) for k, v in self.fields().items()})
+
     @staticmethod
     def stack(steps: list[SafetyInputs]) -> SafetyInputs:
         """The inputs of consecutive steps (``[B, N, ...]`` each) as one ``[T, B, N, ...]``."""
-        def st(get):
-            t = get(steps[0])
-            return t if t is None or t.dim() == 1 else torch.stack([get(s) for s in steps])
-        f = steps[0]
-        return SafetyInputs(x=st(lambda s: s.x), others={k: st(lambda s, k=k: s.others[k]) for k in f.others},
-                            masks={k: st(lambda s, k=k: s.masks[k]) for k in f.masks},
-                            context={k: st(lambda s, k=k: s.context[k]) for k in f.context},
-                            targets={k: st(lambda s, k=k: s.targets[k]) for k in f.targets},
-                            u_lb=st(lambda s: s.u_lb), u_ub=st(lambda s: s.u_ub), u_ref=st(lambda s: s.u_ref))
+        per_step = [s.fields() for s in steps]
+        return SafetyInputs.from_fields({k: torch.stack([f[k] for f in per_step]) for k in per_step[0]})
 
 
 @dataclass

@@ -39,6 +39,10 @@ class QPParameterSpec:
         """Length of ``φ``."""
         return sum(size for _, size, _ in self.entries)
 
+    def size(self, name: str) -> int:
+        """Length of entry ``name``."""
+        return next(size for n, size, _ in self.entries if n == name)
+
     def slices(self) -> dict[str, slice]:
         out, start = {}, 0
         for name, size, _ in self.entries:

@@ -60,10 +60,9 @@ def corner_overhang(kappa: np.ndarray, d: np.ndarray, half_length: float, half_w
     centre gains nothing (its middle is nearest the centre). Lanes turning left reach out on
     the right, lanes turning right on the left; 0 on straight lanes."""
     kappa, d = np.asarray(kappa, dtype=float), np.asarray(d, dtype=float)
-    bent = np.abs(kappa) > 1e-9
-    r = np.where(bent, 1.0 / np.where(bent, np.abs(kappa), 1.0), np.inf) - np.sign(kappa) * d + half_width
-    r = np.maximum(r, half_width)
-    out = np.where(bent, np.sqrt(np.where(bent, r, 0.0) ** 2 + half_length**2) - np.where(bent, r, 0.0), 0.0)
+    with np.errstate(divide="ignore"):  # a straight lane: r = inf
+        r = np.maximum(1.0 / np.abs(kappa) - np.sign(kappa) * d + half_width, half_width)
+    out = half_length**2 / (np.hypot(r, half_length) + r)  # = √(r² + l²) − r, 0 at r = inf
     return np.where(kappa > 0, out, 0.0), np.where(kappa < 0, out, 0.0)
 
 
