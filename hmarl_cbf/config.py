@@ -38,7 +38,11 @@ class PPOConfig:
         minibatches: minibatches per pass.
         entropy_high, entropy_low: entropy bonus weights.
         value_coef: weight of the critics' losses.
-        max_grad_norm: gradient clipping.
+        value_norm: the critics learn normalised returns ``(G − μ) / σ`` with running moments of
+            every target seen (MAPPO's value normalisation); without it, MetaDrive's returns (in
+            the hundreds) make the critics' loss ~10⁵.
+        max_grad_norm: gradient clipping, of each network (actor, critic) on its own, so a
+            critic's large gradient does not shrink its actor's step.
         anneal_lr: decay both learning rates linearly to 0 over ``total_env_steps``.
     """
 
@@ -52,6 +56,7 @@ class PPOConfig:
     entropy_high: float = 0.01
     entropy_low: float = 0.0
     value_coef: float = 0.5
+    value_norm: bool = True
     max_grad_norm: float = 1.0
     anneal_lr: bool = False
 

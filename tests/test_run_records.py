@@ -90,11 +90,11 @@ def _losses(agent, batch, c):
         hl_adv, ll_adv = normalize(batch["hl_adv"]), normalize(batch["ll_adv"])
         dist = agent.skill_actor.dist(batch["hl_obs"], batch["hl_available"])
         pi, _ = clipped_policy_loss(dist.log_prob(batch["hl_action"]), batch["hl_logp"], hl_adv, c.clip)
-        v = value_loss(agent.high_critic(batch["hl_critic_in"]), batch["hl_ret"])
+        v = value_loss(agent.high_critic(batch["hl_critic_in"]), agent.high_value_norm.normalize(batch["hl_ret"]))
         out["high"] = float(pi + c.value_coef * v - c.entropy_high * dist.entropy().mean())
         dist = agent.qp_actor.dist(batch["ll_obs"])
         pi, _ = clipped_policy_loss(dist.log_prob(batch["ll_action"]).sum(-1), batch["ll_logp"], ll_adv, c.clip)
-        v = value_loss(agent.low_critic(batch["ll_obs"]), batch["ll_ret"])
+        v = value_loss(agent.low_critic(batch["ll_obs"]), agent.low_value_norm.normalize(batch["ll_ret"]))
         out["low"] = float(pi + c.value_coef * v - c.entropy_low * dist.entropy().sum(-1).mean())
     return out
 
@@ -111,6 +111,10 @@ def test_one_ppo_update_moves_every_network_and_lowers_its_loss_on_the_batch():
     finally:
         env.close()
     before = {k: v.clone() for k, v in agent.state_dict().items()}
+    # the critics' targets in the units the update will use (merging the same batch's returns
+    # again in update() leaves exact moments unchanged)
+    agent.high_value_norm.update(batch["hl_ret"])
+    agent.low_value_norm.update(batch["ll_ret"])
     loss0 = _losses(agent, batch, cfg.ppo)
     agent.update(batch, gen)
     loss1 = _losses(agent, batch, cfg.ppo)

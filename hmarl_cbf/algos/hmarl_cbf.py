@@ -22,7 +22,7 @@ from ..networks import QPParameterActor, SkillActor, ValueNet, gaussian_sample
 from ..safety import SafetyInputs
 from . import through_qp
 from .base import HierarchicalAgent
-from .ppo import clipped_policy_loss, normalize, value_loss
+from .ppo import ReturnNormalizer, clipped_policy_loss, normalize, value_loss
 from .smdp import gae, high_level_targets
 
 
@@ -53,14 +53,18 @@ class HMARLCBF(HierarchicalAgent):
         raw_default = spec.unsquash(spec.default(torch.float32))
         self.qp_actor = QPParameterActor(self.low_obs_dim, spec.dim, h, raw_default, cfg.network.init_log_std)
         self.low_critic = ValueNet(self.low_obs_dim, h)
+        self.high_value_norm = ReturnNormalizer(cfg.ppo.value_norm)
+        self.low_value_norm = ReturnNormalizer(cfg.ppo.value_norm)
         self.low_level_gradient = cfg.low_level_gradient
-        high = list(self.skill_actor.parameters()) + list(self.high_critic.parameters())
-        low = list(self.qp_actor.parameters()) + list(self.low_critic.parameters())
+        low_actor = list(self.qp_actor.parameters())
         if self.low_level_gradient == "through_qp":  # the control Gaussian's std (the QP parameters' is unused)
             self.control_log_std = nn.Parameter(torch.full((spec.size("H"),), float(cfg.network.init_log_std)))
-            low.append(self.control_log_std)
-        self.opt_high = torch.optim.Adam(high, lr=cfg.ppo.lr_high, eps=1e-5)
-        self.opt_low = torch.optim.Adam(low, lr=cfg.ppo.lr_low, eps=1e-5)
+            low_actor.append(self.control_log_std)
+        # one parameter group per network (actor, critic): each is gradient-clipped on its own
+        high_groups = [{"params": list(self.skill_actor.parameters())}, {"params": list(self.high_critic.parameters())}]
+        low_groups = [{"params": low_actor}, {"params": list(self.low_critic.parameters())}]
+        self.opt_high = torch.optim.Adam(high_groups, lr=cfg.ppo.lr_high, eps=1e-5)
+        self.opt_low = torch.optim.Adam(low_groups, lr=cfg.ppo.lr_low, eps=1e-5)
 
     # ------------------------------------------------------------------ acting
     def high_critic_input(self, obs: torch.Tensor, state: torch.Tensor, members: torch.Tensor | None = None):
@@ -137,9 +141,11 @@ class HMARLCBF(HierarchicalAgent):
             members = S["members"].unsqueeze(0).expand(T, -1, -1, -1).reshape(T * B, N, N)
             crit = self.high_critic_input(S["obs"].reshape(T * B, N, -1), S["state"].reshape(T * B, -1), members)
             crit = crit.reshape(T, B, N, -1)
-            v_h, v_l = self.high_critic(crit), self.low_critic(S["low_obs"])
-            last_h = self.high_critic(self.high_critic_input(S["final_obs"], S["final_state"], S["members"]))
-            last_l = self.low_critic(S["final_low_obs"])
+            v_h = self.high_value_norm.denormalize(self.high_critic(crit))
+            v_l = self.low_value_norm.denormalize(self.low_critic(S["low_obs"]))
+            final_crit = self.high_critic_input(S["final_obs"], S["final_state"], S["members"])
+            last_h = self.high_value_norm.denormalize(self.high_critic(final_crit))
+            last_l = self.low_value_norm.denormalize(self.low_critic(S["final_low_obs"]))
         h, stats = high_level_targets(S, v_h, last_h, pc.gamma, pc.gae_lambda, rc.revised_lambda)
         adv_l, ret_l = gae(h["r_rev"], v_l, last_l, pc.gamma, pc.gae_lambda, h["terminal"])
         live = S["alive"]  # empty slots (between a vehicle's end and the next spawn) are not trained on
@@ -156,14 +162,18 @@ class HMARLCBF(HierarchicalAgent):
 
     # ------------------------------------------------------------------ update
     def update(self, batch: dict[str, torch.Tensor], generator: torch.Generator) -> dict[str, float]:
-        """One PPO update of each level from one iteration's data (flat tensors, see the collector)."""
+        """One PPO update of each level from one iteration's data (flat tensors, see the collector).
+        The critics learn the returns in the units of their :class:`~.ppo.ReturnNormalizer` (updated
+        with this batch's returns first); actor and critic are gradient-clipped separately."""
         c = self.cfg.ppo
         stats: dict[str, float] = {}
         hl = {k[3:]: v for k, v in batch.items() if k.startswith("hl_")}
         ll = {k[3:]: v for k, v in batch.items() if k.startswith("ll_")}
         hl["adv"] = normalize(hl["adv"])
         ll["adv"] = normalize(ll["adv"])
-        for level, data, opt in (("high", hl, self.opt_high), ("low", ll, self.opt_low)):
+        levels = (("high", hl, self.opt_high, self.high_value_norm), ("low", ll, self.opt_low, self.low_value_norm))
+        for level, data, opt, value_norm in levels:
+            value_norm.update(data["ret"])
             n = data["adv"].shape[0]
             acc: dict[str, float] = {}
             count = 0
@@ -182,12 +192,12 @@ class HMARLCBF(HierarchicalAgent):
                         v = self.low_critic(mb["obs"])
                         ent_w = c.entropy_low
                     pi_loss, clipped = clipped_policy_loss(logp, mb["logp"], mb["adv"], c.clip)
-                    v_loss = value_loss(v, mb["ret"])
+                    v_loss = value_loss(v, value_norm.normalize(mb["ret"]))
                     loss = pi_loss + c.value_coef * v_loss - ent_w * entropy
                     opt.zero_grad()
                     loss.backward()
-                    params = [p for g in opt.param_groups for p in g["params"]]
-                    nn.utils.clip_grad_norm_(params, c.max_grad_norm)
+                    for group in opt.param_groups:
+                        nn.utils.clip_grad_norm_(group["params"], c.max_grad_norm)
                     opt.step()
                     for k, val in (("policy_loss", pi_loss), ("value_loss", v_loss), ("entropy", entropy),
                                    ("clip_fraction", clipped)):
