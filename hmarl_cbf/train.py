@@ -91,6 +91,18 @@ def _safe_load(path: Path, device) -> dict:
                          "checkpoints written by hmarl train") from err
 
 
+def _regrouped(saved: dict, opt: torch.optim.Optimizer) -> dict:
+    """An optimiser state saved with one parameter group (before each network had its own),
+    split into ``opt``'s groups: their parameters in order are the single group's."""
+    if len(saved["param_groups"]) != 1 or len(opt.param_groups) == 1:
+        return saved
+    flat, groups, start = saved["param_groups"][0], [], 0
+    for group in opt.param_groups:
+        groups.append({**flat, "params": flat["params"][start:start + len(group["params"])]})
+        start += len(group["params"])
+    return {**saved, "param_groups": groups}
+
+
 def load_checkpoint(path: Path, agent, cfg: TrainConfig, actors_only: bool = False) -> dict:
     """Restore a checkpoint into ``agent`` (and its optimisers and extra state). ``actors_only``:
     load just the acting networks — enough to act, and their inputs do not depend on the agent
@@ -105,6 +117,8 @@ def load_checkpoint(path: Path, agent, cfg: TrainConfig, actors_only: bool = Fal
     state = payload["agent"]
     if actors_only:
         state = {k: v for k, v in state.items() if k.startswith(agent.actor_prefixes)}
+    else:  # written before the critics' return normalisers: fresh ones (the identity, as then)
+        state = {**{k: v for k, v in agent.state_dict().items() if "_value_norm." in k}, **state}
     try:
         agent.load_state_dict(state, strict=not actors_only)
     except RuntimeError as err:
@@ -114,7 +128,7 @@ def load_checkpoint(path: Path, agent, cfg: TrainConfig, actors_only: bool = Fal
     if actors_only:
         return payload
     for key, opt in agent.optimizers().items():
-        opt.load_state_dict(payload[key])
+        opt.load_state_dict(_regrouped(payload[key], opt))
     if agent.extra_state():
         extra = path.with_name(f"state_{path.name}")
         if not extra.exists():

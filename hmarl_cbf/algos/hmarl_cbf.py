@@ -56,13 +56,13 @@ class HMARLCBF(HierarchicalAgent):
         self.high_value_norm = ReturnNormalizer(cfg.ppo.value_norm)
         self.low_value_norm = ReturnNormalizer(cfg.ppo.value_norm)
         self.low_level_gradient = cfg.low_level_gradient
-        low_actor = list(self.qp_actor.parameters())
+        # one parameter group per network, each gradient-clipped on its own (their flattened order
+        # is that of the single group before, so older checkpoints' optimisers can be regrouped)
+        high_groups = [{"params": list(self.skill_actor.parameters())}, {"params": list(self.high_critic.parameters())}]
+        low_groups = [{"params": list(self.qp_actor.parameters())}, {"params": list(self.low_critic.parameters())}]
         if self.low_level_gradient == "through_qp":  # the control Gaussian's std (the QP parameters' is unused)
             self.control_log_std = nn.Parameter(torch.full((spec.size("H"),), float(cfg.network.init_log_std)))
-            low_actor.append(self.control_log_std)
-        # one parameter group per network (actor, critic): each is gradient-clipped on its own
-        high_groups = [{"params": list(self.skill_actor.parameters())}, {"params": list(self.high_critic.parameters())}]
-        low_groups = [{"params": low_actor}, {"params": list(self.low_critic.parameters())}]
+            low_groups.append({"params": [self.control_log_std]})
         self.opt_high = torch.optim.Adam(high_groups, lr=cfg.ppo.lr_high, eps=1e-5)
         self.opt_low = torch.optim.Adam(low_groups, lr=cfg.ppo.lr_low, eps=1e-5)
 

@@ -12,6 +12,7 @@ checkpoint_every: 2
 keep_checkpoints: 3
 device: cpu
 threads: 0
+low_level_gradient: score
 ppo:
   lr_high: 0.0005
   lr_low: 0.0003
@@ -23,6 +24,7 @@ ppo:
   entropy_high: 0.01
   entropy_low: 0.0
   value_coef: 0.5
+  value_norm: true
   max_grad_norm: 1.0
   anneal_lr: false
 offpolicy:
@@ -59,7 +61,7 @@ reward:
   infeasible_penalty: 0.5
 network:
   hidden: 64
-  init_log_std: -1.0
+  init_log_std: -3.0
 grouping:
   enabled: true
   group_size: 1
