@@ -6,11 +6,14 @@ Capability flags: ``on_policy``, ``hierarchical``, ``safety_layer``.
 from ..names import did_you_mean
 from .hmarl_cbf import HMARLCBF
 from .hmarl_cbf_offpolicy import HMARLCBFOffPolicy
+from .uniform_high import UniformHighHMARLCBF
 
 ALGORITHMS = {
     "hmarl-cbf": {"cls": HMARLCBF, "on_policy": True, "hierarchical": True, "safety_layer": True},
     "hmarl-cbf-offpolicy": {"cls": HMARLCBFOffPolicy, "on_policy": False, "hierarchical": True,
                             "safety_layer": True},
+    # ablation (paper): the low level trained under uniformly random skills
+    "uniform-high": {"cls": UniformHighHMARLCBF, "on_policy": True, "hierarchical": True, "safety_layer": True},
 }
 
 
@@ -21,4 +24,4 @@ def get_algorithm(name: str):
     return ALGORITHMS[name]
 
 
-__all__ = ["ALGORITHMS", "HMARLCBF", "HMARLCBFOffPolicy", "get_algorithm"]
+__all__ = ["ALGORITHMS", "HMARLCBF", "HMARLCBFOffPolicy", "UniformHighHMARLCBF", "get_algorithm"]

@@ -40,6 +40,8 @@ class HMARLCBF(HierarchicalAgent):
 
     name = "hmarl-cbf"
     actor_prefixes = ("skill_actor.", "qp_actor.")
+    #: whether the update trains the skill actor (the uniform-high ablation does not)
+    learns_skills = True
 
     def __init__(self, obs_dim: int, state_dim: int, n_skills: int, t_max: int, spec, target_dim: int,
                  cfg: TrainConfig, n_agents: int | None = None):
@@ -104,6 +106,11 @@ class HMARLCBF(HierarchicalAgent):
         if self.low_level_gradient != "through_qp":
             return super().act_low(low_obs, inputs, layer, generator)
         return through_qp.explore(layer, inputs, self.qp_parameters_mean(low_obs), self.control_log_std, generator)
+
+    def _skill_dist_terms(self, mb: dict):
+        """``(log π(skill), mean entropy)`` of a high-level minibatch under the current skill actor."""
+        dist = self.skill_actor.dist(mb["obs"], mb["available"])
+        return dist.log_prob(mb["action"]), dist.entropy().mean()
 
     def _low_dist_terms(self, mb: dict):
         """``(log π(action), mean entropy)`` of a low-level minibatch under the current networks."""
@@ -172,6 +179,7 @@ class HMARLCBF(HierarchicalAgent):
         hl["adv"] = normalize(hl["adv"])
         ll["adv"] = normalize(ll["adv"])
         levels = (("high", hl, self.opt_high, self.high_value_norm), ("low", ll, self.opt_low, self.low_value_norm))
+        no_loss = torch.zeros(())
         for level, data, opt, value_norm in levels:
             value_norm.update(data["ret"])
             n = data["adv"].shape[0]
@@ -183,15 +191,16 @@ class HMARLCBF(HierarchicalAgent):
                     mb = {k: v.map(lambda t: t[idx]) if isinstance(v, SafetyInputs) else v[idx]  # noqa: B023
                           for k, v in data.items()}
                     if level == "high":
-                        dist = self.skill_actor.dist(mb["obs"], mb["available"])
-                        logp, entropy = dist.log_prob(mb["action"]), dist.entropy().mean()
-                        v = self.high_critic(mb["critic_in"])
-                        ent_w = c.entropy_high
+                        v, ent_w = self.high_critic(mb["critic_in"]), c.entropy_high
+                        terms = self._skill_dist_terms(mb) if self.learns_skills else None
                     else:
-                        logp, entropy = self._low_dist_terms(mb)
-                        v = self.low_critic(mb["obs"])
-                        ent_w = c.entropy_low
-                    pi_loss, clipped = clipped_policy_loss(logp, mb["logp"], mb["adv"], c.clip)
+                        v, ent_w = self.low_critic(mb["obs"]), c.entropy_low
+                        terms = self._low_dist_terms(mb)
+                    if terms is None:  # only the critic learns
+                        pi_loss = clipped = entropy = no_loss
+                    else:
+                        logp, entropy = terms
+                        pi_loss, clipped = clipped_policy_loss(logp, mb["logp"], mb["adv"], c.clip)
                     v_loss = value_loss(v, value_norm.normalize(mb["ret"]))
                     loss = pi_loss + c.value_coef * v_loss - ent_w * entropy
                     opt.zero_grad()

@@ -122,6 +122,8 @@ def run_episodes(
             pol = policy_obj or POLICIES[policy](layer.spec.default(env.dtype).to(env.device), gen)
             if hasattr(pol, "bind"):
                 pol.bind(env)
+            if hasattr(pol, "use_generator"):
+                pol.use_generator(gen)
             N, T = env.n_agents, env.episode_limit
             recorder = env.make_recorder()
             if video and k == 0 and hasattr(env, "start_recording"):

@@ -41,12 +41,20 @@ class UniformSkillPolicy:
 
 class LearnedSkillPolicy:
     """A trained :class:`~hmarl_cbf.algos.HMARLCBF` agent, acting greedily (most likely skill,
-    mean QP parameters) or by sampling."""
+    mean QP parameters) or by sampling. Without a generator of its own it draws (when it draws:
+    sampling, or the uniform-high ablation's skills) from the rollout's seeded one
+    (:meth:`use_generator`)."""
 
     name = "learned"
 
     def __init__(self, agent, deterministic: bool = True, generator: torch.Generator | None = None):
         self.agent, self.deterministic, self.generator = agent, deterministic, generator
+        self._own_generator = generator is not None
+
+    def use_generator(self, generator: torch.Generator) -> None:
+        """The rollout's generator for this batch of episodes (ignored with a generator of its own)."""
+        if not self._own_generator:
+            self.generator = generator
 
     def select_skills(self, obs, available):
         return self.agent.select_skills(obs, available, self.deterministic, self.generator)[0]
