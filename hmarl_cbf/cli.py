@@ -165,6 +165,10 @@ def _cmd_train(args) -> int:
         overrides.append(f"env={args.env}")
     if args.algo:
         overrides.append(f"algo={args.algo}")
+    if args.init_low_level:
+        overrides.append(f"init_low_level={args.init_low_level}")
+    if args.freeze_low_level:
+        overrides.append("freeze_low_level=true")
     for kv in args.env_arg or []:
         overrides.append(f"env_args.{kv}")
     seeds = args.seeds or [None]
@@ -386,6 +390,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", nargs="+", action=_SeedsAction, help="train one run per seed")
     p.add_argument("--env-arg", action="append", metavar="KEY=VALUE", help="env argument (repeatable)")
     p.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR from its last checkpoint")
+    p.add_argument("--init-low-level", metavar="RUN_DIR", help="skill transfer: start from RUN_DIR's low level "
+                   "(config init_low_level)")
+    p.add_argument("--freeze-low-level", action="store_true", help="do not train the low level "
+                   "(config freeze_low_level)")
     p.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="config overrides, e.g. ppo.lr_high=1e-3")
     p.set_defaults(fn=_cmd_train)
 

@@ -212,6 +212,13 @@ class TrainConfig:
             box's half-width), each exploring sample certified by the CBFs before the env
             executes it; off-policy, SAC's critics take the certified control ``u*`` and the
             actor's loss differentiates ``Q(o, u*(φ(o)))`` through the QP.
+        init_low_level: skill transfer: a run directory (its ``best.pt``) or a checkpoint file
+            whose low level (QP-parameter actor, low-level critic and its return normaliser)
+            this run starts from; its env's observation and QP parameters must have this env's
+            sizes. Empty: a fresh low level.
+        freeze_low_level: the low level is not trained (on-policy algorithms): with
+            ``init_low_level``, another run's skills executed as they are while a new high
+            level learns.
     """
 
     env: str = "lidar-target"
@@ -228,6 +235,8 @@ class TrainConfig:
     device: str = "cpu"
     threads: int = 0
     low_level_gradient: str = "score"
+    init_low_level: str = ""
+    freeze_low_level: bool = False
     ppo: PPOConfig = field(default_factory=PPOConfig)
     offpolicy: OffPolicyConfig = field(default_factory=OffPolicyConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)

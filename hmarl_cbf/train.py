@@ -33,9 +33,12 @@ def build(cfg: TrainConfig):
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
+    entry = get_algorithm(cfg.algo)
+    if cfg.freeze_low_level and not entry["on_policy"]:
+        raise ConfigError(f"config: freeze_low_level needs an on-policy algorithm, not {cfg.algo!r}")
     env = make_env(cfg.env, num_envs=cfg.num_envs, device=cfg.device, seed=cfg.seed, **cfg.env_args)
     skills, layer = env.make_skills(), env.make_safety_layer()
-    algo = get_algorithm(cfg.algo)["cls"]
+    algo = entry["cls"]
     target_dim = skills.skills[0].target(env).shape[-1]  # the skills' target vector (low-level input)
     agent = algo(env.obs_dim, env.global_state_dim, len(skills), skills.t_max, layer.spec, target_dim, cfg,
                  n_agents=env.n_agents)
@@ -101,6 +104,33 @@ def _regrouped(saved: dict, opt: torch.optim.Optimizer) -> dict:
         groups.append({**flat, "params": flat["params"][start:start + len(group["params"])]})
         start += len(group["params"])
     return {**saved, "param_groups": groups}
+
+
+#: what a low level is, in an agent's state dict (skill transfer, ``init_low_level``)
+LOW_LEVEL_PREFIXES = ("qp_actor.", "low_critic.", "low_value_norm.", "control_log_std")
+
+
+def transfer_low_level(source: str | Path, agent) -> Path:
+    """Load the low level of ``source`` (a run directory's ``best.pt``, or a checkpoint file)
+    into ``agent``; the rest of ``agent`` is untouched. Returns the checkpoint read."""
+    path = Path(source)
+    if path.is_dir():
+        path = path / "checkpoints" / "best.pt"
+    if not path.exists():
+        raise FileNotFoundError(f"init_low_level: {path} does not exist (pass a run directory with "
+                                "checkpoints/best.pt, or a checkpoint file)")
+    state = {k: v for k, v in _safe_load(path, "cpu")["agent"].items() if k.startswith(LOW_LEVEL_PREFIXES)}
+    own = agent.state_dict()
+    if not state:
+        raise ValueError(f"init_low_level: {path} holds no low level ({', '.join(LOW_LEVEL_PREFIXES)})")
+    for k, v in state.items():
+        if k not in own or own[k].shape != v.shape:
+            got = "absent here" if k not in own else f"{tuple(own[k].shape)} here"
+            raise ValueError(f"init_low_level: {path}'s low level does not fit this env/algorithm ({k}: "
+                             f"{tuple(v.shape)} there, {got}); transfer between envs with the same "
+                             "observation and QP-parameter sizes")
+    agent.load_state_dict(state, strict=False)
+    return path
 
 
 def load_checkpoint(path: Path, agent, cfg: TrainConfig, actors_only: bool = False) -> dict:
@@ -211,6 +241,8 @@ def train(cfg: TrainConfig | None = None, run_dir: str | Path = "runs/run", resu
         state = {k: payload[k] for k in ("iteration", "env_steps", "best_reward", "env")}
         gen.set_state(payload["generator"])
         torch.set_rng_state(payload["torch_rng"])
+    elif cfg.init_low_level:  # skill transfer: another run's low level to start from
+        transfer_low_level(cfg.init_low_level, agent)
     logger = RunLogger(run_dir)
     bar = None
     if progress:

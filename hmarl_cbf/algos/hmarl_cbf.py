@@ -58,6 +58,7 @@ class HMARLCBF(HierarchicalAgent):
         self.high_value_norm = ReturnNormalizer(cfg.ppo.value_norm)
         self.low_value_norm = ReturnNormalizer(cfg.ppo.value_norm)
         self.low_level_gradient = cfg.low_level_gradient
+        self.learns_low = not cfg.freeze_low_level
         # one parameter group per network, each gradient-clipped on its own (their flattened order
         # is that of the single group before, so older checkpoints' optimisers can be regrouped)
         high_groups = [{"params": list(self.skill_actor.parameters())}, {"params": list(self.high_critic.parameters())}]
@@ -179,6 +180,7 @@ class HMARLCBF(HierarchicalAgent):
         hl["adv"] = normalize(hl["adv"])
         ll["adv"] = normalize(ll["adv"])
         levels = (("high", hl, self.opt_high, self.high_value_norm), ("low", ll, self.opt_low, self.low_value_norm))
+        levels = levels if self.learns_low else levels[:1]  # freeze_low_level: only the high level learns
         no_loss = torch.zeros(())
         for level, data, opt, value_norm in levels:
             value_norm.update(data["ret"])
