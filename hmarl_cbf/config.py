@@ -19,6 +19,8 @@ from .names import did_you_mean
 
 #: values of ``TrainConfig.low_level_gradient``
 LOW_LEVEL_GRADIENTS = ("score", "through_qp")
+#: values of ``TrainConfig.low_level``
+LOW_LEVELS = ("cbf-qp", "fixed")
 
 
 class ConfigError(ValueError):
@@ -212,6 +214,11 @@ class TrainConfig:
             box's half-width), each exploring sample certified by the CBFs before the env
             executes it; off-policy, SAC's critics take the certified control ``u*`` and the
             actor's loss differentiates ``Q(o, u*(φ(o)))`` through the QP.
+        low_level: the low-level controller. ``cbf-qp``: the CBF-QP whose parameters the low
+            level learns (the paper's method); ``fixed`` (the paper's "fixed low-level
+            parameters" ablation): the same QP with every parameter at the upper bound of its
+            box, ``φ = spec.phi_max`` (the paper: "the boundaries of the feasible space"),
+            nothing learned at the low level (on-policy algorithms).
         init_low_level: skill transfer: a run directory (its ``best.pt``) or a checkpoint file
             whose low level (QP-parameter actor, low-level critic and its return normaliser)
             this run starts from; its env's observation and QP parameters must have this env's
@@ -235,6 +242,7 @@ class TrainConfig:
     device: str = "cpu"
     threads: int = 0
     low_level_gradient: str = "score"
+    low_level: str = "cbf-qp"
     init_low_level: str = ""
     freeze_low_level: bool = False
     ppo: PPOConfig = field(default_factory=PPOConfig)
@@ -264,6 +272,9 @@ class TrainConfig:
             raise ConfigError(f"config: unknown low_level_gradient {self.low_level_gradient!r}"
                               f"{did_you_mean(self.low_level_gradient, LOW_LEVEL_GRADIENTS)} "
                               f"(choose one of: {', '.join(LOW_LEVEL_GRADIENTS)})")
+        if self.low_level not in LOW_LEVELS:
+            raise ConfigError(f"config: unknown low_level {self.low_level!r}{did_you_mean(self.low_level, LOW_LEVELS)} "
+                              f"(choose one of: {', '.join(LOW_LEVELS)})")
         for ok, msg in checks:
             if not ok:
                 raise ConfigError(f"config: {msg}")

@@ -34,8 +34,9 @@ def build(cfg: TrainConfig):
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     entry = get_algorithm(cfg.algo)
-    if cfg.freeze_low_level and not entry["on_policy"]:
-        raise ConfigError(f"config: freeze_low_level needs an on-policy algorithm, not {cfg.algo!r}")
+    for key, on in (("freeze_low_level", cfg.freeze_low_level), ("low_level=fixed", cfg.low_level == "fixed")):
+        if on and not entry["on_policy"]:
+            raise ConfigError(f"config: {key} needs an on-policy algorithm, not {cfg.algo!r}")
     env = make_env(cfg.env, num_envs=cfg.num_envs, device=cfg.device, seed=cfg.seed, **cfg.env_args)
     skills, layer = env.make_skills(), env.make_safety_layer()
     algo = entry["cls"]

@@ -58,7 +58,9 @@ class HMARLCBF(HierarchicalAgent):
         self.high_value_norm = ReturnNormalizer(cfg.ppo.value_norm)
         self.low_value_norm = ReturnNormalizer(cfg.ppo.value_norm)
         self.low_level_gradient = cfg.low_level_gradient
-        self.learns_low = not cfg.freeze_low_level
+        # low_level=fixed: every QP parameter at the top of its box, nothing learned below
+        self.fixed_phi = spec.phi_max if cfg.low_level == "fixed" else None
+        self.learns_low = not (cfg.freeze_low_level or self.fixed_phi is not None)
         # one parameter group per network, each gradient-clipped on its own (their flattened order
         # is that of the single group before, so older checkpoints' optimisers can be regrouped)
         high_groups = [{"params": list(self.skill_actor.parameters())}, {"params": list(self.high_critic.parameters())}]
@@ -89,7 +91,10 @@ class HMARLCBF(HierarchicalAgent):
 
     def sample_qp_parameters(self, low_obs, deterministic: bool = False, generator=None):
         """``(φ [B, N, dim], raw, log π)``; ``φ = spec.squash(raw)`` (``through_qp``: the mean, its
-        exploration is in the controls, :meth:`act_low`)."""
+        exploration is in the controls, :meth:`act_low`; ``low_level=fixed``: ``φ_max``, log π 0)."""
+        if self.fixed_phi is not None:
+            phi = self.qp_parameters_mean(low_obs)
+            return phi, self.spec.unsquash(phi), torch.zeros(phi.shape[:-1], dtype=phi.dtype, device=phi.device)
         dist = self.qp_actor.dist(low_obs)
         if deterministic or self.low_level_gradient == "through_qp":
             raw = dist.mean
@@ -98,7 +103,9 @@ class HMARLCBF(HierarchicalAgent):
         return self.spec.squash(raw), raw, dist.log_prob(raw).sum(-1)
 
     def qp_parameters_mean(self, low_obs: torch.Tensor) -> torch.Tensor:
-        """``φ [..., dim]`` at the Gaussian's mean (differentiable)."""
+        """``φ [..., dim]`` at the Gaussian's mean (differentiable; ``low_level=fixed``: ``φ_max``)."""
+        if self.fixed_phi is not None:
+            return low_obs.new_full(low_obs.shape[:-1] + (self.spec.dim,), self.fixed_phi)
         return self.spec.squash(self.qp_actor.net(low_obs))
 
     def act_low(self, low_obs, inputs, layer, generator=None):
