@@ -9,12 +9,12 @@ import json
 
 import pytest
 import torch
+from conftest import moved
 
 from hmarl_cbf.algos.ppo import clipped_policy_loss, normalize, value_loss
 from hmarl_cbf.cli import main
 from hmarl_cbf.config import load_config
-from hmarl_cbf.rollout.collector import collect
-from hmarl_cbf.train import build, latest_checkpoint, train
+from hmarl_cbf.train import latest_checkpoint, train
 
 
 def tiny(**over):
@@ -99,17 +99,11 @@ def _losses(agent, batch, c):
     return out
 
 
-def test_one_ppo_update_moves_every_network_and_lowers_its_loss_on_the_batch():
+def test_one_ppo_update_moves_every_network_and_lowers_its_loss_on_the_batch(one_batch):
     """On one collected batch, four full-batch epochs: every trained network's parameters
     change, and each level's loss on that same batch goes down."""
     cfg = tiny(**{"ppo.epochs": 4, "ppo.minibatches": 1})
-    env, skills, layer, agent = build(cfg)
-    try:
-        gen = torch.Generator().manual_seed(0)
-        env.reset(seed=0)
-        batch, _ = collect(env, skills, layer, agent, cfg, gen)
-    finally:
-        env.close()
+    agent, batch, gen = one_batch(cfg)
     before = {k: v.clone() for k, v in agent.state_dict().items()}
     # the critics' targets in the units the update will use (merging the same batch's returns
     # again in update() leaves exact moments unchanged)
@@ -118,9 +112,7 @@ def test_one_ppo_update_moves_every_network_and_lowers_its_loss_on_the_batch():
     loss0 = _losses(agent, batch, cfg.ppo)
     agent.update(batch, gen)
     loss1 = _losses(agent, batch, cfg.ppo)
-    for net in ("skill_actor", "qp_actor", "high_critic", "low_critic"):
-        keys = [k for k in before if k.startswith(net + ".")]
-        assert keys and any(not torch.equal(before[k], agent.state_dict()[k]) for k in keys), net
+    assert all(moved(before, agent.state_dict()).values())
     assert loss1["high"] < loss0["high"] and loss1["low"] < loss0["low"], (loss0, loss1)
 
 

@@ -6,9 +6,9 @@ from __future__ import annotations
 
 import pytest
 import torch
+from conftest import moved
 
 from hmarl_cbf.config import ConfigError, load_config
-from hmarl_cbf.rollout.collector import collect
 from hmarl_cbf.train import build, train
 
 
@@ -19,9 +19,8 @@ def _cfg(**over):
     return load_config(overrides=pairs + [f"{k}={v}" for k, v in over.items()])
 
 
-def test_fixed_parameters_are_the_top_of_the_box_and_only_the_high_level_learns():
-    cfg = _cfg()
-    env, skills, layer, agent = build(cfg)
+def test_fixed_parameters_are_the_top_of_the_box():
+    env, skills, layer, agent = build(_cfg())
     try:
         gen = torch.Generator().manual_seed(0)
         obs = env.reset(seed=0)
@@ -32,15 +31,16 @@ def test_fixed_parameters_are_the_top_of_the_box_and_only_the_high_level_learns(
             assert torch.all(phi == layer.spec.phi_max) and torch.all(logp == 0)
         u, _ = layer(env.safety_inputs(skills.clf_targets()), phi)
         assert torch.isfinite(u).all()
-        batch, _ = collect(env, skills, layer, agent, cfg, gen)
     finally:
         env.close()
+
+
+def test_only_the_high_level_learns(one_batch):
+    agent, batch, gen = one_batch(_cfg())
     before = {k: v.clone() for k, v in agent.state_dict().items()}
     agent.update(batch, gen)
-    after = agent.state_dict()
-    moved = {net: any(not torch.equal(before[k], after[k]) for k in before if k.startswith(net + "."))
-             for net in ("skill_actor", "high_critic", "qp_actor", "low_critic")}
-    assert moved == {"skill_actor": True, "high_critic": True, "qp_actor": False, "low_critic": False}
+    assert moved(before, agent.state_dict()) == {"skill_actor": True, "high_critic": True, "qp_actor": False,
+                                                 "low_critic": False}
 
 
 def test_a_fixed_low_level_trains_and_evaluates(tmp_path):

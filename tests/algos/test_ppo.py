@@ -9,8 +9,6 @@ import torch
 
 from hmarl_cbf.algos.ppo import ReturnNormalizer
 from hmarl_cbf.config import load_config
-from hmarl_cbf.rollout.collector import collect
-from hmarl_cbf.train import build
 
 
 def test_return_normalizer_keeps_the_moments_of_everything_it_saw():
@@ -31,27 +29,20 @@ def test_return_normalizer_keeps_the_moments_of_everything_it_saw():
     assert torch.equal(off.normalize(seen), seen) and float(off.count) == 0.0
 
 
-def _updated(value_coef: float, value_norm: bool):
+def _updated(one_batch, value_coef: float, value_norm: bool):
     cfg = load_config(overrides=["env=lidar-target", "num_envs=2", "env_args.max_steps=8", "env_args.n_agents=3",
                                  "ppo.epochs=2", "ppo.minibatches=2", "ppo.max_grad_norm=0.01",
                                  f"ppo.value_coef={value_coef}", f"ppo.value_norm={str(value_norm).lower()}"])
-    torch.manual_seed(0)
-    env, skills, layer, agent = build(cfg)
-    try:
-        gen = torch.Generator().manual_seed(0)
-        env.reset(seed=0)
-        batch, _ = collect(env, skills, layer, agent, cfg, gen)
-    finally:
-        env.close()
+    agent, batch, _ = one_batch(cfg)
     agent.update(batch, torch.Generator().manual_seed(1))
     return agent
 
 
 @pytest.mark.parametrize("value_norm", [True, False])
-def test_a_critics_loss_scale_does_not_change_its_actors_update(value_norm):
+def test_a_critics_loss_scale_does_not_change_its_actors_update(one_batch, value_norm):
     """With a tight ``max_grad_norm``, scaling the critics' loss by 10⁴ changes the critics but
     not the actors: their gradients are clipped separately."""
-    a, b = _updated(0.5, value_norm), _updated(5000.0, value_norm)
+    a, b = _updated(one_batch, 0.5, value_norm), _updated(one_batch, 5000.0, value_norm)
     sa, sb = a.state_dict(), b.state_dict()
     for prefix in ("skill_actor.", "qp_actor."):
         for k in (k for k in sa if k.startswith(prefix)):

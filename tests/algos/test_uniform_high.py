@@ -7,11 +7,11 @@ from __future__ import annotations
 import json
 
 import torch
+from conftest import moved
 
 from hmarl_cbf.cli import main
 from hmarl_cbf.config import load_config
 from hmarl_cbf.rollout import LearnedSkillPolicy, run_episodes
-from hmarl_cbf.rollout.collector import collect
 from hmarl_cbf.train import build, train
 
 
@@ -40,21 +40,12 @@ def test_skills_are_uniform_over_the_available_ones():
         env.close()
 
 
-def test_its_update_trains_the_low_level_and_the_critic_not_the_skill_actor():
-    cfg = _cfg()
-    env, skills, layer, agent = build(cfg)
-    try:
-        gen = torch.Generator().manual_seed(0)
-        env.reset(seed=0)
-        batch, _ = collect(env, skills, layer, agent, cfg, gen)
-    finally:
-        env.close()
+def test_its_update_trains_the_low_level_and_the_critic_not_the_skill_actor(one_batch):
+    agent, batch, gen = one_batch(_cfg())
     before = {k: v.clone() for k, v in agent.state_dict().items()}
     agent.update(batch, gen)
-    after = agent.state_dict()
-    changed = {net: any(not torch.equal(before[k], after[k]) for k in before if k.startswith(net + "."))
-               for net in ("skill_actor", "high_critic", "qp_actor", "low_critic")}
-    assert changed == {"skill_actor": False, "high_critic": True, "qp_actor": True, "low_critic": True}
+    assert moved(before, agent.state_dict()) == {"skill_actor": False, "high_critic": True, "qp_actor": True,
+                                                 "low_critic": True}
 
 
 def test_its_evaluation_is_reproducible_from_its_seeds(tmp_path):
