@@ -24,6 +24,7 @@ ppo:
   entropy_high: 0.01
   entropy_low: 0.0
   value_coef: 0.5
+  value_norm: true
   max_grad_norm: 1.0
   anneal_lr: false
 offpolicy:
