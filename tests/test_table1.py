@@ -85,6 +85,9 @@ def test_a_variant_names_what_distinguishes_a_run():
     assert run_variant({"low_level_gradient": "score"}) == ""
     assert run_variant({"grouping": {"enabled": True, "group_size": 1}}) == "grouping(group_size=1)"
     assert run_variant({"grouping": {"enabled": False, "group_size": 1}}) == ""
+    assert run_variant({"low_level": "fixed"}) == "low_level=fixed"
+    assert run_variant({"init_low_level": "runs/a", "freeze_low_level": True}) == \
+        "init_low_level=runs/a + freeze_low_level=True"
 
 
 def test_table1_refuses_a_lidar_run_and_a_json_that_is_no_rollout(tmp_path, capsys):

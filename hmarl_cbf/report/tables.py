@@ -55,7 +55,7 @@ def run_variant(cfg: dict) -> str:
 
 
 #: Top-level config keys that make a variant when off their default (their default here).
-VARIANT_KEYS = {"low_level_gradient": "score"}
+VARIANT_KEYS = {"low_level_gradient": "score", "low_level": "cbf-qp", "init_low_level": "", "freeze_low_level": False}
 
 
 def load_run(run_dir: str | Path) -> dict:
