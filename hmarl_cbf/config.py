@@ -219,6 +219,10 @@ class TrainConfig:
             parameters" ablation): the same QP with every parameter at the upper bound of its
             box, ``φ = spec.phi_max`` (the paper: "the boundaries of the feasible space"),
             nothing learned at the low level (on-policy algorithms).
+        constraint_dropout: the paper's "random constraint dropout" ablation, in training and
+            evaluation: each agent's road-boundary rows (LiDAR: walls and obstacles) are left out
+            of its QP with this probability, per agent and step; passed to the env as its
+            ``constraint_dropout`` argument (0: never).
         init_low_level: skill transfer: a run directory (its ``best.pt``) or a checkpoint file
             whose low level (QP-parameter actor, low-level critic and its return normaliser)
             this run starts from; its env's observation and QP parameters must have this env's
@@ -243,6 +247,7 @@ class TrainConfig:
     threads: int = 0
     low_level_gradient: str = "score"
     low_level: str = "cbf-qp"
+    constraint_dropout: float = 0.0
     init_low_level: str = ""
     freeze_low_level: bool = False
     ppo: PPOConfig = field(default_factory=PPOConfig)
@@ -261,6 +266,7 @@ class TrainConfig:
             (self.ppo.epochs >= 1 and self.ppo.minibatches >= 1, "ppo.epochs and ppo.minibatches must be >= 1"),
             (self.keep_checkpoints >= 1, "keep_checkpoints must be >= 1"),
             (self.grouping.group_size >= 1, "grouping.group_size must be >= 1"),
+            (0.0 <= self.constraint_dropout < 1.0, "constraint_dropout must lie in [0, 1)"),
             (min(self.offpolicy.buffer_high, self.offpolicy.buffer_low, self.offpolicy.batch_high,
                  self.offpolicy.batch_low) >= 1, "offpolicy buffer and batch sizes must be >= 1"),
             (0.0 < self.offpolicy.tau <= 1.0, "offpolicy.tau must lie in (0, 1]"),

@@ -28,6 +28,12 @@ from .rollout.collector import collect
 CHECKPOINT_VERSION = 1
 
 
+def env_arguments(cfg: TrainConfig) -> dict:
+    """The env arguments of a run: ``env_args`` plus the ablation that lives in the env
+    (``constraint_dropout``, when set)."""
+    return {**cfg.env_args, **({"constraint_dropout": cfg.constraint_dropout} if cfg.constraint_dropout else {})}
+
+
 def build(cfg: TrainConfig):
     """Env batch, skills, safety layer and agent of a config."""
     if cfg.threads:
@@ -37,7 +43,7 @@ def build(cfg: TrainConfig):
     for key, on in (("freeze_low_level", cfg.freeze_low_level), ("low_level=fixed", cfg.low_level == "fixed")):
         if on and not entry["on_policy"]:
             raise ConfigError(f"config: {key} needs an on-policy algorithm, not {cfg.algo!r}")
-    env = make_env(cfg.env, num_envs=cfg.num_envs, device=cfg.device, seed=cfg.seed, **cfg.env_args)
+    env = make_env(cfg.env, num_envs=cfg.num_envs, device=cfg.device, seed=cfg.seed, **env_arguments(cfg))
     skills, layer = env.make_skills(), env.make_safety_layer()
     algo = entry["cls"]
     target_dim = skills.skills[0].target(env).shape[-1]  # the skills' target vector (low-level input)
@@ -210,7 +216,7 @@ class RunLogger:
 
 def evaluate_agent(agent, cfg: TrainConfig, episodes: int, env_args: dict | None = None, keep_trajectories=False):
     """Greedy policy on the fixed evaluation seeds (``cfg.eval_seed``)."""
-    args = {**cfg.env_args, **(env_args or {})}
+    args = {**env_arguments(cfg), **(env_args or {})}
     agent.eval()
     try:
         return run_episodes(cfg.env, episodes=episodes, seed=cfg.eval_seed, env_args=args, device=cfg.device,

@@ -99,6 +99,9 @@ class BatchedMultiAgentEnv(ABC):
     action_dim: int
     cost_names: tuple[str, ...]
     max_steps: int
+    #: the safety layer's families that keep an agent inside its space (the LiDAR arena walls and
+    #: obstacles, MetaDrive's road boundary): what the ``constraint_dropout`` ablation drops
+    boundary_families: tuple[str, ...] = ()
 
     def __init__(self, num_envs: int, device: str | torch.device = "cpu", dtype=torch.float32):
         if num_envs < 1:
@@ -117,6 +120,14 @@ class BatchedMultiAgentEnv(ABC):
     def seed(self, seed: int) -> None:
         """Seed the env's random generator (all later resets follow from it)."""
         self.generator.manual_seed(int(seed))
+
+    def _with_dropout(self, inputs):
+        """``inputs`` after the env argument ``constraint_dropout`` (the paper's ablation): each
+        agent's :attr:`boundary_families` rows masked with that probability, drawn from the env's
+        generator at every call; unchanged at 0 (the default)."""
+        from ..safety.dropout import drop_constraints
+
+        return drop_constraints(inputs, self.boundary_families, self.cfg.constraint_dropout, self.generator)
 
     @abstractmethod
     def reset(self, seed: int | None = None, env_mask: torch.Tensor | None = None) -> torch.Tensor:

@@ -55,7 +55,8 @@ def run_variant(cfg: dict) -> str:
 
 
 #: Top-level config keys that make a variant when off their default (their default here).
-VARIANT_KEYS = {"low_level_gradient": "score", "low_level": "cbf-qp", "init_low_level": "", "freeze_low_level": False}
+VARIANT_KEYS = {"low_level_gradient": "score", "low_level": "cbf-qp", "constraint_dropout": 0.0, "init_low_level": "",
+                "freeze_low_level": False}
 
 
 def load_run(run_dir: str | Path) -> dict:

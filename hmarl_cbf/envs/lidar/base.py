@@ -49,6 +49,9 @@ class LidarEnvConfig:
         safety_neighbors: nearest neighbours given CBF rows in the safety layer (capped).
         start_min_distance: starts (and goals) are farther apart than this; obstacles are
             inflated by half of it when sampling (DGPPO: ``2.2 r``; ``0`` means that default).
+        constraint_dropout: the paper's "random constraint dropout" ablation: each agent's
+            wall and obstacle rows are left out of its QP with this probability, per agent and
+            step (0: never).
     """
 
     n_agents: int = 8
@@ -69,9 +72,11 @@ class LidarEnvConfig:
     obs_neighbors: int = 6
     safety_neighbors: int = 4
     start_min_distance: float = 0.0
+    constraint_dropout: float = 0.0
 
     def validate(self) -> None:
         checks = [
+            (0.0 <= self.constraint_dropout < 1.0, "constraint_dropout must lie in [0, 1)"),
             (self.n_agents >= 1, "n_agents must be >= 1"),
             (self.n_obstacles >= 0, "n_obstacles must be >= 0"),
             (self.area_size > 0 and self.dt > 0 and self.max_steps >= 1, "area_size, dt, max_steps must be > 0"),
@@ -97,6 +102,7 @@ class LidarEnv(BatchedMultiAgentEnv):
     """Base class of the LiDAR envs; see the module docstring for the state layout."""
 
     cost_names = ("agent", "obstacle")
+    boundary_families = ("obstacles", "arena_x", "arena_y")
     #: the goal part of the observation is ``goal_slots × 2`` relative positions
     goal_slots_all: bool = False
 
@@ -407,4 +413,5 @@ class LidarEnv(BatchedMultiAgentEnv):
         wall = torch.stack([a - p, p], -1) < c.comm_radius  # [B, N, axis, (upper, lower)]
         mask["arena_x"], mask["arena_y"] = wall[:, :, 0], wall[:, :, 1]
         lb, ub = self.control_bounds()
-        return SafetyInputs(self.states, others, mask, targets=dict(targets or {}), u_lb=lb, u_ub=ub)
+        inputs = SafetyInputs(self.states, others, mask, targets=dict(targets or {}), u_lb=lb, u_ub=ub)
+        return self._with_dropout(inputs)

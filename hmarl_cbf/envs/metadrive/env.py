@@ -146,6 +146,9 @@ class MetaDriveEnvConfig:
             workers use the other cores, and the per-step tensors are tiny (``0``: leave as is).
         metadrive: extra MetaDrive config entries (advanced; passed through unchecked; 3D
             rendering needs the real assets).
+        constraint_dropout: the paper's "random constraint dropout" ablation: each vehicle's
+            road-boundary rows are left out of its QP with this probability, per vehicle and
+            step (0: never).
     """
 
     n_agents: int = 0
@@ -172,8 +175,11 @@ class MetaDriveEnvConfig:
     relax_by_value: bool = False
     torch_threads: int = 1
     metadrive: dict[str, Any] = field(default_factory=dict)
+    constraint_dropout: float = 0.0
 
     def validate(self) -> None:
+        if not 0.0 <= self.constraint_dropout < 1.0:
+            raise EnvArgumentError(f"constraint_dropout must lie in [0, 1), got {self.constraint_dropout}")
         if self.n_agents < 0:
             raise EnvArgumentError(f"n_agents must be >= 1, got {self.n_agents}")
         if not 2.0 <= self.lane_width <= 6.0:
@@ -200,6 +206,7 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
     dynamics_name = "frenet_bicycle"
     action_dim = 2
     cost_names = CLEARANCES
+    boundary_families = ("road",)
 
     def __init__(self, num_envs: int = 1, device="cpu", seed: int = 0, dtype=torch.float32, **kwargs):
         super().__init__(num_envs, device, dtype)
@@ -555,11 +562,10 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         # curve pulls against the heading CLF: lateral errors of metres in junction turns)
         follow = self.model.lane_following_steer(a["x"])
         u_ref = np.stack([np.clip(follow, lb[..., 0], ub[..., 0]), np.zeros_like(follow)], -1).astype(float_type)
-        return SafetyInputs(self.states, {k: t(v) for k, v in others.items()}, {k: t(v) for k, v in masks.items()},
-                            context={"road": t(edges), "speed_limit": t(limit_ctx),
-                                     "heading_limit": t(heading_ctx)},
-                            targets={k: t(v) for k, v in clf_targets.items()},
-                            u_lb=t(lb), u_ub=t(ub), u_ref=t(u_ref))
+        return self._with_dropout(SafetyInputs(
+            self.states, {k: t(v) for k, v in others.items()}, {k: t(v) for k, v in masks.items()},
+            context={"road": t(edges), "speed_limit": t(limit_ctx), "heading_limit": t(heading_ctx)},
+            targets={k: t(v) for k, v in clf_targets.items()}, u_lb=t(lb), u_ub=t(ub), u_ref=t(u_ref)))
 
 
 class _Tensors(dict):
