@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from ..names import did_you_mean
+from ..safety.dropout import drop_constraints
 
 
 @dataclass
@@ -125,8 +126,6 @@ class BatchedMultiAgentEnv(ABC):
         """``inputs`` after the env argument ``constraint_dropout`` (the paper's ablation): each
         agent's :attr:`boundary_families` rows masked with that probability, drawn from the env's
         generator at every call; unchanged at 0 (the default)."""
-        from ..safety.dropout import drop_constraints
-
         return drop_constraints(inputs, self.boundary_families, self.cfg.constraint_dropout, self.generator)
 
     @abstractmethod
