@@ -799,3 +799,21 @@ def test_a_metadrive_episode_is_the_same_however_the_episodes_are_batched():
         assert env._episode_seeds != episode_seeds(30001, [0])
     finally:
         env.close()
+
+
+def test_the_features_observation_carries_the_escape_side_of_an_ending_lane():
+    """The road features end with the side a vehicle's ending lane escapes to (what the rules
+    read to change lanes): the merging ramp's vehicles see ``-1`` (left, onto the main road)."""
+    from hmarl_cbf.envs.metadrive.observation import EGO_DIM
+
+    env = make_env("metadrive-merging", processes=False, n_agents=15, max_steps=200)
+    try:
+        column, seen = 19 + EGO_DIM + 8, set()
+        for step in range(200):
+            _uniform_steps(env, 1, seed=step)
+            escape = env.lane_escape()[env.alive]
+            assert torch.equal(env.observation()[..., column][env.alive], escape.to(env.dtype))
+            seen |= set(escape.tolist())
+        assert -1.0 in seen and 0.0 in seen
+    finally:
+        env.close()

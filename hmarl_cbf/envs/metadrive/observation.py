@@ -9,8 +9,9 @@ already has, scaled to about ``[-1, 1]``:
 
 - the ego's Frenet state: ``d / lane_width``, ``ψ``, ``v / 20``, ``10 κ``;
 - the road: edges ``d_lo / 10``, ``d_hi / 10``, whether each side is marked, lane index and
-  lane count over 4, the route's speed limit ahead ``/ 20`` and the distance to the end of an
-  ending lane ``/ 50`` (1 where the lane goes on);
+  lane count over 4, the route's speed limit ahead ``/ 20``, the distance to the end of an
+  ending lane ``/ 50`` (1 where the lane goes on) and the side it escapes to (``-1`` left,
+  ``+1`` right, 0 where the lane goes on: the lane change that keeps the vehicle going);
 - the ``K`` nearest vehicles and ``O`` nearest booths in the ego's lane frame, each
   ``(Δp / 30, Δd / 10, Δṗ / 20, ḋ / 10, ℓ / 5, w / 5, present)`` (zeros when absent).
 """
@@ -19,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-EGO_DIM, ROAD_DIM, OBJECT_DIM = 4, 8, 7
+EGO_DIM, ROAD_DIM, OBJECT_DIM = 4, 9, 7
 OBSERVATIONS = ("features", "lidar")
 
 
@@ -42,14 +43,16 @@ def _objects(objects: np.ndarray, mask: np.ndarray, x: np.ndarray, p_dot: np.nda
 
 
 def feature_observation(state: np.ndarray, x: np.ndarray, lane: np.ndarray, edges: np.ndarray,
-                        marked: np.ndarray, speed_limit: np.ndarray, lane_end: np.ndarray, others: np.ndarray,
-                        others_mask: np.ndarray, obstacles: np.ndarray, obstacles_mask: np.ndarray) -> np.ndarray:
+                        marked: np.ndarray, speed_limit: np.ndarray, lane_end: np.ndarray, lane_escape: np.ndarray,
+                        others: np.ndarray, others_mask: np.ndarray, obstacles: np.ndarray,
+                        obstacles_mask: np.ndarray) -> np.ndarray:
     """``[A, features_dim]`` float32 observations of ``A`` vehicles.
 
     Args:
         state: ``[A, S]`` MetaDrive's ego + navigation state.
         x: ``[A, 5]`` Frenet state; ``lane [A, 4]``, ``edges [A, 2]``, ``marked [A, 2]`` as the
-            worker's arrays; ``speed_limit, lane_end [A]`` [m/s], [m] (``inf``: none).
+            worker's arrays; ``speed_limit, lane_end [A]`` [m/s], [m] (``inf``: none); ``lane_escape [A]`` the
+            escape side (:meth:`~.route.RouteProfiles.escape`).
         others, obstacles: ``[A, K, 6]``, ``[A, O, 6]`` objects with masks ``[A, K]``, ``[A, O]``.
     """
     (A, S), K, O = state.shape, others.shape[1], obstacles.shape[1]
@@ -65,6 +68,7 @@ def feature_observation(state: np.ndarray, x: np.ndarray, lane: np.ndarray, edge
     road[:, 4:6] = lane[:, 0:2] / 4.0
     road[:, 6] = np.minimum(speed_limit, 30.0) / 20.0
     road[:, 7] = np.minimum(lane_end, 50.0) / 50.0
+    road[:, 8] = lane_escape
     at = S + EGO_DIM + ROAD_DIM
     out[:, at:at + OBJECT_DIM * K] = _objects(others, others_mask, x, p_dot)
     out[:, at + OBJECT_DIM * K:] = _objects(obstacles, obstacles_mask, x, p_dot)

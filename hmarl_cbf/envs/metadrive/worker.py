@@ -551,8 +551,9 @@ class SlotWorker:
         if self.observation == "features":
             state = out["obs"][idx]
             obs = feature_observation(state, x, out["lane"][idx], out["edges"][idx], out["marked"][idx],
-                                      out["speed_limit"][idx], out["lane_end"][idx], out["others"][idx],
-                                      out["others_mask"][idx], out["obstacles"][idx], out["obstacles_mask"][idx])
+                                      out["speed_limit"][idx], out["lane_end"][idx], out["lane_escape"][idx],
+                                      out["others"][idx], out["others_mask"][idx], out["obstacles"][idx],
+                                      out["obstacles_mask"][idx])
             out["obs"] = np.zeros((N, obs.shape[1]), np.float32)
             out["obs"][idx] = obs
         return out
