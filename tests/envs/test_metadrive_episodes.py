@@ -319,6 +319,8 @@ def test_observation_modes_and_bad_names():
 
 
 def test_features_observation_holds_the_features_it_documents():
+    from hmarl_cbf.envs.metadrive.observation import EGO_DIM, ROAD_DIM
+
     env = make_env("metadrive-intersection", processes=False, n_agents=8)
     try:
         for _ in range(10):
@@ -330,7 +332,8 @@ def test_features_observation_holds_the_features_it_documents():
         assert obs[s, state + 2] == pytest.approx(x[3] / 20.0, rel=1e-5)  # v / 20
         assert obs[s, state + 3] == pytest.approx(10 * x[4], abs=1e-6)  # 10 κ
         assert obs[s, state + 4] == pytest.approx(np.clip(a["edges"][0, s, 0] / 10, -3, 3), rel=1e-5)
-        first = state + 4 + 8  # the nearest neighbour, relative
+        assert obs[s, state + EGO_DIM + ROAD_DIM - 1] == a["lane_escape"][0, s]  # the escape side, last
+        first = state + EGO_DIM + ROAD_DIM  # the nearest neighbour, relative
         if a["others_mask"][0, s, 0]:
             assert obs[s, first] == pytest.approx((a["others"][0, s, 0, 0] - x[0]) / 30.0, abs=1e-5)
             assert obs[s, first + 6] == 1.0
