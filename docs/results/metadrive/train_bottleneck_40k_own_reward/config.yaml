@@ -14,6 +14,7 @@ device: cpu
 threads: 0
 low_level_gradient: score
 low_level: cbf-qp
+constraint_dropout: 0.0
 init_low_level: ''
 freeze_low_level: false
 ppo:
