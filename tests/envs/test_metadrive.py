@@ -40,7 +40,9 @@ def test_unknown_argument_is_rejected_before_metadrive_starts():
         make_env("metadrive-intersection", max_step=10)
 
 
-def _uniform_steps(env, steps: int, seed: int = 0):
+def _uniform_steps(env, steps: int, seed: int = 0, after_step=None):
+    """``steps`` env steps under uniform skills through the safety layer; ``after_step(env)``, if
+    given, is called after each."""
     skills, layer = env.make_skills(), env.make_safety_layer()
     policy = UniformSkillPolicy(layer.spec.default(env.dtype), torch.Generator().manual_seed(seed))
     obs, ended = env.observation(), torch.ones(env.num_envs, env.n_agents, dtype=torch.bool)
@@ -53,6 +55,8 @@ def _uniform_steps(env, steps: int, seed: int = 0):
             res = env.step(u)
             obs, ended = res.obs, skills.advance(env) | env.respawned
             infos.append((res, info))
+            if after_step is not None:
+                after_step(env)
     return skills, infos
 
 
@@ -804,16 +808,18 @@ def test_a_metadrive_episode_is_the_same_however_the_episodes_are_batched():
 def test_the_features_observation_carries_the_escape_side_of_an_ending_lane():
     """The road features end with the side a vehicle's ending lane escapes to (what the rules
     read to change lanes): the merging ramp's vehicles see ``-1`` (left, onto the main road)."""
-    from hmarl_cbf.envs.metadrive.observation import EGO_DIM
+    from hmarl_cbf.envs.metadrive.observation import EGO_DIM, ROAD_DIM
 
     env = make_env("metadrive-merging", processes=False, n_agents=15, max_steps=200)
+    column, seen = 19 + EGO_DIM + ROAD_DIM - 1, set()
+
+    def check(env):
+        escape = env.lane_escape()[env.alive]
+        assert torch.equal(env.observation()[..., column][env.alive], escape.to(env.dtype))
+        seen.update(escape.tolist())
+
     try:
-        column, seen = 19 + EGO_DIM + 8, set()
-        for step in range(200):
-            _uniform_steps(env, 1, seed=step)
-            escape = env.lane_escape()[env.alive]
-            assert torch.equal(env.observation()[..., column][env.alive], escape.to(env.dtype))
-            seen |= set(escape.tolist())
+        _uniform_steps(env, 200, after_step=check)
         assert -1.0 in seen and 0.0 in seen
     finally:
         env.close()

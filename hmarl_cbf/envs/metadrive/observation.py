@@ -51,8 +51,8 @@ def feature_observation(state: np.ndarray, x: np.ndarray, lane: np.ndarray, edge
     Args:
         state: ``[A, S]`` MetaDrive's ego + navigation state.
         x: ``[A, 5]`` Frenet state; ``lane [A, 4]``, ``edges [A, 2]``, ``marked [A, 2]`` as the
-            worker's arrays; ``speed_limit, lane_end [A]`` [m/s], [m] (``inf``: none); ``lane_escape [A]`` the
-            escape side (:meth:`~.route.RouteProfiles.escape`).
+            worker's arrays; ``speed_limit, lane_end [A]`` [m/s], [m] (``inf``: none);
+            ``lane_escape [A]`` the escape side (:meth:`~.route.RouteProfiles.escape`).
         others, obstacles: ``[A, K, 6]``, ``[A, O, 6]`` objects with masks ``[A, K]``, ``[A, O]``.
     """
     (A, S), K, O = state.shape, others.shape[1], obstacles.shape[1]
