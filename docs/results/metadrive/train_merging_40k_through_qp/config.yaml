@@ -13,6 +13,10 @@ keep_checkpoints: 3
 device: cpu
 threads: 0
 low_level_gradient: through_qp
+low_level: cbf-qp
+constraint_dropout: 0.0
+init_low_level: ''
+freeze_low_level: false
 ppo:
   lr_high: 0.0005
   lr_low: 0.0003
@@ -24,6 +28,7 @@ ppo:
   entropy_high: 0.01
   entropy_low: 0.0
   value_coef: 0.5
+  value_norm: true
   max_grad_norm: 1.0
   anneal_lr: false
 offpolicy:
