@@ -12,7 +12,7 @@ $(STAMP): pyproject.toml
 	$(PIP) install -q --upgrade pip
 	# CPU wheel of torch (lies on this machine's disk; elsewhere a normal PyPI install)
 	$(PIP) install -q torch==2.13.0
-	$(PIP) install -q -e ".[test,metadrive]"
+	$(PIP) install -q -e ".[test,metadrive,ray]"
 	# MetaDrive's assets: downloaded when possible, else its physics-only mode (says which)
 	$(VENV)/bin/hmarl metadrive-setup
 	touch $(STAMP)
@@ -31,7 +31,7 @@ demo: setup
 
 # The other QP layers compared by `hmarl bench qp` (qpth declares numpy<2 but runs on numpy 2).
 bench-deps: setup
-	$(PIP) install -q -e ".[test,metadrive,bench]"
+	$(PIP) install -q -e ".[test,metadrive,ray,bench]"
 	$(PIP) install -q --no-deps qpth==0.0.18
 
 bench: bench-deps

@@ -428,11 +428,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from .envs.metadrive.pool import WorkerError
+
     args = build_parser().parse_args(argv)
     try:
         return args.fn(args)
     except (ValueError, KeyError, FileNotFoundError, FileExistsError) as err:
         print(f"hmarl: error: {err}", file=sys.stderr)
+        return 2
+    except WorkerError as err:  # a MetaDrive worker died or raised: what happened, and the error's own line
+        lines = [line.strip() for line in str(err).splitlines() if line.strip()]
+        print(f"hmarl: error: {' '.join(lines[:1] + lines[1:][-1:])}", file=sys.stderr)
         return 2
 
 

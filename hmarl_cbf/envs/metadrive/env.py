@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ...names import did_you_mean
 from ...safety import (
     FrenetBicycle,
     SafetyInputs,
@@ -55,6 +56,8 @@ from .worker import VEHICLE_LENGTH, VEHICLE_WIDTH
 
 #: The true clearances every rollout measures (barrier families of the driving suite).
 CLEARANCES = ("vehicles", "obstacles", "road")
+#: What steps the envs (``backend``): worker processes here, or Ray actors.
+BACKENDS = ("local", "ray")
 #: Heading CLF: desired heading ``ψ_max tanh(k (d_T − d) / ψ_max)`` (gain ``k`` [rad/m], ``ψ_max`` [rad]).
 HEADING_GAIN, HEADING_MAX = 0.3, 0.15
 #: The heading CLF's gain falls with speed, ``k = min(HEADING_GAIN, 1 / (LATERAL_TIME · v))``: near its
@@ -120,6 +123,11 @@ class MetaDriveEnvConfig:
         processes: run each env in its own worker process (``False``: in this process; needs
             ``num_envs = 1``, and only one such env may exist per process — MetaDrive's engine
             is a singleton).
+        backend: what steps the envs: ``"local"`` (worker processes on this machine,
+            :mod:`.pool`) or ``"ray"`` (one Ray actor each, on this machine or a cluster:
+            :mod:`.ray_pool`; the optional ``ray`` extra). Both give the same numbers.
+        ray_address: with ``backend=ray``, the Ray cluster to join (``auto``: the one this
+            machine belongs to); empty: a local Ray with this machine's cores.
         sensing_radius: other vehicles / booths within this distance are safety features [m].
         max_neighbors, max_obstacles: how many of them (nearest first).
         headway: time headway ``τ`` [s] of the speed-dependent safety radius.
@@ -157,6 +165,8 @@ class MetaDriveEnvConfig:
     observation: str = "features"
     driver: str = "qp"
     processes: bool = True
+    backend: str = "local"
+    ray_address: str = ""
     sensing_radius: float = 30.0
     max_neighbors: int = 6
     max_obstacles: int = 2
@@ -188,6 +198,12 @@ class MetaDriveEnvConfig:
             raise EnvArgumentError(f"max_steps must be >= 1, got {self.max_steps}")
         if self.observation not in OBSERVATIONS:
             raise EnvArgumentError(f"unknown observation {self.observation!r}; choose one of {', '.join(OBSERVATIONS)}")
+        if self.backend not in BACKENDS:
+            raise EnvArgumentError(f"unknown backend {self.backend!r}{did_you_mean(self.backend, BACKENDS)}; "
+                                   f"choose one of {', '.join(BACKENDS)}")
+        if self.backend == "ray" and not self.processes:
+            raise EnvArgumentError("backend=ray runs every env in a Ray actor; processes=false (this process) "
+                                   "needs backend=local")
         if self.driver not in ("qp", "idm"):
             raise EnvArgumentError(f"unknown driver {self.driver!r}; choose qp or idm")
         if not HEADING_MAX < self.heading_limit < 1.0:
@@ -224,13 +240,19 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
                              action_map=vars(self.action_map), observation=c.observation,
                              lateral_accel=c.lateral_accel, brake=c.route_brake, driver=c.driver,
                              right_of_way=c.right_of_way)
-        from .pool import WorkerPool
-
         if c.torch_threads > 0:
             torch.set_num_threads(c.torch_threads)
         float_dtype = {torch.float32: "<f4", torch.float64: "<f8"}[dtype]
-        self.pool = WorkerPool([worker_kwargs] * num_envs, processes=c.processes, shared=("reset", "step"),
-                               shared_float_dtype=float_dtype)
+        if c.backend == "ray":
+            from .ray_pool import RayWorkerPool
+
+            self.pool = RayWorkerPool([worker_kwargs] * num_envs, shared=("reset", "step"),
+                                      shared_float_dtype=float_dtype, address=c.ray_address)
+        else:
+            from .pool import WorkerPool
+
+            self.pool = WorkerPool([worker_kwargs] * num_envs, processes=c.processes, shared=("reset", "step"),
+                                   shared_float_dtype=float_dtype)
         self.seed(seed)
         self._episode_seeds = [seed * 1000 + k for k in range(num_envs)]
         self._data: list[dict[str, Any]] = [{}] * num_envs

@@ -318,10 +318,13 @@ class WorkerPool:
         return len(self._local) if not self.processes else len(self._conns)
 
     def _send(self, i: int, message) -> None:
-        if self._mailboxes[i] is not None:
-            self._mailboxes[i].post(self._conns[i], message)
-        else:
-            self._conns[i].send(message)
+        try:
+            if self._mailboxes[i] is not None:
+                self._mailboxes[i].post(self._conns[i], message)
+            else:
+                self._conns[i].send(message)
+        except OSError as err:  # a broken pipe: the worker is gone
+            raise WorkerError(WORKER_DIED) from err
 
     def _answer(self, i: int):
         box, conn = self._mailboxes[i], self._conns[i]
@@ -342,7 +345,7 @@ class WorkerPool:
                 pass
         try:
             return conn.recv()
-        except EOFError as err:
+        except (EOFError, OSError) as err:  # closed, or reset by a killed process
             raise WorkerError(WORKER_DIED) from err
 
     @staticmethod

@@ -1,0 +1,95 @@
+"""The backends of the driving suite on the real MetaDrive: the local worker processes and Ray
+actors (``backend=ray``, a local Ray with 2 CPUs). An env steps to the same numbers on both, a
+worker that dies is one clear error on both (one line from the command line), and without Ray
+the Ray backend fails with one line that says how to install it."""
+
+import re
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from hmarl_cbf import cli
+from hmarl_cbf.envs import EnvArgumentError, make_env
+from hmarl_cbf.envs.metadrive.pool import WORKER_DIED, WorkerError
+from hmarl_cbf.envs.metadrive.ray_pool import RAY_MISSING, RAY_WORKER_DIED, RayMissingError, init_ray
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    ray = init_ray(num_cpus=2)
+    yield ray
+    ray.shutdown()
+
+
+def test_a_ray_env_steps_to_the_same_numbers_as_the_local_pool(local_ray):
+    """Merging, seed 3, 200 steps of the same controls (full throttle, random steering: vehicles
+    leave the road and respawn): observations, rewards, alive masks, respawns and every feature
+    array agree."""
+    envs = {b: make_env("metadrive-merging", num_envs=1, seed=3, backend=b) for b in ("local", "ray")}
+    try:
+        gen = torch.Generator().manual_seed(0)
+        lo, hi = envs["local"].model.control_bounds()
+        respawns = 0
+        for _ in range(200):
+            u = lo + (hi - lo) * torch.rand(1, envs["local"].n_agents, 2, generator=gen)
+            u[..., 1] = hi[1]
+            res = {b: env.step(u) for b, env in envs.items()}
+            for name in ("obs", "reward", "done"):
+                assert torch.equal(getattr(res["local"], name), getattr(res["ray"], name)), name
+            assert torch.equal(envs["local"].alive, envs["ray"].alive)
+            assert torch.equal(envs["local"].respawned, envs["ray"].respawned)
+            respawns += int(envs["local"].respawned.sum())
+            for key, value in envs["local"]._np.items():
+                assert np.array_equal(value, envs["ray"]._np[key], equal_nan=True), key
+        assert respawns > 0  # the comparison covered respawns
+    finally:
+        for env in envs.values():
+            env.close()
+
+
+def test_a_ray_worker_that_dies_is_one_clear_error(local_ray):
+    env = make_env("metadrive-merging", num_envs=1, seed=0, backend="ray")
+    try:
+        local_ray.kill(env.pool._actors[0])
+        with pytest.raises(WorkerError, match=re.escape(RAY_WORKER_DIED)):
+            env.step(torch.zeros(1, env.n_agents, 2))
+    finally:
+        env.close()
+
+
+def test_a_local_worker_that_is_killed_is_one_clear_error():
+    env = make_env("metadrive-merging", num_envs=1, seed=0)
+    try:
+        env.pool._procs[0].kill()
+        env.pool._procs[0].join()
+        with pytest.raises(WorkerError, match=re.escape(WORKER_DIED)):
+            env.step(torch.zeros(1, env.n_agents, 2))
+    finally:
+        env.close()
+
+
+def test_the_command_line_reports_a_worker_error_in_one_line(monkeypatch, capsys):
+    def fails(args):
+        raise WorkerError("a MetaDrive worker failed:\nTraceback (most recent call last):\n  File ...\nValueError: bad")
+
+    monkeypatch.setattr(cli, "_cmd_rollout", fails)
+    assert cli.main(["rollout", "--env", "metadrive-merging"]) == 2
+    err = capsys.readouterr().err
+    assert err == "hmarl: error: a MetaDrive worker failed: ValueError: bad\n"
+
+
+def test_without_ray_the_backend_says_how_to_install_it(monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError
+    with pytest.raises(RayMissingError, match="pip install") as err:
+        make_env("metadrive-merging", num_envs=1, backend="ray")
+    assert str(err.value) == RAY_MISSING and "\n" not in RAY_MISSING
+    assert isinstance(err.value, EnvArgumentError)  # the CLI prints it as one line
+
+
+def test_backend_arguments_are_checked():
+    with pytest.raises(EnvArgumentError, match="did you mean 'ray'"):
+        make_env("metadrive-merging", backend="rey")
+    with pytest.raises(EnvArgumentError, match="processes=false"):
+        make_env("metadrive-merging", backend="ray", processes=False)
