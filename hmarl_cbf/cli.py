@@ -10,6 +10,7 @@ HMARL-CBF on ``lidar-target``, write the table, the learning curves and a rollou
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 
@@ -322,6 +323,10 @@ def _add_output_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--failures", help="driving suite: write a map of where each vehicle failed, all episodes (PNG)")
 
 
+RAY_ADDRESS_HELP = ("with --env-arg backend=ray: the Ray cluster to join (auto: the one this machine belongs to; "
+                    "default: a local Ray with this machine's cores)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hmarl", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -353,6 +358,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=3,
                    help="timed blocks per configuration (the best is kept; MetaDrive: all are timed)")
     p.add_argument("--env-arg", action="append", metavar="KEY=VALUE", help="env argument (repeatable)")
+    p.add_argument("--ray-address", metavar="ADDRESS", help=RAY_ADDRESS_HELP)
     p.set_defaults(fn=_cmd_bench_env)
 
     p = sub.add_parser("render", help="pictures / videos from an exported trajectory file (.npz)")
@@ -379,6 +385,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--batch", type=int, default=256, help="episodes run in parallel")
     p.add_argument("--env-arg", action="append", metavar="KEY=VALUE", help="env argument (repeatable)")
+    p.add_argument("--ray-address", metavar="ADDRESS", help=RAY_ADDRESS_HELP)
     _add_output_args(p)
     p.set_defaults(fn=_cmd_rollout)
 
@@ -389,6 +396,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run-dir", help="run directory (default runs/<env>_<algo>[/seed_S])")
     p.add_argument("--seeds", nargs="+", action=_SeedsAction, help="train one run per seed")
     p.add_argument("--env-arg", action="append", metavar="KEY=VALUE", help="env argument (repeatable)")
+    p.add_argument("--ray-address", metavar="ADDRESS", help=RAY_ADDRESS_HELP)
     p.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR from its last checkpoint")
     p.add_argument("--init-low-level", metavar="RUN_DIR", help="skill transfer: start from RUN_DIR's low level "
                    "(config init_low_level)")
@@ -403,6 +411,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, help="evaluate on the episodes of this seed (default: the run's eval_seed)")
     p.add_argument("--checkpoint", choices=["best", "last"], default="best")
     p.add_argument("--env-arg", action="append", metavar="KEY=VALUE", help="env override (generalisation tests)")
+    p.add_argument("--ray-address", metavar="ADDRESS", help=RAY_ADDRESS_HELP)
     _add_output_args(p)
     p.set_defaults(fn=_cmd_eval)
 
@@ -429,8 +438,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from .envs.metadrive.pool import WorkerError
+    from .envs.metadrive.ray_pool import RAY_ADDRESS_VARIABLE
 
     args = build_parser().parse_args(argv)
+    if getattr(args, "ray_address", None):  # read by the Ray backend (not stored in a run's config)
+        os.environ[RAY_ADDRESS_VARIABLE] = args.ray_address
     try:
         return args.fn(args)
     except (ValueError, KeyError, FileNotFoundError, FileExistsError) as err:

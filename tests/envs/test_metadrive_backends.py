@@ -13,7 +13,13 @@ import torch
 from hmarl_cbf import cli
 from hmarl_cbf.envs import EnvArgumentError, make_env
 from hmarl_cbf.envs.metadrive.pool import WORKER_DIED, WorkerError
-from hmarl_cbf.envs.metadrive.ray_pool import RAY_MISSING, RAY_WORKER_DIED, RayMissingError, init_ray
+from hmarl_cbf.envs.metadrive.ray_pool import (
+    RAY_ADDRESS_VARIABLE,
+    RAY_MISSING,
+    RAY_WORKER_DIED,
+    RayMissingError,
+    init_ray,
+)
 
 
 @pytest.fixture(scope="module")
@@ -78,6 +84,24 @@ def test_the_command_line_reports_a_worker_error_in_one_line(monkeypatch, capsys
     assert cli.main(["rollout", "--env", "metadrive-merging"]) == 2
     err = capsys.readouterr().err
     assert err == "hmarl: error: a MetaDrive worker failed: ValueError: bad\n"
+
+
+@pytest.mark.parametrize("command", ["rollout", "train", "eval", "bench"])
+def test_ray_address_on_the_command_line_reaches_the_ray_backend(command, monkeypatch):
+    """``--ray-address`` sets the address the Ray backend joins (not stored in a run's config)."""
+    import os
+
+    monkeypatch.delenv(RAY_ADDRESS_VARIABLE, raising=False)
+    seen = {}
+    fn = {"rollout": "_cmd_rollout", "train": "_cmd_train", "eval": "_cmd_eval", "bench": "_cmd_bench_env"}[command]
+    monkeypatch.setattr(cli, fn, lambda args: seen.setdefault("address", os.environ.get(RAY_ADDRESS_VARIABLE)) and 0)
+    argv = {"rollout": ["rollout", "--env", "metadrive-merging"], "train": ["train", "--env", "metadrive-merging"],
+            "eval": ["eval", "runs/x"], "bench": ["bench", "env", "--env", "metadrive-merging"]}[command]
+    try:
+        cli.main([*argv, "--ray-address", "10.0.0.1:6379"])
+    finally:
+        address = os.environ.pop(RAY_ADDRESS_VARIABLE, None)
+    assert seen["address"] == address == "10.0.0.1:6379"
 
 
 def test_without_ray_the_backend_says_how_to_install_it(monkeypatch):

@@ -43,11 +43,16 @@ def require_ray():
     return ray
 
 
+#: The environment variable ``--ray-address`` sets: the default ``ray_address`` of every env.
+RAY_ADDRESS_VARIABLE = "HMARL_RAY_ADDRESS"
+
+
 def init_ray(address: str = "", num_cpus: int | None = None):
-    """Connect to Ray (``address``: a cluster's, ``auto``; empty: the Ray already running in this
-    process, else a local one with ``num_cpus`` CPUs, default this machine's cores) and return
-    the module."""
+    """Connect to Ray (``address``, else :data:`RAY_ADDRESS_VARIABLE`: a cluster's, ``auto``;
+    neither: the Ray already running in this process, else a local one with ``num_cpus`` CPUs,
+    default this machine's cores) and return the module."""
     ray = require_ray()
+    address = address or os.environ.get(RAY_ADDRESS_VARIABLE, "")
     if not ray.is_initialized():
         if address:
             ray.init(address=address, log_to_driver=False)
