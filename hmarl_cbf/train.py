@@ -22,6 +22,7 @@ import torch
 from .algos import get_algorithm
 from .config import ConfigError, TrainConfig, load_config, save_config, to_dict
 from .envs import make_env
+from .envs.registry import get_env_entry
 from .rollout import LearnedSkillPolicy, run_episodes
 from .rollout.collector import collect
 
@@ -43,7 +44,9 @@ def build(cfg: TrainConfig):
     for key, on in (("freeze_low_level", cfg.freeze_low_level), ("low_level=fixed", cfg.low_level == "fixed")):
         if on and not entry["on_policy"]:
             raise ConfigError(f"config: {key} needs an on-policy algorithm, not {cfg.algo!r}")
-    env = make_env(cfg.env, num_envs=cfg.num_envs, device=cfg.device, seed=cfg.seed, **env_arguments(cfg))
+    # a MetaDrive worker that dies is replaced and the run goes on (charts/worker_restarts)
+    restart = {"restart_workers": True} if get_env_entry(cfg.env).suite == "metadrive" else {}
+    env = make_env(cfg.env, num_envs=cfg.num_envs, device=cfg.device, seed=cfg.seed, **restart, **env_arguments(cfg))
     skills, layer = env.make_skills(), env.make_safety_layer()
     algo = entry["cls"]
     target_dim = skills.skills[0].target(env).shape[-1]  # the skills' target vector (low-level input)
@@ -274,6 +277,8 @@ def train(cfg: TrainConfig | None = None, run_dir: str | Path = "runs/run", resu
             stats["charts/sps"] = steps / elapsed
             stats["charts/collect_sps"] = steps / collect_s
             stats["charts/iteration"] = state["iteration"]
+            if hasattr(env, "worker_restarts"):  # MetaDrive workers replaced so far
+                stats["charts/worker_restarts"] = env.worker_restarts
             last = state["env_steps"] >= cfg.total_env_steps
             is_best = False
             if (cfg.eval_every and state["iteration"] % cfg.eval_every == 0) or last:

@@ -117,3 +117,67 @@ def test_backend_arguments_are_checked():
         make_env("metadrive-merging", backend="rey")
     with pytest.raises(EnvArgumentError, match="processes=false"):
         make_env("metadrive-merging", backend="ray", processes=False)
+
+
+def _kill_worker(env, k: int = 0) -> None:
+    if env.cfg.backend == "ray":
+        import ray
+
+        ray.kill(env.pool._actors[k])
+    else:
+        env.pool._procs[k].kill()
+        env.pool._procs[k].join()
+
+
+@pytest.mark.parametrize("backend", ["local", "ray"])
+def test_a_worker_that_dies_is_replaced_and_its_episode_truncated(backend, request):
+    """With ``restart_workers`` (training), the step after env 0's worker died truncates env
+    0's episode (over, no vehicle), env 1 drives on, the restart is counted, and the next
+    reset starts a full episode on the new worker."""
+    if backend == "ray":
+        request.getfixturevalue("local_ray")
+    env = make_env("metadrive-merging", num_envs=2, seed=1, backend=backend, restart_workers=True)
+    try:
+        zero = torch.zeros(2, env.n_agents, 2)
+        for _ in range(3):
+            env.step(zero)
+        alive_before = env.alive[1].clone()
+        _kill_worker(env, 0)
+        res = env.step(zero)
+        assert env.worker_restarts == 1
+        assert bool(res.done[0]) and not bool(res.done[1])
+        assert not env.alive[0].any() and torch.equal(env.alive[1], alive_before)
+        res = env.step(zero)  # the truncated episode stays over; the other goes on
+        assert bool(res.done[0]) and not env.alive[0].any() and env.alive[1].any()
+        env.reset(seed=5)
+        assert env.alive[0].any() and env.alive[1].any()
+        assert not env.step(zero).done.any()
+    finally:
+        env.close()
+
+
+def test_training_goes_on_when_a_worker_dies(tmp_path, monkeypatch):
+    """A worker killed before the second iteration's collection: the run finishes, and
+    progress.csv counts the restart (``charts/worker_restarts``: 0, then 1)."""
+    import csv
+
+    from hmarl_cbf import train as train_module
+    from hmarl_cbf.config import load_config
+
+    real = train_module.collect
+    calls = []
+
+    def collect(env, *args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            _kill_worker(env, 0)
+        return real(env, *args, **kwargs)
+
+    monkeypatch.setattr(train_module, "collect", collect)
+    cfg = load_config(overrides=["env=metadrive-merging", "num_envs=1", "env_args.max_steps=8", "env_args.n_agents=3",
+                                 "total_env_steps=48", "eval_every=0", "eval_episodes=1", "checkpoint_every=1",
+                                 "ppo.epochs=1", "ppo.minibatches=2"])
+    train_module.train(cfg, tmp_path / "run", progress=False)
+    rows = list(csv.DictReader((tmp_path / "run" / "progress.csv").open()))
+    restarts = [int(float(r["charts/worker_restarts"])) for r in rows]
+    assert len(calls) >= 3 and restarts[0] == 0 and restarts[1:] == [1] * (len(rows) - 1)

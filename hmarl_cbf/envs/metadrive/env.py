@@ -25,6 +25,7 @@ end of an ending lane within braking distance, :mod:`.route`; relative degree 1)
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -58,6 +59,8 @@ from .worker import VEHICLE_LENGTH, VEHICLE_WIDTH
 CLEARANCES = ("vehicles", "obstacles", "road")
 #: What steps the envs (``backend``): worker processes here, or Ray actors.
 BACKENDS = ("local", "ray")
+#: The worker methods whose arrays come back through the backend's shared arrays.
+SHARED_METHODS = ("reset", "step", "end_episode")
 #: Heading CLF: desired heading ``ψ_max tanh(k (d_T − d) / ψ_max)`` (gain ``k`` [rad/m], ``ψ_max`` [rad]).
 HEADING_GAIN, HEADING_MAX = 0.3, 0.15
 #: The heading CLF's gain falls with speed, ``k = min(HEADING_GAIN, 1 / (LATERAL_TIME · v))``: near its
@@ -128,6 +131,10 @@ class MetaDriveEnvConfig:
             :mod:`.ray_pool`; the optional ``ray`` extra). Both give the same numbers.
         ray_address: with ``backend=ray``, the Ray cluster to join (``auto``: the one this
             machine belongs to); empty: a local Ray with this machine's cores.
+        restart_workers: a worker that dies is replaced, re-seeded, and its env's episode
+            truncated (training sets it: the run goes on; :attr:`MetaDriveEnv.worker_restarts`
+            counts them). ``False``: a dead worker is an error (rollouts and evaluations, whose
+            numbers a truncated episode would change).
         sensing_radius: other vehicles / booths within this distance are safety features [m].
         max_neighbors, max_obstacles: how many of them (nearest first).
         headway: time headway ``τ`` [s] of the speed-dependent safety radius.
@@ -167,6 +174,7 @@ class MetaDriveEnvConfig:
     processes: bool = True
     backend: str = "local"
     ray_address: str = ""
+    restart_workers: bool = False
     sensing_radius: float = 30.0
     max_neighbors: int = 6
     max_obstacles: int = 2
@@ -246,13 +254,14 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         if c.backend == "ray":
             from .ray_pool import RayWorkerPool
 
-            self.pool = RayWorkerPool([worker_kwargs] * num_envs, shared=("reset", "step"),
+            self.pool = RayWorkerPool([worker_kwargs] * num_envs, shared=SHARED_METHODS,
                                       shared_float_dtype=float_dtype, address=c.ray_address)
         else:
             from .pool import WorkerPool
 
-            self.pool = WorkerPool([worker_kwargs] * num_envs, processes=c.processes, shared=("reset", "step"),
+            self.pool = WorkerPool([worker_kwargs] * num_envs, processes=c.processes, shared=SHARED_METHODS,
                                    shared_float_dtype=float_dtype)
+        self.worker_restarts = 0  # workers replaced after they died (restart_workers)
         self.seed(seed)
         self._episode_seeds = [seed * 1000 + k for k in range(num_envs)]
         self._data: list[dict[str, Any]] = [{}] * num_envs
@@ -282,8 +291,17 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         return self.observation()
 
     def step(self, action: torch.Tensor) -> StepResult:
+        from .pool import WorkerDied
+
         u = self.check_action_array(action)
-        results = self.pool.call("step", [(u[k],) for k in range(self.num_envs)])
+        try:
+            results = self.pool.call("step", [(u[k],) for k in range(self.num_envs)])
+        except WorkerDied as err:
+            if not self.cfg.restart_workers:
+                raise
+            results = err.results
+            for k in err.which:
+                results[k] = self._restart_worker(k)
         self._data = results
         self._stack()
         self._respawned = self._t["new"]
@@ -293,6 +311,19 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         return StepResult(self.observation(), agent_reward.sum(-1), self.cost(), done, done.clone(),
                           info={"agent_reward": agent_reward, "agent_done": self._t["done"],
                                 "finished": self.finished})
+
+    def _restart_worker(self, k: int) -> dict[str, Any]:
+        """Replace env ``k``'s dead worker, re-seeded (from the env's generator), and truncate
+        its episode: its step's result is the idle one of an episode that is over (the vehicles
+        it had are gone unreported). Counted in :attr:`worker_restarts`, logged."""
+        self.pool.restart(k)
+        seed = int(torch.randint(0, 999_999, (1,), generator=self.generator))
+        self.pool.call("reset", [(seed,)], [k])
+        self._episode_seeds[k] = seed
+        self.worker_restarts += 1
+        logging.getLogger(__name__).warning("%s: the worker of env %d died; restarted (seed %d), its episode truncated",
+                                            self.name, k, seed)
+        return self.pool.call("end_episode", which=[k])[0]
 
     def close(self) -> None:
         self.pool.close()

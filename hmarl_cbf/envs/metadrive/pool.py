@@ -219,6 +219,15 @@ class WorkerError(RuntimeError):
     """A MetaDrive worker raised; the message holds its traceback."""
 
 
+class WorkerDied(WorkerError):
+    """Workers ``which`` died during a call; ``results`` holds every worker's answer (``None``
+    for the dead), so that the caller can replace them (:meth:`WorkerPool.restart`) and go on."""
+
+    def __init__(self, message: str, which: list[int], results: list[Any]):
+        super().__init__(message)
+        self.which, self.results = which, results
+
+
 WORKER_DIED = "a MetaDrive worker process died (see its output above)"
 
 
@@ -301,18 +310,40 @@ class WorkerPool:
 
             self._local = [SlotWorker(**worker_kwargs[0])]
             return
-        ctx = mp.get_context("spawn")
+        self._kwargs, self._use_mailboxes = list(worker_kwargs), use_mailboxes
         self._conns, self._procs, self._mailboxes = [], [], []
         for kw in worker_kwargs:
-            parent, child = ctx.Pipe()
-            box = Mailbox() if use_mailboxes else None
-            proc = ctx.Process(target=_serve, args=(child, kw, box.name if box else None), daemon=True)
-            proc.start()
-            self._conns.append(parent)
-            self._procs.append(proc)
-            self._mailboxes.append(box)
+            for part, value in zip((self._conns, self._procs, self._mailboxes), self._start(kw), strict=True):
+                part.append(value)
         for conn in self._conns:  # the start-up answer comes through the pipe
             self._checked(self._received(conn))
+
+    def _start(self, kwargs: dict[str, Any]):
+        """A new worker process: ``(connection, process, mailbox or None)``."""
+        ctx = mp.get_context("spawn")
+        parent, child = ctx.Pipe()
+        box = Mailbox() if self._use_mailboxes else None
+        proc = ctx.Process(target=_serve, args=(child, kwargs, box.name if box else None), daemon=True)
+        proc.start()
+        return parent, proc, box
+
+    def restart(self, i: int) -> None:
+        """Replace worker ``i`` by a new process (the same arguments; attached to the shared
+        block): a dead worker's engine and episode are gone, the caller resets the new one."""
+        if not self.processes:
+            raise WorkerError("an in-process MetaDrive env (processes=false) cannot be restarted")
+        proc, conn, box = self._procs[i], self._conns[i], self._mailboxes[i]
+        if proc.is_alive():
+            proc.kill()
+        proc.join(timeout=10)
+        conn.close()
+        if box is not None:
+            box.close()
+        self._conns[i], self._procs[i], self._mailboxes[i] = self._start(self._kwargs[i])
+        self._checked(self._received(self._conns[i]))
+        if self._shared is not None:
+            self._send(i, ("_attach", (self._shared.name, self._shared.layout, len(self), i, self.shared_methods)))
+            self._answer(i)
 
     def __len__(self) -> int:
         return len(self._local) if not self.processes else len(self._conns)
@@ -363,16 +394,30 @@ class WorkerPool:
         if not self.processes:
             results = [getattr(self._local[i], method)(*a) for i, a in zip(which, args, strict=True)]
         else:
+            sent = []
             for i, a in zip(which, args, strict=True):
-                self._send(i, (method, a))
-            results, error = [], None
+                try:
+                    self._send(i, (method, a))
+                    sent.append(i)
+                except WorkerError:  # gone already: no answer to wait for
+                    pass
+            results, error, dead = [], None, []
             for i in which:  # every answer is read, so that none is left for the next call
                 try:
+                    if i not in sent:
+                        raise WorkerError(WORKER_DIED)
                     results.append(self._answer(i))
                 except WorkerError as err:
-                    error = error or err
+                    results.append(None)
+                    if not self._procs[i].is_alive():
+                        self._procs[i].join(timeout=1)
+                        dead.append(i)
+                    else:
+                        error = error or err
             if error is not None:
                 raise error
+            if dead:
+                raise WorkerDied(f"{WORKER_DIED}: worker {', '.join(map(str, dead))}", dead, results)
         if method in self.shared_methods and (self._shared is None or not self.processes):
             self._write_shared(which, results)
         return results

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from ..base import EnvArgumentError
-from .pool import WorkerError
+from .pool import WorkerDied, WorkerError
 
 RAY_WORKER_DIED = "a MetaDrive worker (a Ray actor) died: its process ended or its node was lost"
 RAY_MISSING = "backend=ray needs Ray, which is not installed: pip install -e '.[ray]' (ray[tune]==2.60.0)"
@@ -93,11 +93,21 @@ class RayWorkerPool:
     def __init__(self, worker_kwargs: list[dict[str, Any]], shared: tuple[str, ...] = (),
                  shared_float_dtype: str = "<f4", address: str = ""):
         self._ray = init_ray(address)
-        actor = self._ray.remote(num_cpus=1)(_Worker)
+        self._actor = self._ray.remote(num_cpus=1)(_Worker)
         self.shared_methods, self.shared_float_dtype = tuple(shared), shared_float_dtype
-        self._actors = [actor.remote(kw) for kw in worker_kwargs]
+        self._kwargs = list(worker_kwargs)
+        self._actors = [self._actor.remote(kw) for kw in worker_kwargs]
         self._rows: list[dict[str, np.ndarray] | None] = [None] * len(worker_kwargs)
         self._gather([a.ready.remote() for a in self._actors])  # every engine started (or its error)
+
+    def restart(self, i: int) -> None:
+        """Replace actor ``i`` by a new one (the same arguments); the caller resets it."""
+        try:
+            self._ray.kill(self._actors[i])
+        except self._ray.exceptions.RayError:
+            pass
+        self._actors[i] = self._actor.remote(self._kwargs[i])
+        self._gather([self._actors[i].ready.remote()])
 
     def __len__(self) -> int:
         return len(self._actors)
@@ -106,19 +116,20 @@ class RayWorkerPool:
         """Every result, in order; a worker that raised or died is re-raised as
         :class:`~.pool.WorkerError` after every answer has been read."""
         exc = self._ray.exceptions
-        results, error = [], None
-        for ref in refs:
+        results, error, dead = [], None, []
+        for k, ref in enumerate(refs):
             try:
                 results.append(self._ray.get(ref))
-            except exc.RayActorError as err:
-                error = error or WorkerError(RAY_WORKER_DIED)
-                error.__cause__ = err
+            except exc.RayActorError:
+                dead.append(k)
                 results.append(None)
             except exc.RayTaskError as err:
                 error = error or WorkerError(f"a MetaDrive worker failed:\n{err}")
                 results.append(None)
         if error is not None:
             raise error
+        if dead:
+            raise WorkerDied(RAY_WORKER_DIED, dead, results)
         return results
 
     def call(self, method: str, args: list[tuple] | None = None, which: list[int] | None = None) -> list[Any]:
@@ -126,12 +137,19 @@ class RayWorkerPool:
         their results in order (the shared methods' numpy arrays taken out, see :meth:`arrays`)."""
         which = list(range(len(self))) if which is None else list(which)
         args = args if args is not None else [()] * len(which)
-        results = self._gather([self._actors[i].call.remote(method, a) for i, a in zip(which, args, strict=True)])
+        died = None
+        try:
+            results = self._gather([self._actors[i].call.remote(method, a) for i, a in zip(which, args, strict=True)])
+        except WorkerDied as err:  # positions in ``which`` -> worker indices; the living answered
+            died, results = WorkerDied(str(err), [which[k] for k in err.which], err.results), err.results
         if method in self.shared_methods:
             for i, result in zip(which, results, strict=True):
-                self._rows[i] = {k: np.asarray(result.pop(k), self.shared_float_dtype if v.dtype.kind == "f"
-                                               else v.dtype) for k, v in list(result.items())
-                                 if isinstance(v, np.ndarray)}
+                if result is not None:
+                    self._rows[i] = {k: np.asarray(result.pop(k), self.shared_float_dtype if v.dtype.kind == "f"
+                                                   else v.dtype) for k, v in list(result.items())
+                                     if isinstance(v, np.ndarray)}
+        if died is not None:
+            raise died
         return results
 
     def arrays(self) -> dict[str, np.ndarray]:

@@ -259,6 +259,13 @@ class SlotWorker:
                    timing={"metadrive_s": metadrive_s, "worker_s": time.perf_counter() - start})
         return out
 
+    def end_episode(self) -> dict[str, Any]:
+        """End the episode now, every slot empty (a worker restarted mid-episode: the env's
+        episode is truncated), and return the idle step's result, as after MetaDrive's end."""
+        self.slot_of, self.vehicle_in, self.route_of = {}, [None] * self.n_slots, {}
+        self.over = True
+        return self.step(np.zeros((self.n_slots, 2)))
+
     def close(self) -> None:
         self.env.close()
 
