@@ -185,6 +185,25 @@ def _cmd_train(args) -> int:
     return 0
 
 
+def _cmd_sweep(args) -> int:
+    from .sweep import SweepSpec, run_sweep
+
+    if args.resume:
+        trials = run_sweep(None, args.resume, resume=True, address=args.ray_address or "")
+        out = args.resume
+    else:
+        if not args.env or not args.out:
+            raise ValueError("hmarl sweep needs --env E [E ...] and --out DIR (or --resume DIR)")
+        overrides = list(args.overrides or []) + [f"env_args.{kv}" for kv in args.env_arg or []]
+        spec = SweepSpec(envs=args.env, algos=args.algo, seeds=args.seeds, overrides=overrides,
+                         config=args.config or "")
+        trials = run_sweep(spec, args.out, address=args.ray_address or "")
+        out = args.out
+    done = sum(t["status"] == "done" for t in trials)
+    print(f"{out}: {done} of {len(trials)} trials done (hmarl report {out}/*/seed_*)")
+    return 0
+
+
 #: Metrics `hmarl eval` prints, where the env's suite has them (the JSON holds all).
 EVAL_SUMMARY_KEYS = ("success_rate", "crash_rate", "out_of_road_rate", "safety_rate", "safety_rate_exact",
                      "reward", "min_barrier", "violations", "qp_infeasible_rate")
@@ -388,6 +407,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ray-address", metavar="ADDRESS", help=RAY_ADDRESS_HELP)
     _add_output_args(p)
     p.set_defaults(fn=_cmd_rollout)
+
+    p = sub.add_parser("sweep", help="a grid of runs (env × algo × seed) as Ray Tune trials, one run directory each")
+    p.add_argument("--env", nargs="+", help="registered env names")
+    p.add_argument("--algo", nargs="+", default=["hmarl-cbf"], help="registered algorithms (default hmarl-cbf)")
+    p.add_argument("--seeds", nargs="+", type=int, default=[0], help="seeds (default 0)")
+    p.add_argument("--config", help="YAML config file every trial starts from")
+    p.add_argument("--out", help="the sweep's folder: OUT/<env>_<algo>/seed_<s>/ per trial, OUT/sweep.json")
+    p.add_argument("--env-arg", action="append", metavar="KEY=VALUE", help="env argument of every trial (repeatable)")
+    p.add_argument("--ray-address", metavar="ADDRESS", help="the Ray cluster to run the trials on (auto: the one "
+                   "this machine belongs to; default: a local Ray with this machine's cores)")
+    p.add_argument("--resume", metavar="OUT", help="continue the sweep in OUT: finished trials are kept, the others "
+                   "resume from their last checkpoints")
+    p.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="config overrides of every trial")
+    p.set_defaults(fn=_cmd_sweep)
 
     p = sub.add_parser("train", help="train a run (writes a run directory; --resume continues one)")
     p.add_argument("--env", help="registered env name (default: the config's, lidar-target)")
