@@ -110,7 +110,7 @@ def bench_metadrive(env_name: str, processes: int, mode: str, n_steps: int = 100
         observation = env.cfg.observation
         env.close()
         return {"env": env_name, "processes": processes, "n_agents": N, "mode": mode, "observation": observation,
-                "env_steps_per_s": processes / dt, "agent_steps_per_s": processes * N / dt}
+                "backend": env.cfg.backend, "env_steps_per_s": processes / dt, "agent_steps_per_s": processes * N / dt}
     if mode != "safety":
         raise ValueError(f"mode must be 'raw' or 'safety', got {mode!r}")
     env = make_env(env_name, num_envs=processes, seed=seed, **env_args)
@@ -146,7 +146,8 @@ def bench_metadrive(env_name: str, processes: int, mode: str, n_steps: int = 100
     total, metadrive_s, layer_s = (sum(b[i] for b in blocks) for i in range(3))
     share = metadrive_s / total
     return {"env": env_name, "processes": processes, "n_agents": env.n_agents, "mode": mode,
-            "observation": env.cfg.observation, "env_steps_per_s": processes * n_steps * repeats / total,
+            "observation": env.cfg.observation, "backend": env.cfg.backend,
+            "env_steps_per_s": processes * n_steps * repeats / total,
             "agent_steps_per_s": processes * env.n_agents * n_steps * repeats / total,
             "metadrive_share": share, "overhead": 1.0 / share - 1.0, "layer_ms": 1000 * layer_s / (n_steps * repeats),
             "overhead_per_block": [t / m - 1.0 if m else None for t, m, _ in blocks]}
@@ -155,25 +156,41 @@ def bench_metadrive(env_name: str, processes: int, mode: str, n_steps: int = 100
 def run_metadrive_benchmark(env_name: str, processes=(1, 2), modes=("raw", "safety"), n_steps: int = 100,
                             json_path: str | None = None, env_args: dict | None = None, repeats: int = 3) -> dict:
     """Raw MetaDrive vs adapter + safety layer, with 1 and 2 processes, side by side in one run;
-    prints the ratios the issue's targets are stated in and optionally writes JSON."""
+    prints the ratios the issue's targets are stated in and optionally writes JSON. With
+    ``env_args["backend"] == "ray"`` every record is measured on the local pool too, beside
+    the Ray actors' (each record names its ``backend``): Ray's transport overhead
+    (``ray_overhead_<mode>_<p>_workers`` = local env steps/s over Ray's − 1) and its 2-worker
+    speedup over the local pool's (``ray_speedup_share_<mode>``)."""
+    env_args = dict(env_args or {})
+    backends = ["local", "ray"] if env_args.get("backend") == "ray" else [env_args.get("backend", "local")]
     records = []
-    print(f"{'env':<26} {'proc':>4} {'agents':>6} {'mode':>7} {'env steps/s':>12} {'agent-steps/s':>14} "
-          f"{'overhead':>9}")
+    print(f"{'env':<26} {'backend':>7} {'proc':>4} {'agents':>6} {'mode':>7} {'env steps/s':>12} "
+          f"{'agent-steps/s':>14} {'overhead':>9}")
     for mode in modes:
         for p in processes:
-            rec = bench_metadrive(env_name, p, mode, n_steps=n_steps, env_args=env_args, repeats=repeats)
-            records.append(rec)
-            over = f"{rec['overhead']:>8.1%}" if "overhead" in rec else ""
-            print(f"{env_name:<26} {p:>4} {rec['n_agents']:>6} {mode:>7} {rec['env_steps_per_s']:>12.1f} "
-                  f"{rec['agent_steps_per_s']:>14.0f} {over:>9}")
-    by = {(r["mode"], r["processes"]): r["env_steps_per_s"] for r in records}
+            for backend in backends:
+                rec = bench_metadrive(env_name, p, mode, n_steps=n_steps, env_args={**env_args, "backend": backend},
+                                      repeats=repeats)
+                records.append(rec)
+                over = f"{rec['overhead']:>8.1%}" if "overhead" in rec else ""
+                print(f"{env_name:<26} {backend:>7} {p:>4} {rec['n_agents']:>6} {mode:>7} "
+                      f"{rec['env_steps_per_s']:>12.1f} {rec['agent_steps_per_s']:>14.0f} {over:>9}")
+    by = {(r["backend"], r["mode"], r["processes"]): r["env_steps_per_s"] for r in records}
     ratios = {}
+    first = backends[0]
     for mode in modes:
-        if (mode, 1) in by and (mode, 2) in by:
-            ratios[f"{mode}_speedup_2_processes"] = by[(mode, 2)] / by[(mode, 1)]
+        if (first, mode, 1) in by and (first, mode, 2) in by:
+            ratios[f"{mode}_speedup_2_processes"] = by[(first, mode, 2)] / by[(first, mode, 1)]
     for p in processes:
-        if ("raw", p) in by and ("safety", p) in by:
-            ratios[f"raw_over_safety_sps_{p}_processes"] = by[("raw", p)] / by[("safety", p)]
+        if (first, "raw", p) in by and (first, "safety", p) in by:
+            ratios[f"raw_over_safety_sps_{p}_processes"] = by[(first, "raw", p)] / by[(first, "safety", p)]
+    if "ray" in backends and len(backends) > 1:
+        for mode in modes:
+            for p in processes:
+                ratios[f"ray_overhead_{mode}_{p}_workers"] = by[("local", mode, p)] / by[("ray", mode, p)] - 1.0
+            if all(("ray", mode, q) in by for q in (1, 2)) and f"{mode}_speedup_2_processes" in ratios:
+                ray_speedup = by[("ray", mode, 2)] / by[("ray", mode, 1)]
+                ratios[f"ray_speedup_share_{mode}"] = ray_speedup / ratios[f"{mode}_speedup_2_processes"]
     for key, value in ratios.items():
         print(f"  {key:<40} {value:.2f}")
     from ..envs.metadrive.assets import asset_mode, metadrive_version

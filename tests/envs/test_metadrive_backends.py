@@ -181,3 +181,22 @@ def test_training_goes_on_when_a_worker_dies(tmp_path, monkeypatch):
     rows = list(csv.DictReader((tmp_path / "run" / "progress.csv").open()))
     restarts = [int(float(r["charts/worker_restarts"])) for r in rows]
     assert len(calls) >= 3 and restarts[0] == 0 and restarts[1:] == [1] * (len(rows) - 1)
+
+
+def test_the_env_benchmark_measures_ray_beside_the_local_pool(tmp_path, local_ray):
+    """``bench env --env-arg backend=ray``: every record names its backend, each Ray record has
+    its local partner from the same run, and the Ray overhead and speedup share are reported."""
+    import json
+
+    out = tmp_path / "bench.json"
+    assert cli.main(["bench", "env", "--env", "metadrive-merging", "--steps", "3", "--processes", "1", "2",
+                     "--repeats", "1", "--modes", "raw", "--env-arg", "n_agents=4", "--env-arg", "backend=ray",
+                     "--json", str(out)]) == 0
+    result = json.loads(out.read_text())
+    pairs = {(r["backend"], r["processes"]) for r in result["records"]}
+    assert pairs == {("local", 1), ("ray", 1), ("local", 2), ("ray", 2)}
+    for p in (1, 2):
+        local, ray = (next(r["env_steps_per_s"] for r in result["records"] if r["backend"] == b and r["processes"] == p)
+                      for b in ("local", "ray"))
+        assert result["ratios"][f"ray_overhead_raw_{p}_workers"] == pytest.approx(local / ray - 1.0)
+    assert result["ratios"]["ray_speedup_share_raw"] > 0.0
