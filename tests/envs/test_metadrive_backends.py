@@ -200,3 +200,25 @@ def test_the_env_benchmark_measures_ray_beside_the_local_pool(tmp_path, local_ra
                       for b in ("local", "ray"))
         assert result["ratios"][f"ray_overhead_raw_{p}_workers"] == pytest.approx(local / ray - 1.0)
     assert result["ratios"]["ray_speedup_share_raw"] > 0.0
+
+
+def test_training_gives_the_same_progress_on_both_backends(tmp_path, local_ray):
+    """The same tiny merging run (seed 0, two iterations) on the local pool and on Ray actors:
+    ``progress.csv`` agrees in every column but the wall-clock ones (``*sps*``, ``*_ms``)."""
+    import csv
+
+    from hmarl_cbf.config import load_config
+    from hmarl_cbf.train import train
+
+    rows = {}
+    for backend in ("local", "ray"):
+        cfg = load_config(overrides=["env=metadrive-merging", "num_envs=1", "env_args.max_steps=8",
+                                     "env_args.n_agents=3", f"env_args.backend={backend}", "total_env_steps=32",
+                                     "eval_every=0", "eval_episodes=1", "checkpoint_every=1", "ppo.epochs=1",
+                                     "ppo.minibatches=2"])
+        train(cfg, tmp_path / backend, progress=False)
+        rows[backend] = list(csv.DictReader((tmp_path / backend / "progress.csv").open()))
+    assert len(rows["local"]) == len(rows["ray"]) >= 2
+    for a, b in zip(rows["local"], rows["ray"], strict=True):
+        clock = {k for k in a if "sps" in k or k.endswith("_ms")}
+        assert {k: v for k, v in a.items() if k not in clock} == {k: v for k, v in b.items() if k not in clock}
