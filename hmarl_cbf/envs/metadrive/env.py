@@ -51,6 +51,7 @@ from ..base import BatchedMultiAgentEnv, EnvArgumentError, StepResult, build_con
 from .action_map import ActionMap
 from .frenet import corner_overhang
 from .observation import OBSERVATIONS
+from .pool import WorkerDied
 from .route import CHANGE_ROOM, STOP_MARGIN, braking_envelope
 from .scenarios import SCENARIOS
 from .worker import VEHICLE_LENGTH, VEHICLE_WIDTH
@@ -291,8 +292,6 @@ class MetaDriveEnv(BatchedMultiAgentEnv):
         return self.observation()
 
     def step(self, action: torch.Tensor) -> StepResult:
-        from .pool import WorkerDied
-
         u = self.check_action_array(action)
         try:
             results = self.pool.call("step", [(u[k],) for k in range(self.num_envs)])
